@@ -1,0 +1,18 @@
+"""wbc_avoid: whole-body MPC for humanoid obstacle avoidance with a proximity-sensing skin."""
+
+from .errors import InvalidInputError, ModelMismatchError, RobotFileError, UnknownNameError, WbcAvoidError
+from .robot import Robot, load_h12, load_robot, robot_dir
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "InvalidInputError",
+    "ModelMismatchError",
+    "Robot",
+    "RobotFileError",
+    "UnknownNameError",
+    "WbcAvoidError",
+    "load_h12",
+    "load_robot",
+    "robot_dir",
+]

@@ -1,0 +1,26 @@
+"""Exceptions of wbc_avoid: one class per kind of misuse."""
+
+from __future__ import annotations
+
+
+class WbcAvoidError(Exception):
+    """Base class of every error raised by wbc_avoid."""
+
+
+class RobotFileError(WbcAvoidError, FileNotFoundError):
+    """A robot description file is missing or cannot be parsed."""
+
+
+class UnknownNameError(WbcAvoidError, LookupError):
+    """A frame, site, joint or body name does not exist in the model."""
+
+    def __str__(self) -> str:  # LookupError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class ModelMismatchError(WbcAvoidError, ValueError):
+    """Two descriptions of the same robot disagree (joint count, names, ordering)."""
+
+
+class InvalidInputError(WbcAvoidError, ValueError):
+    """An array argument has the wrong shape or holds a non-finite value."""

@@ -1,0 +1,78 @@
+"""State spaces: x = (q, v) on a Pinocchio configuration manifold, or a plain vector.
+
+Tangent vectors dx have size ``ndx``; ``diff(x0, x1)`` is x1 ⊖ x0 and
+``integrate(x, dx)`` is x ⊕ dx. Jacobians follow Crocoddyl's convention:
+``Jdiff`` returns (d diff/d x0, d diff/d x1), ``Jintegrate`` returns
+(d integrate/d x, d integrate/d dx), all ndx x ndx.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+
+class StateVector:
+    """Euclidean state of size ``nx`` (used by linear-quadratic test problems)."""
+
+    def __init__(self, nx: int) -> None:
+        self.nx = nx
+        self.ndx = nx
+
+    def zero(self) -> np.ndarray:
+        return np.zeros(self.nx)
+
+    def integrate(self, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        return x + dx
+
+    def diff(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+        return x1 - x0
+
+    def Jdiff(self, x0: np.ndarray, x1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
+        eye = np.eye(self.ndx)
+        return -eye, eye
+
+    def Jintegrate(self, x: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
+        eye = np.eye(self.ndx)
+        return eye, eye.copy()
+
+
+class StateMultibody:
+    """x = (q, v) of a Pinocchio model: nx = nq + nv, ndx = 2 nv."""
+
+    def __init__(self, model: pin.Model) -> None:
+        self.model = model
+        self.nq, self.nv = model.nq, model.nv
+        self.nx = model.nq + model.nv
+        self.ndx = 2 * model.nv
+
+    def zero(self) -> np.ndarray:
+        return np.r_[pin.neutral(self.model), np.zeros(self.nv)]
+
+    def integrate(self, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        nq, nv = self.nq, self.nv
+        return np.r_[pin.integrate(self.model, x[:nq], dx[:nv]), x[nq:] + dx[nv:]]
+
+    def diff(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+        nq, nv = self.nq, self.nv
+        return np.r_[pin.difference(self.model, x0[:nq], x1[:nq]), x1[nq:] - x0[nq:]][: 2 * nv]
+
+    def Jdiff(self, x0: np.ndarray, x1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
+        nq, nv = self.nq, self.nv
+        j0 = np.zeros((self.ndx, self.ndx))
+        j1 = np.zeros((self.ndx, self.ndx))
+        j0[:nv, :nv] = pin.dDifference(self.model, x0[:nq], x1[:nq], pin.ARG0)
+        j1[:nv, :nv] = pin.dDifference(self.model, x0[:nq], x1[:nq], pin.ARG1)
+        j0[nv:, nv:] = -np.eye(nv)
+        j1[nv:, nv:] = np.eye(nv)
+        return j0, j1
+
+    def Jintegrate(self, x: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
+        nq, nv = self.nq, self.nv
+        jx = np.zeros((self.ndx, self.ndx))
+        jdx = np.zeros((self.ndx, self.ndx))
+        jx[:nv, :nv] = pin.dIntegrate(self.model, x[:nq], dx[:nv], pin.ARG0)
+        jdx[:nv, :nv] = pin.dIntegrate(self.model, x[:nq], dx[:nv], pin.ARG1)
+        jx[nv:, nv:] = np.eye(nv)
+        jdx[nv:, nv:] = np.eye(nv)
+        return jx, jdx

@@ -25,3 +25,40 @@ def random_state(robot: Robot, rng: np.random.Generator, joint_spread: float = 0
     q[7:] = centre + joint_spread * half * rng.uniform(-1.0, 1.0, robot.nu)
     v = rng.normal(scale=1.0, size=robot.nv)
     return q, v
+
+
+def kinematics_at(robot: Robot, q: np.ndarray, v: np.ndarray | None = None):
+    """A Pinocchio data with the kinematics contract fulfilled at (q, v)."""
+    from wbc_avoid.kinematics import update_kinematics, update_kinematics_derivatives
+
+    data = robot.model.createData()
+    update_kinematics(robot.model, data, q, np.zeros(robot.nv) if v is None else v)
+    update_kinematics_derivatives(robot.model, data, q)
+    return data
+
+
+def manifold_fd(robot: Robot, f, q: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Central finite differences of f(q) (array) along the tangent space of q: (f.size, nv)."""
+    import pinocchio as pin
+
+    cols = []
+    for i in range(robot.nv):
+        dq = np.zeros(robot.nv)
+        dq[i] = eps
+        cols.append((f(pin.integrate(robot.model, q, dq)) - f(pin.integrate(robot.model, q, -dq))).ravel() / (2 * eps))
+    return np.stack(cols, axis=1)
+
+
+def mujoco_at(robot: Robot, q: np.ndarray, p_obs: np.ndarray | None = None):
+    """A MuJoCo data at robot configuration q with the obstacle at p_obs, after mj_forward."""
+    import mujoco
+
+    mj = robot.mj_model
+    d = mujoco.MjData(mj)
+    d.qpos[:] = robot.q_to_mujoco(q)
+    if p_obs is not None:
+        body = mj.body("obstacle")
+        adr = mj.jnt_qposadr[body.jntadr[0]]
+        d.qpos[adr : adr + 7] = np.r_[p_obs, 1.0, 0.0, 0.0, 0.0]
+    mujoco.mj_forward(mj, d)
+    return d

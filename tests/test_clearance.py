@@ -1,0 +1,69 @@
+"""coal clearances: values against MuJoCo, Jacobians against finite differences, fixed rows."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from conftest import kinematics_at, manifold_fd, mujoco_at, random_state
+
+from wbc_avoid.sensors import ClearanceModel
+
+
+def obstacle_near(data, model, rng):
+    """Obstacle 0.05-0.4 m off a random collision shape (separated from most shapes)."""
+    k = int(rng.integers(len(model.names)))
+    pin_placement = data.geom_data.oMg[k]
+    direction = rng.normal(size=3)
+    return pin_placement.translation + direction / np.linalg.norm(direction) * rng.uniform(0.25, 0.6)
+
+
+def test_clearance_matches_mujoco_and_rows_are_fixed(h12):
+    model = ClearanceModel(h12)
+    data = model.create_data()
+    assert model.names == tuple(o.name for o in h12.geom_model.geometryObjects)
+    assert model.links[model.names.index("torso_box")] == "torso_link"
+    mj = h12.mj_model
+    obstacle = mj.geom("obstacle").id
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        q, _ = random_state(h12, rng)
+        pin_data = kinematics_at(h12, q)
+        model.calc(data, pin_data, np.zeros(3))
+        p_obs = obstacle_near(data, model, rng)
+        model.calc(data, pin_data, p_obs)
+        d = mujoco_at(h12, q, p_obs)
+        for k, name in enumerate(model.names):
+            truth = mujoco.mj_geomDistance(mj, d, mj.geom(name).id, obstacle, 10.0, None)
+            assert abs(data.clearance[k] - truth) < 1e-6, name
+        # Witness points: on the obstacle surface, and n points from the link towards the obstacle.
+        sep = data.clearance > 1e-3
+        np.testing.assert_allclose(np.linalg.norm(data.p_obs[sep] - p_obs, axis=1), 0.15, atol=1e-6)
+        np.testing.assert_allclose(np.einsum("ij,ij->i", data.normal[sep], p_obs - data.p_link[sep]) > 0, True)
+        per_link = model.link_min(data)
+        assert per_link["torso_link"] == min(data.clearance[model.names.index(n)] for n in ("torso_box", "head_sphere"))
+
+
+def test_clearance_jacobians_against_finite_differences(h12):
+    model = ClearanceModel(h12)
+    data = model.create_data()
+    rng = np.random.default_rng(8)
+    for _ in range(4):
+        q, _ = random_state(h12, rng)
+        pin_data = kinematics_at(h12, q)
+        model.calc(data, pin_data, np.zeros(3))
+        p_obs = obstacle_near(data, model, rng)
+        model.calc(data, pin_data, p_obs)
+        model.calc_diff(data, pin_data, p_obs)
+        sep = data.clearance > 1e-3  # the distance is smooth away from contact
+
+        def clearance(qq, p=p_obs, sep=sep):
+            d2 = model.create_data()
+            model.calc(d2, kinematics_at(h12, qq), p)
+            return d2.clearance[sep]
+
+        fd_q = manifold_fd(h12, clearance, q)
+        err = np.linalg.norm(data.d_q[sep] - fd_q) / np.linalg.norm(fd_q)
+        assert err < 1e-5, err
+        eps = 1e-6
+        fd_obs = np.stack([(clearance(q, p_obs + eps * e) - clearance(q, p_obs - eps * e)) / (2 * eps) for e in np.eye(3)], axis=1)
+        np.testing.assert_allclose(data.d_obs[sep], fd_obs, atol=1e-6)

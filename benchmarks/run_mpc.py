@@ -1,64 +1,111 @@
-"""Main job: the paper's MPC evaluation (issue 5, not built yet).
+"""Main job: the paper's MPC evaluation (Sec. IV-A, Fig. 3, Fig. 7) in closed loop with MuJoCo.
 
-Until ``AvoidMPC`` lands, this runs what the toolkit can already show: the H12
-model loaded by Pinocchio and MuJoCo, standing under its PD loop with the
-targets held at ``home`` for ``--seconds`` of simulated time, and the MuJoCo
-real-time factor of that ground-truth simulation. It prints measurements only.
+    python benchmarks/run_mpc.py                 # CPS at 0.25 m on the 100 trajectories
+    python benchmarks/run_mpc.py --full          # {CPS, ToF, CPS+ToF, unnormalized CPS} x 8 ranges x 100
+    python benchmarks/run_mpc.py --config tof --range 1.0 --limit 10 --workers 2 --out results/tof
+
+Results are appended per episode to OUT/results.csv (an interrupted run resumes);
+OUT/summary.md holds the success table beside the paper's figures, OUT/*.png the
+plots. Until AvoidMPC lands (issue 5) the ``mpc`` controller is unavailable and
+the run falls back to ``hold`` (the PD loop at home), saying so.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
+from pathlib import Path
 
-import mujoco
-import numpy as np
-
-import wbc_avoid
+HERE = Path(__file__).resolve().parent
 
 
-def stand_under_pd(robot: wbc_avoid.Robot, seconds: float) -> dict[str, float]:
-    """Hold the PD targets at home; return pelvis drift [m], floor contacts off the feet, and the real-time factor."""
-    mj = robot.mj_model
-    d = mujoco.MjData(mj)
-    mujoco.mj_resetDataKeyframe(mj, d, mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_KEY, "home"))
-    d.ctrl[robot.mj_actuators] = robot.u_home
-    mujoco.mj_forward(mj, d)
-    adr = robot.mj_root_qpos
-    pelvis0 = d.qpos[adr : adr + 3].copy()
-    feet = {mj.body(f"{side}_ankle_roll_link").id for side in ("left", "right")}
-    floor = mj.geom("floor").id
-    drift, bad_contacts = 0.0, 0
-    start = time.perf_counter()
-    while d.time < seconds:
-        mujoco.mj_step(mj, d)
-        drift = max(drift, float(np.linalg.norm(d.qpos[adr : adr + 3] - pelvis0)))
-        for c in d.contact[: d.ncon]:
-            other = c.geom2 if c.geom1 == floor else c.geom1 if c.geom2 == floor else -1
-            bad_contacts += other >= 0 and mj.geom_bodyid[other] not in feet and mj.body(mj.geom_bodyid[other]).name != "obstacle"
-    wall = time.perf_counter() - start
-    return {"pelvis_drift_m": drift, "non_foot_floor_contacts": bad_contacts, "real_time_factor": d.time / wall}
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    from wbc_avoid.evaluation import CONTROLLERS, PAPER_RANGES, SENSOR_CONFIGS
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--full", action="store_true", help="the paper's grid: 4 configurations x 8 ranges")
+    p.add_argument("--config", action="append", choices=SENSOR_CONFIGS, help="sensor configuration (repeatable); default cps")
+    p.add_argument("--range", action="append", type=float, dest="ranges", help="sensing range [m] (repeatable); default 0.25")
+    p.add_argument("--trajectories", type=Path, default=None, help="trajectories JSON (default benchmarks/trajectories.json)")
+    p.add_argument("--seed", type=int, default=None, help="draw 100 new trajectories with this seed instead of a file")
+    p.add_argument("--limit", type=int, default=None, help="only the first N trajectories")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
+    p.add_argument("--out", type=Path, default=Path("results") / "run_mpc", help="output folder")
+    p.add_argument("--controller", choices=CONTROLLERS, default="mpc")
+    p.add_argument("--duration", type=float, default=3.0, help="episode length [s]")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.full:
+        args.config, args.ranges = list(SENSOR_CONFIGS), list(PAPER_RANGES)
+    args.config = args.config or ["cps"]
+    args.ranges = args.ranges or [0.25]
+    if any(r <= 0 for r in args.ranges):
+        p.error(f"sensing ranges must be positive distances in m, got {args.ranges}")
+    if args.limit is not None and args.limit < 1:
+        p.error(f"--limit must be >= 1, got {args.limit}")
+    if args.workers < 1:
+        p.error(f"--workers must be >= 1, got {args.workers}")
+    if args.trajectories is not None and args.seed is not None:
+        p.error("give either --trajectories or --seed, not both")
+    return args
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=5.0, help="simulated time [s]")
-    args = parser.parse_args()
-    if args.seconds <= 0:
-        parser.error(f"--seconds must be positive, got {args.seconds}")
-    if not hasattr(wbc_avoid, "AvoidMPC"):
-        print("AvoidMPC is not built yet (issue 5): running the foundation check instead.")
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    import wbc_avoid
+    from wbc_avoid.evaluation import make_controller, run_grid
+    from wbc_avoid.launcher import load_trajectories, sample_trajectories, save_trajectories
+    from wbc_avoid.report import summarize, summary_markdown, write_figures
+    from wbc_avoid.sim import EpisodeConfig
+
     robot = wbc_avoid.load_h12()
-    print(
-        f"H12: {robot.nu} actuated joints, {robot.total_mass:.3f} kg, "
-        f"{len(robot.cps_sites)} CPS / {len(robot.tof_sites)} ToF sites, timestep {robot.mj_model.opt.timestep} s"
+    if args.seed is not None:
+        trajectories = sample_trajectories(robot, 100, args.seed)
+        args.out.mkdir(parents=True, exist_ok=True)
+        save_trajectories(args.out / f"trajectories_seed{args.seed}.json", trajectories, {"seed": args.seed})
+    else:
+        trajectories = load_trajectories(args.trajectories or HERE / "trajectories.json", robot)
+    if args.limit:
+        trajectories = trajectories[: args.limit]
+    controller = args.controller
+    if controller == "mpc" and not hasattr(wbc_avoid, "AvoidMPC"):
+        print("AvoidMPC is not built yet (issue 5): evaluating the 'hold' controller (PD loop at home) instead.")
+        controller = "hold"
+    # Validate every grid cell's controller before any simulation starts.
+    for config in args.config:
+        for rng in args.ranges:
+            make_controller(robot, controller, config, rng)
+    episode = EpisodeConfig(duration=args.duration)
+    n = len(args.config) * len(args.ranges) * len(trajectories)
+    grid = f"{len(args.config)} config(s) x {len(args.ranges)} range(s) x {len(trajectories)} trajectories"
+    print(f"{controller}: {grid} = {n} episodes, {args.workers} worker(s)")
+    start = time.perf_counter()
+    rows = run_grid(
+        args.out / "results.csv",
+        make_controller,
+        controller,
+        args.config,
+        args.ranges,
+        trajectories,
+        workers=args.workers,
+        episode=episode,
+        progress=not args.no_progress,
     )
-    result = stand_under_pd(robot, args.seconds)
-    print(f"PD hold at home for {args.seconds:.1f} s:")
-    print(f"  max pelvis drift        {result['pelvis_drift_m'] * 1000:.2f} mm")
-    print(f"  non-foot floor contacts {result['non_foot_floor_contacts']}")
-    print(f"  MuJoCo real-time factor {result['real_time_factor']:.1f}")
+    wall = time.perf_counter() - start
+    markdown = summary_markdown(rows, controller)
+    (args.out / "summary.md").write_text(markdown)
+    figures = write_figures(rows, args.out)
+    print(markdown)
+    sim_seconds = sum(int(r["steps"]) for r in rows) * robot.mj_model.opt.timestep
+    episode_wall = sum(float(r["wall_time"]) for r in rows)
+    rtf = sim_seconds / episode_wall if episode_wall > 0 else float("nan")
+    print(f"real-time factor per worker: {rtf:.2f} (simulated {sim_seconds:.1f} s in {episode_wall:.1f} s of episode wall time)")
+    print(f"this invocation: {wall:.1f} s wall; results {args.out / 'results.csv'}; figures {', '.join(p.name for p in figures)}")
+    summary = summarize(rows)
+    return 0 if summary else 1
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,0 +1,86 @@
+"""Evaluation grid: resume without duplicates or losses, torn lines, summaries, figures, CLI errors."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wbc_avoid import InvalidInputError
+from wbc_avoid.evaluation import action_magnitude, load_results, make_controller, run_grid
+from wbc_avoid.launcher import sample_trajectories
+from wbc_avoid.report import summary_markdown, write_figures
+from wbc_avoid.sim import EpisodeConfig
+
+SHORT = EpisodeConfig(duration=0.6)
+
+
+def _grid(h12, out, trajectories, **kw):
+    return run_grid(out, make_controller, "hold", ["cps"], [0.25], trajectories, workers=1, episode=SHORT, progress=False, **kw)
+
+
+def test_resume_gives_exactly_one_record_per_episode(h12, tmp_path):
+    trajectories = sample_trajectories(h12, 4, seed=0)
+    out = tmp_path / "results.csv"
+    _grid(h12, out, trajectories[:2])  # a run stopped after two episodes
+    # ... killed while writing the third line: a torn trailing line.
+    with out.open("a") as f:
+        f.write("hold,cps,0.25,2,0,1,0.3")
+    rows = _grid(h12, out, trajectories)
+    assert sorted(int(r["trajectory"]) for r in rows) == [0, 1, 2, 3]
+    assert len(load_results(out)) == 4
+    again = _grid(h12, out, trajectories)  # nothing left to run: nothing appended
+    assert len(again) == 4 and len(load_results(out)) == 4
+
+
+def test_records_are_deterministic(h12, tmp_path):
+    trajectories = sample_trajectories(h12, 2, seed=5)
+    a = _grid(h12, tmp_path / "a.csv", trajectories)
+    b = _grid(h12, tmp_path / "b.csv", trajectories)
+    drop = {"wall_time", "real_time_factor"}
+    assert [{k: v for k, v in r.items() if k not in drop} for r in a] == [{k: v for k, v in r.items() if k not in drop} for r in b]
+
+
+def test_two_workers_match_one(h12, tmp_path):
+    trajectories = sample_trajectories(h12, 2, seed=6)
+    one = _grid(h12, tmp_path / "one.csv", trajectories)
+    two = run_grid(tmp_path / "two.csv", make_controller, "hold", ["cps"], [0.25], trajectories, workers=2, episode=SHORT, progress=False)
+    key = lambda r: int(r["trajectory"])  # noqa: E731
+    assert [r["hit_time"] for r in sorted(one, key=key)] == [r["hit_time"] for r in sorted(two, key=key)]
+
+
+def test_action_magnitude():
+    initial = np.zeros(21)
+    targets = np.zeros((3, 21))
+    targets[1, 0] = 0.3
+    targets[2, :2] = [0.3, 0.4]
+    np.testing.assert_allclose(action_magnitude(targets, initial), [0.0, 0.3, 0.4])
+
+
+def test_summary_and_figures(h12, tmp_path):
+    rows = _grid(h12, tmp_path / "r.csv", sample_trajectories(h12, 2, seed=1))
+    md = summary_markdown(rows, "hold")
+    assert "| cps | 0.25 | 2 |" in md and "31% at 0.25 m" in md
+    paths = write_figures(rows, tmp_path / "fig")
+    assert all(p.is_file() and p.stat().st_size > 1000 for p in paths)
+
+
+def test_bad_input_fails_before_simulating(h12, tmp_path):
+    with pytest.raises(InvalidInputError, match="unknown controller"):
+        make_controller(h12, "rl", "cps", 0.25)
+    (tmp_path / "x.csv").write_text("a,b,c\n1,2,3\n")
+    with pytest.raises(InvalidInputError, match="not a wbc_avoid results file"):
+        load_results(tmp_path / "x.csv")
+    spec = importlib.util.spec_from_file_location("run_mpc", Path(__file__).resolve().parents[1] / "benchmarks" / "run_mpc.py")
+    run_mpc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_mpc)
+    for argv in (["--config", "sonar"], ["--range", "-0.1"], ["--limit", "0"]):
+        with pytest.raises(SystemExit):
+            run_mpc.parse_args(argv)
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"trajectories": [{"index": 0}]}')
+    with pytest.raises(InvalidInputError, match="malformed"):
+        run_mpc.main(["--trajectories", str(bad), "--out", str(tmp_path / "o"), "--controller", "hold"])
+    assert not (tmp_path / "o" / "results.csv").exists()

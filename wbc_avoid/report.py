@@ -1,0 +1,124 @@
+"""Summaries and figures of an evaluation: success tables and the paper's Fig. 3 and Fig. 7."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from .evaluation import PAPER_ACTION_MAGNITUDE, PAPER_MPC_SUCCESS
+
+__all__ = ["summarize", "summary_markdown", "write_figures"]
+
+
+def summarize(rows: list[dict[str, str]]) -> dict[tuple[str, float], dict[str, float]]:
+    """Per (config, range): episodes, success rate, hits, falls, mean real-time factor, action magnitude stats."""
+    groups: dict[tuple[str, float], list[dict[str, str]]] = defaultdict(list)
+    for r in rows:
+        groups[(r["config"], float(r["sensing_range"]))].append(r)
+    out = {}
+    for key, rs in sorted(groups.items()):
+        magnitudes = [np.asarray(json.loads(r["action_magnitude"])) for r in rs]
+        first220 = np.concatenate(magnitudes) if magnitudes else np.zeros(0)
+        out[key] = {
+            "episodes": len(rs),
+            "success": float(np.mean([int(r["success"]) for r in rs])),
+            "hits": sum(int(r["hit"]) for r in rs),
+            "falls": sum(int(r["fell"]) for r in rs),
+            "real_time_factor": float(np.mean([float(r["real_time_factor"]) for r in rs])),
+            "action_mean": float(first220.mean()) if first220.size else float("nan"),
+            "action_std": float(first220.std()) if first220.size else float("nan"),
+        }
+    return out
+
+
+def summary_markdown(rows: list[dict[str, str]], controller: str) -> str:
+    """Markdown table of success per configuration and range, beside the paper's MPC."""
+    summary = summarize(rows)
+    lines = [
+        f"# Evaluation: controller `{controller}`",
+        "",
+        "| config | range [m] | episodes | success | hits | falls | real-time factor | paper MPC best |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for (config, rng), s in summary.items():
+        paper = PAPER_MPC_SUCCESS.get(config)
+        paper_txt = f"{paper[0]:.0%} at {paper[1]} m" if paper else "-"
+        lines.append(
+            f"| {config} | {rng:g} | {s['episodes']} | {s['success']:.0%} | {s['hits']} | {s['falls']} | "
+            f"{s['real_time_factor']:.2f} | {paper_txt} |"
+        )
+    lines += ["", "Action magnitude over the first 220 steps (L2 norm of the per-step target change), mean (std):", ""]
+    lines += ["| config | range [m] | ours | paper |", "| --- | --- | --- | --- |"]
+    for (config, rng), s in summary.items():
+        paper = PAPER_ACTION_MAGNITUDE.get(config)
+        paper_txt = f"{paper[0]:.3f} ({paper[1]:.3f})" if paper else "-"
+        lines.append(f"| {config} | {rng:g} | {s['action_mean']:.3f} ({s['action_std']:.3f}) | {paper_txt} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_figures(rows: list[dict[str, str]], out_dir: str | Path) -> list[Path]:
+    """Fig. 3a (success vs range), Fig. 3b (mean action magnitude, first 50 steps), Fig. 7 (first 220 steps)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summarize(rows)
+    configs = sorted({c for c, _ in summary})
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for config in configs:
+        pts = sorted((r, s["success"]) for (c, r), s in summary.items() if c == config)
+        ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "o-", label=config)
+    ax.set_xscale("log")
+    ax.set_xlabel("sensing range [m]")
+    ax.set_ylabel("success [%]")
+    ax.set_title("Avoidance success vs sensing range (Fig. 3a)")
+    ax.set_ylim(0, 100)
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    paths.append(out_dir / "fig3a_success_vs_range.png")
+    fig.tight_layout()
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    series: dict[str, list[np.ndarray]] = defaultdict(list)
+    for r in rows:
+        series[r["config"]].append(np.asarray(json.loads(r["action_magnitude"])))
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    means = [np.mean([m[:50].mean() for m in series[c] if m.size]) if series[c] else 0.0 for c in configs]
+    ax.bar(configs, means)
+    ax.set_ylabel("mean action magnitude, first 50 steps")
+    ax.set_title("Action magnitude (Fig. 3b)")
+    paths.append(out_dir / "fig3b_action_magnitude_50.png")
+    fig.tight_layout()
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for config in configs:
+        curves = [m for m in series[config] if m.size]
+        if not curves:
+            continue
+        length = min(220, max(len(m) for m in curves))
+        stacked = np.full((len(curves), length), np.nan)
+        for i, m in enumerate(curves):
+            stacked[i, : min(length, len(m))] = m[:length]
+        ax.plot(np.arange(length), np.nanmean(stacked, axis=0), label=config)
+    ax.set_xlabel("step (0.002 s)")
+    ax.set_ylabel("action magnitude")
+    ax.set_title("Action magnitude over the first 220 steps (Fig. 7)")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    paths.append(out_dir / "fig7_action_magnitude_220.png")
+    fig.tight_layout()
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths

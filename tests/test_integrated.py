@@ -1,0 +1,281 @@
+"""The discrete knot: Fx/Fu against central differences, implicit-PD step, stability, agreement with MuJoCo, costs."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+import pytest
+from conftest import random_state
+
+from wbc_avoid.dynamics import ContactDynamics, IntegratedActionModel, PDActuation
+from wbc_avoid.kinematics import update_kinematics, update_kinematics_derivatives
+
+EPS = 1e-6
+TOL = 1e-6  # observed errors are below 1e-7; a missing dIntegrate(ARG1) factor gives ~2e-5
+
+
+def rel_err(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1.0))
+
+
+def random_control(h12, actuation: str, q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    if actuation == "pd":
+        return q[7:] + rng.normal(scale=0.2, size=h12.nu)
+    return rng.normal(scale=40.0, size=h12.nu)
+
+
+def fd_step(am: IntegratedActionModel, data, x: np.ndarray, u: np.ndarray):
+    """Central differences of xnext (measured with state.diff at xnext), a and the forces w.r.t. dx and u."""
+    st = am.state
+    am.calc(data, x, u)
+    x1 = data.xnext.copy()
+    ndx, nu, nv, nc = st.ndx, am.nu, st.nv, am.nc
+    fx, fu = np.zeros((ndx, ndx)), np.zeros((ndx, nu))
+    ax, au = np.zeros((nv, ndx)), np.zeros((nv, nu))
+    lx, lu = np.zeros((nc, ndx)), np.zeros((nc, nu))
+
+    def f(xx, uu):
+        am.calc(data, xx, uu)
+        return data.xnext.copy(), data.a.copy(), data.forces.copy()
+
+    for i in range(ndx):
+        e = np.zeros(ndx)
+        e[i] = EPS
+        xp, ap, lp = f(st.integrate(x, e), u)
+        xm, am_, lm = f(st.integrate(x, -e), u)
+        fx[:, i] = (st.diff(x1, xp) - st.diff(x1, xm)) / (2 * EPS)
+        ax[:, i] = (ap - am_) / (2 * EPS)
+        lx[:, i] = (lp - lm) / (2 * EPS)
+    for i in range(nu):
+        e = np.zeros(nu)
+        e[i] = EPS
+        xp, ap, lp = f(x, u + e)
+        xm, am_, lm = f(x, u - e)
+        fu[:, i] = (st.diff(x1, xp) - st.diff(x1, xm)) / (2 * EPS)
+        au[:, i] = (ap - am_) / (2 * EPS)
+        lu[:, i] = (lp - lm) / (2 * EPS)
+    return dict(Fx=fx, Fu=fu, da_dx=ax, da_du=au, dforces_dx=lx, dforces_du=lu)
+
+
+@pytest.mark.parametrize("actuation", ["pd", "torque"])
+@pytest.mark.parametrize("frames", ["feet", "none"])
+def test_step_derivatives_match_central_differences(h12, actuation, frames):
+    am = IntegratedActionModel.from_robot(h12, None if frames == "feet" else (), actuation=actuation)
+    data = am.create_data()
+    assert data.Fx.shape == (54, 54) and data.Fu.shape == (54, 21)
+    rng = np.random.default_rng(0)
+    worst = {}
+    for _ in range(2):
+        q, v = random_state(h12, rng)
+        x, u = np.r_[q, v], random_control(h12, actuation, q, rng)
+        am.calc(data, x, u)
+        if am.nc:
+            assert np.linalg.norm(data.forces) > 10.0
+        am.calc_diff(data, x, u)
+        analytic = {k: getattr(data, k).copy() for k in ("Fx", "Fu", "da_dx", "da_du", "dforces_dx", "dforces_du")}
+        num = fd_step(am, data, x, u)
+        for k, val in analytic.items():
+            worst[k] = max(worst.get(k, 0.0), rel_err(val, num[k]))
+    assert all(e < TOL for e in worst.values()), worst
+
+
+def test_implicit_pd_step_satisfies_the_end_of_step_equations(h12):
+    """v+ = v + dt a with M a + h = S [Kp (u - q_j+) - Kd v_j+] + J^T lambda on the ORIGINAL model."""
+    am = IntegratedActionModel.from_robot(h12)
+    act: PDActuation = am.actuation
+    data = am.create_data()
+    rng = np.random.default_rng(4)
+    q, v = random_state(h12, rng)
+    u = q[7:] + rng.normal(scale=0.2, size=h12.nu)
+    am.calc(data, np.r_[q, v], u)
+    a = data.a
+    q1, v1 = data.xnext[: h12.nq], data.xnext[h12.nq :]
+    np.testing.assert_allclose(v1, v + am.dt * a, atol=1e-12)
+    np.testing.assert_allclose(q1, pin.integrate(h12.model, q, am.dt * v1), atol=1e-12)
+    tau_end = np.r_[np.zeros(6), act.kp * (u - q1[7:]) - act.kd * v1[6:]]
+    d = h12.model.createData()
+    pin.computeJointJacobians(h12.model, d, q)
+    jac = np.vstack([pin.getFrameJacobian(h12.model, d, f, pin.LOCAL) for f in am.dynamics.frame_ids])
+    np.testing.assert_allclose(pin.rnea(h12.model, d, q, v, a), tau_end + jac.T @ data.forces, atol=1e-7)
+
+
+def _rollout_home(am, h12, seconds: float):
+    data = am.create_data()
+    x = np.r_[h12.q_home, np.zeros(h12.nv)]
+    for _ in range(int(round(seconds / am.dt))):
+        am.calc(data, x, h12.u_home)
+        x = data.xnext.copy()
+        if not np.all(np.isfinite(x)) or np.abs(x[h12.nq :]).max() > 1e3:
+            break
+    return x, data
+
+
+def test_one_second_rollout_holding_home_is_stable(h12):
+    am = IntegratedActionModel.from_robot(h12, dt=0.015)
+    x, data = _rollout_home(am, h12, 1.0)
+    assert np.all(np.isfinite(x))
+    assert np.abs(x[h12.nq + 6 :]).max() < 0.05  # joint velocities [rad/s]
+    assert np.linalg.norm(x[:3] - h12.q_home[:3]) < 0.01
+    # Nearly static: the feet (flat, LOCAL z = world z) carry the weight, pushing up.
+    fz = data.forces[2] + data.forces[8]
+    assert data.forces[2] > 0 and data.forces[8] > 0
+    assert abs(fz - h12.total_mass * 9.81) < 0.02 * h12.total_mass * 9.81
+
+
+def test_explicit_pd_is_unstable_at_this_step(h12):
+    """Why the PD is implicit: the explicit PD step diverges at dt = 0.015 with the H12 gains."""
+    am = IntegratedActionModel(ContactDynamics(h12.model, h12.foot_frames), PDActuation.from_robot(h12), 0.015, implicit_actuation=False)
+    with np.errstate(all="ignore"):
+        x, _ = _rollout_home(am, h12, 1.0)
+    assert not np.all(np.isfinite(x)) or np.abs(x[h12.nq :]).max() > 1e3
+
+
+# ------------------------------------------------------------------ MuJoCo
+def _mj_positions(mj, d, bodies, sites):
+    return np.r_[[d.body(n).xpos for n in bodies], [d.site(n).xpos for n in sites]]
+
+
+@pytest.mark.parametrize("dt", [0.015, 0.005])
+def test_step_agrees_with_mujoco(h12, dt):
+    mj, model = h12.mj_model, h12.model
+    d = mujoco.MjData(mj)
+    mujoco.mj_resetDataKeyframe(mj, d, mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_KEY, "home"))
+    d.ctrl[h12.mj_actuators] = h12.u_home
+    while d.time < 0.5 - 1e-9:  # let MuJoCo settle its soft contacts
+        mujoco.mj_step(mj, d)
+    d.time = 0.0
+    x = np.r_[h12.q_from_mujoco(d.qpos), h12.v_from_mujoco(d.qpos, d.qvel)]
+    u = h12.u_home.copy()
+    for jn, du in (
+        ("left_shoulder_pitch_joint", 0.05),
+        ("right_shoulder_roll_joint", -0.05),
+        ("left_elbow_joint", 0.05),
+        ("torso_joint", 0.05),
+        ("left_hip_pitch_joint", 0.05),
+        ("right_hip_pitch_joint", 0.05),
+    ):
+        u[h12.joint_names.index(jn)] += du
+    d.ctrl[h12.mj_actuators] = u
+    bodies = [mj.body(i).name for i in range(mj.nbody) if mj.body(i).name and model.existFrame(mj.body(i).name)]
+    sites = [mj.site(i).name for i in range(mj.nsite) if model.existFrame(mj.site(i).name)]
+    assert len(sites) == len(h12.cps_sites) + len(h12.tof_sites) + 2 and "pelvis" in bodies
+    fids = [model.getFrameId(n) for n in bodies + sites]
+    start = _mj_positions(mj, d, bodies, sites)
+
+    am = IntegratedActionModel.from_robot(h12, dt=dt)
+    data, pd = am.create_data(), model.createData()
+    worst, compared = 0.0, 0
+    for k in range(1, int(round(0.3 / dt)) + 1):
+        am.calc(data, x, u)
+        x = data.xnext.copy()
+        assert np.all(np.abs(data.actuation.tau[6:]) < h12.effort_limit)  # MuJoCo does not saturate either
+        while d.time < k * dt - 1e-9:
+            mujoco.mj_step(mj, d)
+        if abs(d.time - k * dt) < 1e-9:  # common instants (0.015 / 0.002 is not an integer)
+            pin.framesForwardKinematics(model, pd, x[: h12.nq])
+            ours = np.array([pd.oMf[f].translation for f in fids])
+            worst = max(worst, float(np.linalg.norm(ours - _mj_positions(mj, d, bodies, sites), axis=1).max()))
+            compared += 1
+    motion = float(np.linalg.norm(_mj_positions(mj, d, bodies, sites) - start, axis=1).max())
+    print(
+        f"dt={dt}: max site/body deviation from MuJoCo {worst * 1000:.2f} mm over {compared} instants; MuJoCo motion {motion * 1000:.1f} mm"
+    )
+    assert compared >= 10
+    assert motion > 0.03  # there is motion
+    assert worst < 0.01
+
+
+# ------------------------------------------------------------------- costs
+class _CostData:
+    def __init__(self, ndx, nu):
+        self.Lx, self.Lu = np.zeros(ndx), np.zeros(nu)
+        self.Lxx, self.Lxu, self.Luu = np.zeros((ndx, ndx)), np.zeros((ndx, nu)), np.zeros((nu, nu))
+        self.seen = {}
+
+
+class _FootHeightCost:
+    """0.5 w z_foot² + 0.5 r |u|²: records the kinematics it was given."""
+
+    def __init__(self, h12, w=3.0, r=0.1):
+        self.model, self.fid, self.w, self.r = h12.model, h12.frame_id("left_foot"), w, r
+        self.nv, self.nu = h12.nv, h12.nu
+
+    def create_data(self):
+        return _CostData(2 * self.nv, self.nu)
+
+    def calc(self, cd, x, u, pin_data):
+        z = pin_data.oMf[self.fid].translation[2]
+        cd.seen["z"], cd.seen["com"], cd.seen["u"] = z, pin_data.com[0].copy(), u
+        return 0.5 * self.w * z * z + (0.0 if u is None else 0.5 * self.r * float(u @ u))
+
+    def calc_diff(self, cd, x, u, pin_data):
+        jac = pin.getFrameJacobian(self.model, pin_data, self.fid, pin.LOCAL_WORLD_ALIGNED)[2]
+        cd.seen["jac"] = jac.copy()
+        z = pin_data.oMf[self.fid].translation[2]
+        cd.Lx[: self.nv] = self.w * z * jac
+        cd.Lxx[: self.nv, : self.nv] = self.w * np.outer(jac, jac)
+        if u is not None:
+            cd.Lu[:] = self.r * u
+            np.fill_diagonal(cd.Luu, self.r)
+
+
+def test_costs_see_the_kinematics_of_the_knot(h12):
+    cost = _FootHeightCost(h12)
+    am = IntegratedActionModel.from_robot(h12, costs=cost)
+    data = am.create_data()
+    rng = np.random.default_rng(5)
+    q, v = random_state(h12, rng)
+    x, u = np.r_[q, v], q[7:] + 0.1
+    ref = h12.model.createData()
+    update_kinematics(h12.model, ref, q, v)
+    update_kinematics_derivatives(h12.model, ref, q)
+    am.calc(data, x, u)
+    assert data.cost == pytest.approx(cost.calc(cost.create_data(), x, u, ref))
+    np.testing.assert_allclose(data.costs.seen["com"], ref.com[0])
+    am.calc_diff(data, x, u)
+    np.testing.assert_allclose(data.costs.seen["jac"], pin.getFrameJacobian(h12.model, ref, cost.fid, pin.LOCAL_WORLD_ALIGNED)[2])
+    np.testing.assert_allclose(data.Lu, cost.r * u)
+    np.testing.assert_allclose(np.diag(data.Luu), cost.r)
+    # Gauss-Newton gradient on the manifold: Lx against central differences of the cost.
+    st = am.state
+    num = np.zeros(st.ndx)
+    for i in range(st.ndx):
+        e = np.zeros(st.ndx)
+        e[i] = EPS
+        am.calc(data, st.integrate(x, e), u)
+        cp = data.cost
+        am.calc(data, st.integrate(x, -e), u)
+        num[i] = (cp - data.cost) / (2 * EPS)
+    assert rel_err(data.Lx, num) < TOL
+    # The knot's contact forces are exposed.
+    am.calc(data, x, u)
+    assert data.forces.shape == (12,) and np.linalg.norm(data.forces) > 0
+    assert data.forces is data.dynamics.lam
+
+
+def test_terminal_knot_only_evaluates_the_cost(h12):
+    cost = _FootHeightCost(h12)
+    am = IntegratedActionModel.from_robot(h12, costs=cost)
+    data = am.create_data()
+    x = np.r_[h12.q_home, np.zeros(h12.nv)]
+    x[2] += 0.1
+    am.calc(data, x, None)
+    np.testing.assert_array_equal(data.xnext, x)
+    assert data.costs.seen["u"] is None
+    assert data.cost == pytest.approx(0.5 * cost.w * 0.1**2, rel=1e-6)
+    am.calc_diff(data, x, None)
+    assert np.linalg.norm(data.Lx) > 0 and not np.any(data.Fx)
+    no_cost = IntegratedActionModel.from_robot(h12)
+    nd = no_cost.create_data()
+    no_cost.calc(nd, x, h12.u_home)
+    no_cost.calc_diff(nd, x, h12.u_home)
+    assert nd.cost == 0.0 and not np.any(nd.Lx)
+
+
+def test_control_bounds_follow_the_actuation(h12):
+    pd_model = IntegratedActionModel.from_robot(h12)
+    np.testing.assert_allclose(pd_model.u_lb, h12.model.lowerPositionLimit[7:])
+    tq = IntegratedActionModel.from_robot(h12, actuation="torque")
+    np.testing.assert_allclose(tq.u_ub, h12.effort_limit)
+    assert pd_model.dt == 0.015 and pd_model.nu == 21

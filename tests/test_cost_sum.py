@@ -1,0 +1,328 @@
+"""CostSum: total cost, Gauss–Newton derivatives against finite differences, editing terms by name."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from conftest import random_state
+
+from wbc_avoid import InvalidInputError
+from wbc_avoid.costs import (
+    CoMPositionResidual,
+    ControlResidual,
+    CostConfigError,
+    CostSum,
+    CostTerm,
+    FramePlacementResidual,
+    FrameTranslationResidual,
+    Norm,
+    NormKind,
+    Residual,
+    StateResidual,
+)
+from wbc_avoid.kinematics import update_kinematics, update_kinematics_derivatives
+from wbc_avoid.state import StateMultibody, StateVector
+
+K = NormKind
+TOL = 1e-6
+
+
+def kinematics(model: pin.Model, x: np.ndarray) -> pin.Data:
+    data = model.createData()
+    update_kinematics(model, data, x[: model.nq], x[model.nq :])
+    update_kinematics_derivatives(model, data, x[: model.nq])
+    return data
+
+
+def rel_err(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-12))
+
+
+def sample(h12, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    q, v = random_state(h12, rng)
+    return np.r_[q, v], h12.u_home + rng.normal(scale=0.3, size=h12.nu)
+
+
+def h12_sum(h12, state: StateMultibody) -> CostSum:
+    """Terms resembling the MJPC task, one norm of each kind."""
+    model, nu = h12.model, h12.nu
+    x_home = np.r_[h12.q_home, np.zeros(h12.nv)]
+    x_home[2] += 0.05
+    data = kinematics(model, x_home)
+    foot = h12.frame_id("left_foot")
+    costs = CostSum(state, nu)
+    costs.add(CostTerm("posture", StateResidual(state, x_home, nu), Norm(K.QUADRATIC), 0.03))
+    costs.add(CostTerm("control", ControlResidual(nu, h12.u_home, ndx=state.ndx), Norm(K.COSH, 0.3), 0.1))
+    costs.add(CostTerm("com", CoMPositionResidual(model, data.com[0].copy(), nu), Norm(K.L2, 0.01), 5.0))
+    costs.add(CostTerm("foot", FrameTranslationResidual(model, foot, data.oMf[foot].translation, nu), Norm(K.SMOOTH_ABS, 0.1), 30.0))
+    costs.add(
+        CostTerm(
+            "torso", FramePlacementResidual(model, "torso_link", data.oMf[h12.frame_id("torso_link")], nu), Norm(K.L22, 0.02, 4.0), 10.0
+        )
+    )
+    costs.add(
+        CostTerm(
+            "hand",
+            FrameTranslationResidual(model, "right_elbow_link", np.array([0.3, -0.3, 1.0]), nu),
+            Norm(K.SMOOTH_ABS2, 0.2, 4.0),
+            0.625,
+        )
+    )
+    costs.add(CostTerm("rect", CoMPositionResidual(model, np.array([0.0, 0.0, 1.2]), nu), Norm(K.RECTIFY, 0.05), 2.0))
+    costs.add(CostTerm("power", StateResidual(state, x_home, nu), Norm(K.POWER_LOSS, 3.0), 0.01))
+    return costs
+
+
+@pytest.fixture(scope="module")
+def state(h12) -> StateMultibody:
+    return StateMultibody(h12.model)
+
+
+def total_cost(costs: CostSum, model: pin.Model, x: np.ndarray, u: np.ndarray | None) -> float:
+    cdata = costs.create_data()
+    data = model.createData()
+    update_kinematics(model, data, x[: model.nq], x[model.nq :])
+    return costs.calc(cdata, x, u, data)
+
+
+def independent_terms(costs: CostSum, model: pin.Model, x: np.ndarray, u: np.ndarray, h: float = 1e-6):
+    """Per active term: weight, r, and Rx, Ru by central differences (not the residuals' calc_diff)."""
+    state = costs.state
+    out = []
+    for term in costs:
+        if not term.active:
+            continue
+        res = term.residual
+
+        def r_at(xx, uu, res=res):
+            rd = res.create_data()
+            data = model.createData()
+            update_kinematics(model, data, xx[: model.nq], xx[model.nq :])
+            res.calc(rd, xx, uu, data)
+            return rd.r.copy()
+
+        Rx = np.zeros((res.nr, state.ndx))
+        for i in range(state.ndx):
+            dx = np.zeros(state.ndx)
+            dx[i] = h
+            Rx[:, i] = (r_at(state.integrate(x, dx), u) - r_at(state.integrate(x, -dx), u)) / (2 * h)
+        Ru = np.zeros((res.nr, res.nu))
+        for j in range(res.nu):
+            du = np.zeros(res.nu)
+            du[j] = h
+            Ru[:, j] = (r_at(x, u + du) - r_at(x, u - du)) / (2 * h)
+        out.append((term, r_at(x, u), Rx, Ru))
+    return out
+
+
+@pytest.mark.parametrize("seed", (0, 1))
+def test_cost_and_derivatives(h12, state, seed: int) -> None:
+    model = h12.model
+    costs = h12_sum(h12, state)
+    x, u = sample(h12, seed)
+    cdata = costs.create_data()
+    data = kinematics(model, x)
+    cost = costs.calc(cdata, x, u, data)
+    costs.calc_diff(cdata, x, u, data)
+    terms = independent_terms(costs, model, x, u)
+
+    # total = sum of weighted terms, each stored by name
+    expected = {t.name: t.weight * t.norm.value(r) for t, r, _, _ in terms}
+    assert cost == pytest.approx(sum(expected.values()), rel=1e-12)
+    assert cdata.cost == cost
+    for name, value in expected.items():
+        assert cdata.values[name] == pytest.approx(value, rel=1e-9, abs=1e-12)
+        assert value > 0.0  # every term contributes: a dropped term would change the total
+
+    # Lx, Lu: finite differences of the total cost
+    h = 1e-6
+    Lx_fd = np.array(
+        [
+            (total_cost(costs, model, state.integrate(x, h * e), u) - total_cost(costs, model, state.integrate(x, -h * e), u)) / (2 * h)
+            for e in np.eye(state.ndx)
+        ]
+    )
+    Lu_fd = np.array([(total_cost(costs, model, x, u + h * e) - total_cost(costs, model, x, u - h * e)) / (2 * h) for e in np.eye(h12.nu)])
+    assert rel_err(cdata.Lx, Lx_fd) <= TOL
+    assert rel_err(cdata.Lu, Lu_fd) <= TOL
+
+    # Gauss–Newton Hessians: Σ w Rxᵀ H Rx with FD residual Jacobians
+    Lxx = sum(t.weight * Rx.T @ t.norm.evaluate(r)[2] @ Rx for t, r, Rx, _ in terms)
+    Lxu = sum(t.weight * Rx.T @ t.norm.evaluate(r)[2] @ Ru for t, r, Rx, Ru in terms)
+    Luu = sum(t.weight * Ru.T @ t.norm.evaluate(r)[2] @ Ru for t, r, _, Ru in terms)
+    assert rel_err(cdata.Lxx, Lxx) <= TOL
+    assert rel_err(cdata.Luu, Luu) <= TOL
+    assert np.linalg.norm(cdata.Lxu - Lxu) <= TOL * np.linalg.norm(Lxx)
+    assert np.allclose(cdata.Lxx, cdata.Lxx.T)
+
+
+class LinearResidual(Residual):
+    """r = A x + B u + c on a vector state: Gauss–Newton is then the exact Hessian."""
+
+    uses_u = True
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, c: np.ndarray) -> None:
+        super().__init__(A.shape[0], A.shape[1], B.shape[1])
+        self.A, self.B, self.c = A, B, c
+
+    def calc(self, rdata, x, u, pin_data) -> None:
+        rdata.r[:] = self.A @ x + self.B @ u + self.c
+
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        rdata.Rx[:] = self.A
+        rdata.Ru[:] = self.B
+
+
+def test_full_hessian_of_linear_residuals() -> None:
+    """Lxx, Lxu, Luu against differences of Lx, Lu where Gauss–Newton is exact (one norm of each kind)."""
+    rng = np.random.default_rng(3)
+    nx, nu = 5, 3
+    state = StateVector(nx)
+    costs = CostSum(state, nu)
+    norms = [Norm(K.QUADRATIC), Norm(K.L22, 0.3, 3.0), Norm(K.L2, 0.1), Norm(K.COSH, 0.5), Norm(K.POWER_LOSS, 3.0),
+             Norm(K.SMOOTH_ABS, 0.2), Norm(K.SMOOTH_ABS2, 0.2, 4.0), Norm(K.RECTIFY, 0.3)]  # fmt: skip
+    for k, norm in enumerate(norms):
+        nr = 4
+        res = LinearResidual(rng.normal(size=(nr, nx)), rng.normal(size=(nr, nu)), rng.normal(size=nr))
+        costs.add(CostTerm(f"t{k}", res, norm, weight=0.5 + k))
+    costs.add(CostTerm("null", LinearResidual(rng.normal(size=(1, nx)), rng.normal(size=(1, nu)), np.zeros(1)), Norm(K.NULL), 2.0))
+    x, u = rng.normal(size=nx), rng.normal(size=nu)
+    cdata = costs.create_data()
+
+    def grads(xx, uu):
+        costs.calc(cdata, xx, uu)
+        costs.calc_diff(cdata, xx, uu)
+        return cdata.Lx.copy(), cdata.Lu.copy()
+
+    Lx, Lu = grads(x, u)
+    Lxx, Lxu, Luu = cdata.Lxx.copy(), cdata.Lxu.copy(), cdata.Luu.copy()
+    h = 1e-6
+    Lxx_fd = np.array([(grads(x + h * e, u)[0] - grads(x - h * e, u)[0]) / (2 * h) for e in np.eye(nx)])  # row i: d Lx / dx_i
+    Lux_fd = np.array([(grads(x, u + h * e)[0] - grads(x, u - h * e)[0]) / (2 * h) for e in np.eye(nu)])  # d Lx / du
+    Luu_fd = np.array([(grads(x, u + h * e)[1] - grads(x, u - h * e)[1]) / (2 * h) for e in np.eye(nu)])
+    assert rel_err(Lxx, Lxx_fd) <= TOL
+    assert rel_err(Lxu, Lux_fd.T) <= TOL
+    assert rel_err(Luu, Luu_fd) <= TOL
+    # and the gradients against the cost
+    Lx_fd = np.array([(costs.calc(cdata, x + h * e, u) - costs.calc(cdata, x - h * e, u)) / (2 * h) for e in np.eye(nx)])
+    Lu_fd = np.array([(costs.calc(cdata, x, u + h * e) - costs.calc(cdata, x, u - h * e)) / (2 * h) for e in np.eye(nu)])
+    assert rel_err(Lx, Lx_fd) <= TOL and rel_err(Lu, Lu_fd) <= TOL
+
+
+def test_toggle_without_reallocation(h12, state) -> None:
+    model = h12.model
+    costs = h12_sum(h12, state)
+    x, u = sample(h12, 2)
+    data = kinematics(model, x)
+    cdata = costs.create_data()
+    full = costs.calc(cdata, x, u, data)
+    costs.calc_diff(cdata, x, u, data)
+    foot_cost = cdata.values["foot"]
+    Lx_full, Lxx_full = cdata.Lx.copy(), cdata.Lxx.copy()
+    arrays = [cdata.Lx, cdata.Lu, cdata.Lxx, cdata.Lxu, cdata.Luu, cdata.terms["foot"].rdata.Rx, cdata.terms["foot"].H]
+
+    costs.set_active("foot", False)
+    assert "foot" not in costs.active_names and "foot" in costs
+    reduced = costs.calc(cdata, x, u, data)
+    costs.calc_diff(cdata, x, u, data)
+    assert reduced == pytest.approx(full - foot_cost, rel=1e-12)
+    assert cdata.values["foot"] == 0.0
+    # the same as a sum built without the term
+    other = h12_sum(h12, state)
+    other.remove("foot")
+    odata = other.create_data()
+    assert other.calc(odata, x, u, data) == pytest.approx(reduced, rel=1e-12)
+    other.calc_diff(odata, x, u, data)
+    assert np.allclose(cdata.Lx, odata.Lx, rtol=1e-12, atol=1e-12) and np.allclose(cdata.Lxx, odata.Lxx, rtol=1e-12, atol=1e-12)
+    assert not np.allclose(cdata.Lx, Lx_full)
+
+    costs.set_active("foot", True)
+    assert costs.calc(cdata, x, u, data) == pytest.approx(full, rel=1e-12)
+    costs.calc_diff(cdata, x, u, data)
+    assert np.allclose(cdata.Lx, Lx_full, rtol=1e-12) and np.allclose(cdata.Lxx, Lxx_full, rtol=1e-12)
+    now = [cdata.Lx, cdata.Lu, cdata.Lxx, cdata.Lxu, cdata.Luu, cdata.terms["foot"].rdata.Rx, cdata.terms["foot"].H]
+    assert all(a is b for a, b in zip(arrays, now, strict=True))
+
+    # reweighting scales the term's contribution
+    costs.set_weight("foot", 2 * costs["foot"].weight)
+    assert costs.calc(cdata, x, u, data) == pytest.approx(full + foot_cost, rel=1e-12)
+
+
+def test_add_and_remove_by_name(h12, state) -> None:
+    model, nu = h12.model, h12.nu
+    costs = h12_sum(h12, state)
+    x, u = sample(h12, 4)
+    data = kinematics(model, x)
+    cdata = costs.create_data()
+    full = costs.calc(cdata, x, u, data)
+    com_cost = cdata.values["com"]
+
+    term = costs.remove("com")
+    assert "com" not in costs and len(costs) == 7
+    assert costs.calc(cdata, x, u, data) == pytest.approx(full - com_cost, rel=1e-12)  # old data still works
+    with pytest.raises(CostConfigError):
+        costs.remove("com")
+    with pytest.raises(CostConfigError):
+        costs.set_active("com", True)
+
+    costs.add(term)
+    assert costs.names[-1] == "com"
+    assert costs.calc(cdata, x, u, data) == pytest.approx(full, rel=1e-12)  # same residual object: data matches
+    with pytest.raises(CostConfigError):
+        costs.add(term)  # duplicate name
+    costs.add(CostTerm("extra", CoMPositionResidual(model, np.zeros(3), nu), Norm(K.QUADRATIC), 1.0))
+    with pytest.raises(CostConfigError, match="create_data"):
+        costs.calc(cdata, x, u, data)  # data predates the new term
+    cdata = costs.create_data()
+    assert costs.calc(cdata, x, u, data) > full
+
+
+def test_terminal_knot(h12, state) -> None:
+    model, nu = h12.model, h12.nu
+    x, _ = sample(h12, 5)
+    data = kinematics(model, x)
+    control = CostTerm("control", ControlResidual(nu, ndx=state.ndx), Norm(K.QUADRATIC), 1.0)
+    terminal = CostSum(state, nu, terminal=True)
+    with pytest.raises(CostConfigError):
+        terminal.add(control)
+    terminal.add(CostTerm("com", CoMPositionResidual(model, np.zeros(3), nu), Norm(K.QUADRATIC), 1.0))
+    tdata = terminal.create_data()
+    assert terminal.calc(tdata, x, None, data) == pytest.approx(0.5 * data.com[0] @ data.com[0])
+    terminal.calc_diff(tdata, x, None, data)
+    assert np.allclose(tdata.Lx[: h12.nv], data.Jcom.T @ data.com[0])
+    assert not tdata.Lu.any() and not tdata.Lxu.any() and not tdata.Luu.any()
+
+    running = CostSum(state, nu)
+    running.add(control)
+    rdata = running.create_data()
+    with pytest.raises(CostConfigError, match="u is None"):
+        running.calc(rdata, x, None, data)
+    running.set_active("control", False)
+    assert running.calc(rdata, x, None, data) == 0.0
+
+
+def test_configuration_errors(h12, state) -> None:
+    model, nu = h12.model, h12.nu
+    com = CoMPositionResidual(model, np.zeros(3), nu)
+    with pytest.raises(CostConfigError):
+        CostTerm("com", com, Norm(K.NULL), 1.0)  # null norm needs dimension 1
+    with pytest.raises(CostConfigError):
+        CostTerm("com", com, Norm(K.QUADRATIC), -1.0)
+    with pytest.raises(CostConfigError):
+        CostTerm("com", com, Norm(K.QUADRATIC), float("nan"))
+    with pytest.raises(CostConfigError):
+        CostTerm("", com, Norm(K.QUADRATIC), 1.0)
+    with pytest.raises(CostConfigError):
+        CostTerm("com", com, "quadratic", 1.0)
+    with pytest.raises(CostConfigError):
+        CostSum(state, nu + 1).add(CostTerm("com", com, Norm(K.QUADRATIC), 1.0))  # nu mismatch
+    costs = CostSum(state, nu)
+    costs.add(CostTerm("com", com, Norm(K.QUADRATIC), 1.0))
+    cdata = costs.create_data()
+    x, u = sample(h12, 0)
+    with pytest.raises(InvalidInputError):
+        costs.calc(cdata, x[:-1], u, kinematics(model, x))
+    with pytest.raises(InvalidInputError):
+        costs.calc(cdata, x, u[:-1], kinematics(model, x))

@@ -1,0 +1,235 @@
+"""Residuals on the H1-2: Rx (tangent of x) and Ru against central differences; mutants must fail."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from conftest import random_state
+
+from wbc_avoid import InvalidInputError
+from wbc_avoid.costs import (
+    CoMPositionResidual,
+    ControlResidual,
+    CostConfigError,
+    FramePlacementResidual,
+    FrameTranslationResidual,
+    Residual,
+    StateResidual,
+)
+from wbc_avoid.kinematics import update_kinematics, update_kinematics_derivatives
+from wbc_avoid.state import StateMultibody
+
+TOL = 1e-6
+SEEDS = (0, 1, 2)
+FRAMES = ("left_foot", "right_elbow_link", "cps_torso_link_02", "pelvis")
+
+
+def kinematics(model: pin.Model, x: np.ndarray, derivatives: bool = True) -> pin.Data:
+    """A Pinocchio data fulfilling the kinematics contract at x = (q, v)."""
+    data = model.createData()
+    q, v = x[: model.nq], x[model.nq :]
+    update_kinematics(model, data, q, v)
+    if derivatives:
+        update_kinematics_derivatives(model, data, q)
+    return data
+
+
+def residual_at(res: Residual, model: pin.Model, x: np.ndarray, u: np.ndarray | None) -> np.ndarray:
+    rd = res.create_data()
+    res.calc(rd, x, u, kinematics(model, x, derivatives=False))
+    return rd.r.copy()
+
+
+def finite_differences(res: Residual, state: StateMultibody, x: np.ndarray, u: np.ndarray, h: float = 1e-6):
+    """Central differences of r: along x ⊕ dx (q with pin.integrate, v additively) and along u."""
+    Rx = np.zeros((res.nr, state.ndx))
+    Ru = np.zeros((res.nr, res.nu))
+    for i in range(state.ndx):
+        dx = np.zeros(state.ndx)
+        dx[i] = h
+        rp = residual_at(res, state.model, state.integrate(x, dx), u)
+        rm = residual_at(res, state.model, state.integrate(x, -dx), u)
+        Rx[:, i] = (rp - rm) / (2 * h)
+    for j in range(res.nu):
+        du = np.zeros(res.nu)
+        du[j] = h
+        Ru[:, j] = (residual_at(res, state.model, x, u + du) - residual_at(res, state.model, x, u - du)) / (2 * h)
+    return Rx, Ru
+
+
+def analytic(res: Residual, model: pin.Model, x: np.ndarray, u: np.ndarray):
+    rd = res.create_data()
+    data = kinematics(model, x)
+    res.calc(rd, x, u, data)
+    res.calc_diff(rd, x, u, data)
+    return rd
+
+
+def rel_err(a: np.ndarray, b: np.ndarray) -> float:
+    """‖a − b‖ / ‖b‖ (Frobenius); ‖a‖ when b = 0."""
+    nb = np.linalg.norm(b)
+    return float(np.linalg.norm(a - b) / nb) if nb > 0 else float(np.linalg.norm(a))
+
+
+def jacobian_errors(res: Residual, state: StateMultibody, x: np.ndarray, u: np.ndarray) -> tuple[float, float]:
+    rd = analytic(res, state.model, x, u)
+    Rx_fd, Ru_fd = finite_differences(res, state, x, u)
+    return rel_err(rd.Rx, Rx_fd), rel_err(rd.Ru, Ru_fd)
+
+
+def sample(h12, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    q, v = random_state(h12, rng)
+    u = h12.u_home + rng.normal(scale=0.3, size=h12.nu)
+    return np.r_[q, v], u
+
+
+def random_placement(rng: np.random.Generator, around: pin.SE3) -> pin.SE3:
+    """A placement within ~1 rad and ~0.5 m of ``around`` (log6 stays away from angle pi)."""
+    return around * pin.exp6(np.r_[rng.uniform(-0.3, 0.3, 3), rng.uniform(-0.6, 0.6, 3)])
+
+
+def make_residuals(h12, state: StateMultibody, x: np.ndarray, seed: int) -> dict[str, Residual]:
+    rng = np.random.default_rng(100 + seed)
+    model, nu = h12.model, h12.nu
+    x_ref, _ = sample(h12, 1000 + seed)
+    data = kinematics(model, x)
+    out: dict[str, Residual] = {
+        "state": StateResidual(state, x_ref, nu),
+        "control": ControlResidual(nu, h12.u_home, ndx=state.ndx),
+        "com": CoMPositionResidual(model, rng.normal(size=3), nu),
+    }
+    for name in FRAMES:
+        fid = h12.frame_id(name)
+        out[f"translation:{name}"] = FrameTranslationResidual(model, fid, rng.normal(size=3), nu)
+        out[f"placement:{name}"] = FramePlacementResidual(model, fid, random_placement(rng, data.oMf[fid]), nu)
+    return out
+
+
+@pytest.fixture(scope="module")
+def state(h12) -> StateMultibody:
+    return StateMultibody(h12.model)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_jacobians_match_finite_differences(h12, state, seed: int) -> None:
+    x, u = sample(h12, seed)
+    errors = {}
+    for name, res in make_residuals(h12, state, x, seed).items():
+        errors[name] = jacobian_errors(res, state, x, u)
+    bad = {k: v for k, v in errors.items() if max(v) > TOL}
+    assert not bad, f"Rx/Ru relative errors above {TOL}: {bad}"
+
+
+def test_residual_values(h12, state) -> None:
+    x, u = sample(h12, 7)
+    model = h12.model
+    data = kinematics(model, x)
+    fid = h12.frame_id("left_foot")
+    ref = np.array([0.1, -0.2, 0.3])
+    M_ref = random_placement(np.random.default_rng(3), data.oMf[fid])
+    x_ref, _ = sample(h12, 8)
+    cases = [
+        (StateResidual(state, x_ref, h12.nu), np.r_[pin.difference(model, x_ref[:28], x[:28]), x[28:] - x_ref[28:]]),
+        (ControlResidual(h12.nu, h12.u_home, ndx=state.ndx), u - h12.u_home),
+        (CoMPositionResidual(model, ref, h12.nu), pin.centerOfMass(model, model.createData(), x[:28]) - ref),
+        (FrameTranslationResidual(model, "left_foot", ref, h12.nu), data.oMf[fid].translation - ref),
+        (FramePlacementResidual(model, fid, M_ref, h12.nu), pin.log6(M_ref.actInv(data.oMf[fid])).vector),
+    ]
+    for res, expected in cases:
+        rd = res.create_data()
+        res.calc(rd, x, u, data)
+        assert rd.r.shape == (res.nr,) and rd.Rx.shape == (res.nr, state.ndx) and rd.Ru.shape == (res.nr, h12.nu)
+        assert np.allclose(rd.r, expected, atol=1e-12), type(res).__name__
+    # at the reference the residual vanishes
+    res = FramePlacementResidual(model, fid, data.oMf[fid], h12.nu)
+    rd = res.create_data()
+    res.calc(rd, x, u, data)
+    assert np.allclose(rd.r, 0.0, atol=1e-12)
+
+
+# ------------------------------------------------------------------- mutants
+class NoRotationTranslation(FrameTranslationResidual):
+    def calc_diff(self, rdata, x, u, pin_data) -> None:  # LOCAL Jacobian used as if it were world-aligned
+        rdata.Rx[:, : self.model.nv] = pin.getFrameJacobian(self.model, pin_data, self.frame_id, pin.LOCAL)[:3]
+
+
+class WorldJacobianTranslation(FrameTranslationResidual):
+    def calc_diff(self, rdata, x, u, pin_data) -> None:  # WORLD linear part is the velocity of the origin point
+        rdata.Rx[:, : self.model.nv] = pin.getFrameJacobian(self.model, pin_data, self.frame_id, pin.WORLD)[:3]
+
+
+class NoJlogPlacement(FramePlacementResidual):
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        rdata.Rx[:, : self.model.nv] = pin.getFrameJacobian(self.model, pin_data, self.frame_id, pin.LOCAL)
+
+
+class FlippedState(StateResidual):
+    def calc_diff(self, rdata, x, u, pin_data) -> None:  # d/d x_ref instead of d/d x
+        rdata.Rx[:] = self.state.Jdiff(self.x_ref, x)[0]
+
+
+class FlippedCoM(CoMPositionResidual):
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        rdata.Rx[:, : self.model.nv] = -pin_data.Jcom
+
+
+def test_mutants_fail_the_check(h12, state) -> None:
+    """Each classic mistake is caught by the same finite-difference check."""
+    x, u = sample(h12, 0)
+    model, nu = h12.model, h12.nu
+    data = kinematics(model, x)
+    fid = h12.frame_id("cps_torso_link_02")
+    x_ref, _ = sample(h12, 5)
+    mutants = [
+        NoRotationTranslation(model, fid, np.zeros(3), nu),
+        WorldJacobianTranslation(model, fid, np.zeros(3), nu),
+        NoJlogPlacement(model, fid, random_placement(np.random.default_rng(0), data.oMf[fid]), nu),
+        FlippedState(state, x_ref, nu),
+        FlippedCoM(model, np.zeros(3), nu),
+    ]
+    for res in mutants:
+        err_x, _ = jacobian_errors(res, state, x, u)
+        assert err_x > 1e-2, f"{type(res).__name__} passes the check (error {err_x:.1e})"
+
+
+# ------------------------------------------------------------------ interface
+def test_terminal_and_configuration_errors(h12, state) -> None:
+    model, nu = h12.model, h12.nu
+    x, _ = sample(h12, 0)
+    ctrl = ControlResidual(nu, ndx=state.ndx)
+    assert ctrl.uses_u and not ctrl.uses_x and np.array_equal(ctrl.u_ref, np.zeros(nu))
+    with pytest.raises(CostConfigError):
+        ctrl.calc(ctrl.create_data(), x, None, None)
+    res = StateResidual(state, x, nu)
+    assert res.uses_x and not res.uses_u
+    res.calc(res.create_data(), x, None, None)  # no u needed
+    with pytest.raises(CostConfigError):
+        FrameTranslationResidual(model, model.nframes, np.zeros(3), nu)
+    with pytest.raises(CostConfigError):
+        FrameTranslationResidual(model, "no_such_frame", np.zeros(3), nu)
+    with pytest.raises(InvalidInputError):
+        CoMPositionResidual(model, np.zeros(2), nu)
+    with pytest.raises(InvalidInputError):
+        StateResidual(state, x[:-1], nu)
+    with pytest.raises(InvalidInputError):
+        ControlResidual(nu, np.full(nu, np.nan), ndx=state.ndx)
+    with pytest.raises(InvalidInputError):
+        FramePlacementResidual(model, 1, np.eye(4), nu)
+    with pytest.raises(TypeError):
+        Residual(3, state.ndx, nu)  # abstract
+
+
+def test_reference_is_copied_and_settable(h12, state) -> None:
+    model = h12.model
+    ref = np.zeros(3)
+    res = CoMPositionResidual(model, ref, h12.nu)
+    ref[0] = 5.0
+    assert res.ref[0] == 0.0
+    res.ref = np.ones(3)
+    x, u = sample(h12, 0)
+    data = kinematics(model, x)
+    rd = res.create_data()
+    res.calc(rd, x, u, data)
+    assert np.allclose(rd.r, data.com[0] - 1.0)

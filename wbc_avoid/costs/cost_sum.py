@@ -1,0 +1,280 @@
+"""Weighted sums of named cost terms ``weight * norm(residual(x, u))`` with Gauss–Newton derivatives.
+
+``CostSum.calc`` returns ``Σ w_k norm_k(r_k)`` over the active terms;
+``CostSum.calc_diff`` (after ``calc`` at the same point) fills
+
+* ``Lx = Σ w Rxᵀ g``, ``Lu = Σ w Ruᵀ g`` (exact gradients),
+* ``Lxx = Σ w Rxᵀ H Rx``, ``Lxu = Σ w Rxᵀ H Ru``, ``Luu = Σ w Ruᵀ H Ru``
+  (Gauss–Newton: second derivatives of the residuals are dropped),
+
+with ``g``, ``H`` the gradient and Hessian of each norm at its residual. At a
+terminal knot ``u`` is None: ``Lu``, ``Lxu``, ``Luu`` are zero and a term whose
+residual uses ``u`` is a configuration error.
+
+Terms can be switched on and off, reweighted, added and removed by name.
+Switching and reweighting never reallocate; after adding a term, data created
+before must be recreated with :meth:`CostSum.create_data`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping
+from types import MappingProxyType
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import InvalidInputError
+from . import CostConfigError
+from .norms import Norm
+from .residuals import Residual, ResidualData
+
+__all__ = ["CostSum", "CostSumData", "CostTerm", "CostTermData"]
+
+
+class CostTerm:
+    """One named term ``weight * norm(residual)``.
+
+    Args:
+        name: unique name inside a :class:`CostSum` (used for logging).
+        residual: the residual model.
+        norm: the norm applied to the residual (its dimension is checked).
+        weight: finite, ≥ 0 (dimensionless multiplier of the norm's value).
+        active: whether the term counts.
+    """
+
+    __slots__ = ("name", "residual", "norm", "_weight", "_active")
+
+    def __init__(self, name: str, residual: Residual, norm: Norm, weight: float, active: bool = True) -> None:
+        if not isinstance(name, str) or not name:
+            raise CostConfigError(f"cost term name must be a non-empty string, got {name!r}")
+        if not isinstance(residual, Residual):
+            raise CostConfigError(f"cost term {name!r}: residual must be a Residual, got {type(residual).__name__}")
+        if not isinstance(norm, Norm):
+            raise CostConfigError(f"cost term {name!r}: norm must be a Norm, got {type(norm).__name__}")
+        norm.check_dim(residual.nr)
+        self.name = name
+        self.residual = residual
+        self.norm = norm
+        self.weight = weight
+        self.active = active
+
+    @property
+    def weight(self) -> float:
+        """Weight of the term (≥ 0)."""
+        return self._weight
+
+    @weight.setter
+    def weight(self, value: float) -> None:
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise CostConfigError(f"cost term {self.name!r}: weight must be a number, got {value!r}") from None
+        if not math.isfinite(value) or value < 0.0:
+            raise CostConfigError(f"cost term {self.name!r}: weight must be finite and >= 0, got {value}")
+        self._weight = value
+
+    @property
+    def active(self) -> bool:
+        """Whether the term contributes to the cost."""
+        return self._active
+
+    @active.setter
+    def active(self, value: bool) -> None:
+        self._active = bool(value)
+
+    def __repr__(self) -> str:
+        return f"CostTerm({self.name!r}, {self.residual!r}, {self.norm!r}, weight={self._weight}, active={self._active})"
+
+
+class CostTermData:
+    """Buffers of one term: residual data, norm gradient ``g`` (nr), Hessian ``H`` (nr x nr), products."""
+
+    __slots__ = ("residual", "rdata", "g", "H", "HRx", "HRu", "value", "cost")
+
+    def __init__(self, term: CostTerm) -> None:
+        res = term.residual
+        self.residual = res  # identifies the model this data belongs to
+        self.rdata: ResidualData = res.create_data()
+        self.g = np.zeros(res.nr)
+        self.H = np.zeros((res.nr, res.nr))
+        self.HRx = np.zeros((res.nr, res.ndx))
+        self.HRu = np.zeros((res.nr, res.nu))
+        self.value = 0.0  # norm value (unweighted)
+        self.cost = 0.0  # weight * value; 0 when inactive
+
+
+class CostSumData:
+    """Total cost and derivatives plus per-term data and values (by name)."""
+
+    def __init__(self, ndx: int, nu: int, terms: Mapping[str, CostTerm]) -> None:
+        self.cost = 0.0
+        self.Lx = np.zeros(ndx)
+        self.Lu = np.zeros(nu)
+        self.Lxx = np.zeros((ndx, ndx))
+        self.Lxu = np.zeros((ndx, nu))
+        self.Luu = np.zeros((nu, nu))
+        self.terms: dict[str, CostTermData] = {name: CostTermData(t) for name, t in terms.items()}
+        self.values: dict[str, float] = dict.fromkeys(terms, 0.0)  # weighted cost of each term
+        # scratch products
+        self._x = np.zeros(ndx)
+        self._u = np.zeros(nu)
+        self._xx = np.zeros((ndx, ndx))
+        self._xu = np.zeros((ndx, nu))
+        self._uu = np.zeros((nu, nu))
+
+
+class CostSum:
+    """Named cost terms on a state space with ``nu`` controls.
+
+    Args:
+        state: ``StateMultibody`` or ``StateVector`` (gives nx and ndx).
+        nu: control dimension.
+        terminal: a terminal cost: terms whose residual uses u are refused.
+    """
+
+    def __init__(self, state, nu: int, *, terminal: bool = False) -> None:
+        if int(nu) != nu or nu < 0:
+            raise CostConfigError(f"CostSum: nu must be an integer >= 0, got {nu!r}")
+        self.state = state
+        self.nx, self.ndx, self.nu = int(state.nx), int(state.ndx), int(nu)
+        self.terminal = bool(terminal)
+        self._terms: dict[str, CostTerm] = {}
+
+    # ------------------------------------------------------------ containers
+    @property
+    def terms(self) -> Mapping[str, CostTerm]:
+        """Read-only view of the terms by name, in insertion order."""
+        return MappingProxyType(self._terms)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self._terms)
+
+    @property
+    def active_names(self) -> tuple[str, ...]:
+        return tuple(n for n, t in self._terms.items() if t.active)
+
+    def __len__(self) -> int:
+        return len(self._terms)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._terms
+
+    def __iter__(self) -> Iterator[CostTerm]:
+        return iter(self._terms.values())
+
+    def __getitem__(self, name: str) -> CostTerm:
+        return self._get(name)
+
+    def _get(self, name: str) -> CostTerm:
+        try:
+            return self._terms[name]
+        except KeyError:
+            raise CostConfigError(f"no cost term {name!r}; terms: {list(self._terms)}") from None
+
+    # ---------------------------------------------------------------- editing
+    def add(self, term: CostTerm) -> CostTerm:
+        """Add a term; its name must be new and its sizes must match. Returns the term."""
+        if not isinstance(term, CostTerm):
+            raise CostConfigError(f"CostSum.add takes a CostTerm, got {type(term).__name__}")
+        if term.name in self._terms:
+            raise CostConfigError(f"cost term {term.name!r} already exists")
+        res = term.residual
+        if res.ndx != self.ndx or res.nu != self.nu:
+            raise CostConfigError(
+                f"cost term {term.name!r}: residual has ndx={res.ndx}, nu={res.nu}; the sum has ndx={self.ndx}, nu={self.nu}"
+            )
+        if self.terminal and res.uses_u:
+            raise CostConfigError(f"cost term {term.name!r}: its residual uses u, which a terminal cost does not have")
+        self._terms[term.name] = term
+        return term
+
+    def remove(self, name: str) -> CostTerm:
+        """Remove a term by name and return it. Existing data stays usable."""
+        self._get(name)
+        return self._terms.pop(name)
+
+    def set_active(self, name: str, active: bool = True) -> None:
+        """Switch a term on or off (no reallocation)."""
+        self._get(name).active = active
+
+    def set_weight(self, name: str, weight: float) -> None:
+        """Change a term's weight."""
+        self._get(name).weight = weight
+
+    # ------------------------------------------------------------------- data
+    def create_data(self) -> CostSumData:
+        """Preallocated buffers for every term (active or not) and for the totals."""
+        return CostSumData(self.ndx, self.nu, self._terms)
+
+    def _term_data(self, cdata: CostSumData, term: CostTerm) -> CostTermData:
+        td = cdata.terms.get(term.name)
+        if td is None or td.residual is not term.residual:
+            raise CostConfigError(f"cost data predates term {term.name!r}; call create_data() again")
+        return td
+
+    def _check(self, x: np.ndarray, u: np.ndarray | None) -> None:
+        if np.shape(x) != (self.nx,):
+            raise InvalidInputError(f"x must have shape ({self.nx},), got {np.shape(x)}")
+        if u is not None and np.shape(u) != (self.nu,):
+            raise InvalidInputError(f"u must have shape ({self.nu},), got {np.shape(u)}")
+
+    def _needs_u(self, term: CostTerm, u: np.ndarray | None) -> None:
+        if u is None and term.residual.uses_u:
+            raise CostConfigError(f"cost term {term.name!r} uses u but u is None (terminal knot)")
+
+    # ------------------------------------------------------------ evaluation
+    def calc(self, cdata: CostSumData, x: np.ndarray, u: np.ndarray | None = None, pin_data: pin.Data | None = None) -> float:
+        """Total cost ``Σ w norm(r)`` over active terms; stores per-term values in ``cdata.values``."""
+        self._check(x, u)
+        total = 0.0
+        for name, term in self._terms.items():
+            td = self._term_data(cdata, term)
+            if not term.active:
+                td.cost = 0.0
+                cdata.values[name] = 0.0
+                continue
+            self._needs_u(term, u)
+            term.residual.calc(td.rdata, x, u, pin_data)
+            td.value = term.norm.value(td.rdata.r)
+            td.cost = term.weight * td.value
+            cdata.values[name] = td.cost
+            total += td.cost
+        cdata.cost = total
+        return total
+
+    def calc_diff(self, cdata: CostSumData, x: np.ndarray, u: np.ndarray | None = None, pin_data: pin.Data | None = None) -> None:
+        """Gauss–Newton gradient and Hessian; ``calc`` has been called at the same (x, u)."""
+        self._check(x, u)
+        for buf in (cdata.Lx, cdata.Lu, cdata.Lxx, cdata.Lxu, cdata.Luu):
+            buf.fill(0.0)
+        with_u = u is not None
+        for term in self._terms.values():
+            td = self._term_data(cdata, term)
+            if not term.active:
+                continue
+            self._needs_u(term, u)
+            res, rd, w = term.residual, td.rdata, term.weight
+            res.calc_diff(rd, x, u, pin_data)
+            term.norm.evaluate_into(rd.r, td.g, td.H)
+            use_x, use_u = res.uses_x, res.uses_u and with_u
+            if use_x:
+                np.dot(rd.Rx.T, td.g, out=cdata._x)
+                cdata.Lx += w * cdata._x
+                np.dot(td.H, rd.Rx, out=td.HRx)
+                np.dot(rd.Rx.T, td.HRx, out=cdata._xx)
+                cdata._xx *= w
+                cdata.Lxx += cdata._xx
+            if use_u:
+                np.dot(rd.Ru.T, td.g, out=cdata._u)
+                cdata.Lu += w * cdata._u
+                np.dot(td.H, rd.Ru, out=td.HRu)
+                np.dot(rd.Ru.T, td.HRu, out=cdata._uu)
+                cdata._uu *= w
+                cdata.Luu += cdata._uu
+                if use_x:
+                    np.dot(rd.Rx.T, td.HRu, out=cdata._xu)
+                    cdata._xu *= w
+                    cdata.Lxu += cdata._xu

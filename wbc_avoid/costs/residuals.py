@@ -1,0 +1,273 @@
+"""Residuals r(x, u) of cost terms and their Jacobians in the tangent space of the state.
+
+A :class:`Residual` is stateless; :meth:`Residual.create_data` returns a
+:class:`ResidualData` with preallocated ``r`` (nr), ``Rx`` (nr x ndx) and
+``Ru`` (nr x nu). ``Rx`` is d r / d(dx) where x ⊕ dx perturbs the state in its
+tangent space: for a multibody state its first nv columns are the configuration
+part (q ⊕ dq, Pinocchio's ``integrate``) and its last nv columns the velocity
+part, so velocity-dependent residuals fit the same interface.
+
+Contract (see :mod:`wbc_avoid.kinematics`): before ``calc`` the caller has run
+``update_kinematics(model, pin_data, q, v)``; before ``calc_diff`` also
+``update_kinematics_derivatives(model, pin_data, q)``, and ``calc`` at the same
+point. Residuals read ``pin_data`` and never recompute kinematics.
+
+Entries of ``Rx``/``Ru`` a residual does not depend on stay zero: they are zero
+when the data is created and no residual writes them.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import InvalidInputError
+from . import CostConfigError
+
+__all__ = [
+    "CoMPositionResidual",
+    "ControlResidual",
+    "FramePlacementData",
+    "FramePlacementResidual",
+    "FrameTranslationResidual",
+    "Residual",
+    "ResidualData",
+    "StateResidual",
+]
+
+
+class ResidualData:
+    """Preallocated residual ``r`` (nr), ``Rx`` (nr x ndx) and ``Ru`` (nr x nu)."""
+
+    __slots__ = ("r", "Rx", "Ru")
+
+    def __init__(self, nr: int, ndx: int, nu: int) -> None:
+        self.r = np.zeros(nr)
+        self.Rx = np.zeros((nr, ndx))
+        self.Ru = np.zeros((nr, nu))
+
+
+class Residual(ABC):
+    """A residual r(x, u) of size ``nr`` on a state with tangent size ``ndx`` and ``nu`` controls.
+
+    Attributes:
+        nr, ndx, nu: sizes.
+        uses_x: r depends on x (else ``Rx`` is zero and never written).
+        uses_u: r depends on u (else ``Ru`` is zero and never written); such a
+            residual cannot be evaluated at a terminal knot (``u=None``).
+    """
+
+    uses_x: bool = True
+    uses_u: bool = False
+
+    def __init__(self, nr: int, ndx: int, nu: int) -> None:
+        for name, size in (("nr", nr), ("ndx", ndx), ("nu", nu)):
+            if int(size) != size or size < (1 if name == "nr" else 0):
+                raise CostConfigError(f"{type(self).__name__}: bad size {name}={size!r}")
+        self.nr, self.ndx, self.nu = int(nr), int(ndx), int(nu)
+
+    def create_data(self) -> ResidualData:
+        """New data with zeroed buffers."""
+        return ResidualData(self.nr, self.ndx, self.nu)
+
+    @abstractmethod
+    def calc(self, rdata: ResidualData, x: np.ndarray, u: np.ndarray | None, pin_data: pin.Data | None) -> None:
+        """Fill ``rdata.r`` at (x, u)."""
+
+    @abstractmethod
+    def calc_diff(self, rdata: ResidualData, x: np.ndarray, u: np.ndarray | None, pin_data: pin.Data | None) -> None:
+        """Fill ``rdata.Rx`` (tangent of x) and ``rdata.Ru``; ``calc`` ran at the same point."""
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(nr={self.nr}, ndx={self.ndx}, nu={self.nu})"
+
+
+def _vec(value: np.ndarray, size: int, what: str) -> np.ndarray:
+    arr = np.array(value, dtype=float)
+    if arr.shape != (size,):
+        raise InvalidInputError(f"{what} must have shape ({size},), got {np.shape(value)}")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{what} holds non-finite values")
+    return arr
+
+
+def _frame(model: pin.Model, frame: int | str, who: str) -> int:
+    if isinstance(frame, str):
+        if not model.existFrame(frame):
+            raise CostConfigError(f"{who}: unknown frame {frame!r}")
+        return int(model.getFrameId(frame))
+    if not 0 <= int(frame) < model.nframes:
+        raise CostConfigError(f"{who}: frame id {frame} out of range [0, {model.nframes})")
+    return int(frame)
+
+
+# ----------------------------------------------------------------------- state
+class StateResidual(Residual):
+    """r = x ⊖ x_ref = ``state.diff(x_ref, x)`` (ndx), Rx = d diff / d x (Crocoddyl's convention).
+
+    For a multibody state: configuration difference [m, rad] then velocity
+    difference [m/s, rad/s].
+    """
+
+    def __init__(self, state, x_ref: np.ndarray, nu: int) -> None:
+        super().__init__(state.ndx, state.ndx, nu)
+        self.state = state
+        self.x_ref = x_ref
+
+    @property
+    def x_ref(self) -> np.ndarray:
+        """Reference state (nx)."""
+        return self._x_ref
+
+    @x_ref.setter
+    def x_ref(self, value: np.ndarray) -> None:
+        self._x_ref = _vec(value, self.state.nx, "x_ref")
+
+    def calc(self, rdata, x, u, pin_data) -> None:
+        rdata.r[:] = self.state.diff(self._x_ref, x)
+
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        rdata.Rx[:] = self.state.Jdiff(self._x_ref, x)[1]
+
+
+# --------------------------------------------------------------------- control
+class ControlResidual(Residual):
+    """r = u − u_ref (nu), Ru = I. Needs u: not allowed at a terminal knot.
+
+    Args:
+        nu: control dimension.
+        u_ref: reference control (default zeros), in the controls' units.
+        ndx: tangent size of the state (``Rx`` stays zero).
+    """
+
+    uses_x = False
+    uses_u = True
+
+    def __init__(self, nu: int, u_ref: np.ndarray | None = None, *, ndx: int) -> None:
+        if nu < 1:
+            raise CostConfigError(f"ControlResidual needs nu >= 1, got {nu}")
+        super().__init__(nu, ndx, nu)
+        self.u_ref = np.zeros(nu) if u_ref is None else u_ref
+
+    @property
+    def u_ref(self) -> np.ndarray:
+        """Reference control (nu)."""
+        return self._u_ref
+
+    @u_ref.setter
+    def u_ref(self, value: np.ndarray) -> None:
+        self._u_ref = _vec(value, self.nu, "u_ref")
+
+    def create_data(self) -> ResidualData:
+        data = super().create_data()
+        data.Ru[:] = np.eye(self.nu)  # constant: written once
+        return data
+
+    def calc(self, rdata, x, u, pin_data) -> None:
+        if u is None:
+            raise CostConfigError("ControlResidual needs u; it cannot be part of a terminal cost")
+        np.subtract(u, self._u_ref, out=rdata.r)
+
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        if u is None:
+            raise CostConfigError("ControlResidual needs u; it cannot be part of a terminal cost")
+
+
+# ------------------------------------------------------------------ kinematics
+class CoMPositionResidual(Residual):
+    """r = com − ref [m] (3) from ``pin_data.com[0]``; Rx = [Jcom, 0]."""
+
+    def __init__(self, model: pin.Model, ref: np.ndarray, nu: int) -> None:
+        super().__init__(3, 2 * model.nv, nu)
+        self.model = model
+        self.ref = ref
+
+    @property
+    def ref(self) -> np.ndarray:
+        """Reference CoM position in the world [m]."""
+        return self._ref
+
+    @ref.setter
+    def ref(self, value: np.ndarray) -> None:
+        self._ref = _vec(value, 3, "CoM reference")
+
+    def calc(self, rdata, x, u, pin_data) -> None:
+        np.subtract(pin_data.com[0], self._ref, out=rdata.r)
+
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        rdata.Rx[:, : self.model.nv] = pin_data.Jcom
+
+
+class FrameTranslationResidual(Residual):
+    """r = oMf.translation − ref [m] (3); Rx = [R J_local[:3], 0], R = oMf.rotation.
+
+    Pinocchio's LOCAL Jacobian gives the frame's linear velocity in the frame's
+    axes; rotating by R expresses it in the world, where ``ref`` lives.
+    """
+
+    def __init__(self, model: pin.Model, frame_id: int | str, ref: np.ndarray, nu: int) -> None:
+        super().__init__(3, 2 * model.nv, nu)
+        self.model = model
+        self.frame_id = _frame(model, frame_id, type(self).__name__)
+        self.ref = ref
+
+    @property
+    def ref(self) -> np.ndarray:
+        """Reference frame position in the world [m]."""
+        return self._ref
+
+    @ref.setter
+    def ref(self, value: np.ndarray) -> None:
+        self._ref = _vec(value, 3, "frame translation reference")
+
+    def calc(self, rdata, x, u, pin_data) -> None:
+        np.subtract(pin_data.oMf[self.frame_id].translation, self._ref, out=rdata.r)
+
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        J = pin.getFrameJacobian(self.model, pin_data, self.frame_id, pin.LOCAL)
+        rdata.Rx[:, : self.model.nv] = pin_data.oMf[self.frame_id].rotation @ J[:3]
+
+
+class FramePlacementData(ResidualData):
+    """Residual data plus the relative placement ``rMf = ref⁻¹ oMf`` of the last ``calc``."""
+
+    __slots__ = ("rMf",)
+
+    def __init__(self, nr: int, ndx: int, nu: int) -> None:
+        super().__init__(nr, ndx, nu)
+        self.rMf = pin.SE3.Identity()
+
+
+class FramePlacementResidual(Residual):
+    """r = log6(ref⁻¹ oMf) (6: linear [m] then angular [rad]); Rx = [Jlog6(ref⁻¹ oMf) J_local, 0]."""
+
+    def __init__(self, model: pin.Model, frame_id: int | str, ref: pin.SE3, nu: int) -> None:
+        super().__init__(6, 2 * model.nv, nu)
+        self.model = model
+        self.frame_id = _frame(model, frame_id, type(self).__name__)
+        self.ref = ref
+
+    @property
+    def ref(self) -> pin.SE3:
+        """Reference placement of the frame in the world."""
+        return self._ref
+
+    @ref.setter
+    def ref(self, value: pin.SE3) -> None:
+        if not isinstance(value, pin.SE3):
+            raise InvalidInputError(f"frame placement reference must be a pinocchio.SE3, got {type(value).__name__}")
+        self._ref = pin.SE3(value)
+        self._ref_inv = self._ref.inverse()
+
+    def create_data(self) -> FramePlacementData:
+        return FramePlacementData(self.nr, self.ndx, self.nu)
+
+    def calc(self, rdata, x, u, pin_data) -> None:
+        rdata.rMf = self._ref_inv * pin_data.oMf[self.frame_id]
+        rdata.r[:] = pin.log6(rdata.rMf).vector
+
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        J = pin.getFrameJacobian(self.model, pin_data, self.frame_id, pin.LOCAL)
+        rdata.Rx[:, : self.model.nv] = pin.Jlog6(rdata.rMf) @ J

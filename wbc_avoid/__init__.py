@@ -1,6 +1,6 @@
 """wbc_avoid: whole-body MPC for humanoid obstacle avoidance with a proximity-sensing skin."""
 
-from .errors import InvalidInputError, ModelMismatchError, RobotFileError, UnknownNameError, WbcAvoidError
+from .errors import InvalidInputError, ModelMismatchError, RobotFileError, SolverError, UnknownNameError, WbcAvoidError
 from .robot import Robot, load_h12, load_robot, robot_dir
 
 __version__ = "0.1.0"
@@ -10,6 +10,7 @@ __all__ = [
     "ModelMismatchError",
     "Robot",
     "RobotFileError",
+    "SolverError",
     "UnknownNameError",
     "WbcAvoidError",
     "load_h12",

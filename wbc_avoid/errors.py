@@ -24,3 +24,7 @@ class ModelMismatchError(WbcAvoidError, ValueError):
 
 class InvalidInputError(WbcAvoidError, ValueError):
     """An array argument has the wrong shape or holds a non-finite value."""
+
+
+class SolverError(WbcAvoidError, RuntimeError):
+    """A solver hit a numerical failure (non-finite values, no positive-definite Quu)."""

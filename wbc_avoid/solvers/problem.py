@@ -1,0 +1,234 @@
+"""A shooting problem: x0, T running knots and a terminal knot, with stacked buffers.
+
+Conventions (those of Crocoddyl's FDDP):
+
+* the trajectory is ``xs`` (T+1, nx) and ``us`` (T, nu); it may be infeasible;
+* the gaps (defects) ``fs`` (T+1, ndx) are tangent vectors::
+
+      fs[0]   = x0        ⊖ xs[0]      = state.diff(xs[0], x0)
+      fs[k+1] = xnext_k   ⊖ xs[k+1]    = state.diff(xs[k+1], xnext_k)
+
+  where ``xnext_k = f(xs[k], us[k])``; ``fs[k]`` lives in the tangent space at
+  ``xs[k]``, so the linearised dynamics of a perturbation read
+  ``dx[k+1] = Fx dx[k] + Fu du[k] + fs[k+1]`` and ``dx[0] = fs[0]``.
+
+The derivatives of every running knot are gathered after ``calc_diff`` into
+two stacked "homogeneous" arrays, which is what the DDP solvers consume
+(z = [1, dx, du], n = 1 + ndx + nu):
+
+* ``F`` (T, 1+ndx, n): row 0 is e0, rows 1: are ``[fs[k+1], Fx, Fu]``, i.e.
+  ``[1, dx[k+1]] = F[k] @ [1, dx[k], du[k]]``;
+* ``L`` (T, n, n): ``[[0, Lxᵀ, Luᵀ], [Lx, Lxx, Lxu], [Lu, Luxᵀ..., Luu]]``,
+  so the knot's quadratic cost model is ``0.5 zᵀ L z`` (with z[0] = 1).
+
+Views with the usual names (``Fx``, ``Fu``, ``Lx``, ``Lu``, ``Lxx``, ``Lxu``,
+``Luu``, ``LxT``, ``LxxT``) are exposed as attributes. The buffers are
+allocated once; :meth:`set_x0` and :meth:`shift` prepare an MPC warm start
+without any allocation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..errors import InvalidInputError
+from ..state import StateVector
+from .action import ActionModel
+
+_FIELDS = ("Fx", "Fu", "Lx", "Lu", "Lxx", "Lxu", "Luu")
+
+
+class ShootingProblem:
+    """x0, ``T`` running :class:`ActionModel` knots and a terminal knot.
+
+    All running knots must share the state space (nx, ndx) and the control
+    dimension nu (the stacked buffers need it). The problem holds the current
+    iterate ``xs``/``us`` (initially ``x0`` repeated and zero controls clipped
+    into the bounds); solvers update it in place.
+
+    Attributes:
+        T, nx, ndx, nu: horizon and dimensions.
+        x0: initial state (change it with :meth:`set_x0` or ``problem.x0 = x``).
+        xs, us: current trajectory (T+1, nx) and (T, nu).
+        fs: gaps (T+1, ndx), see the module docstring for the convention.
+        costs: per-knot costs (T+1,), the terminal cost last.
+        u_lb, u_ub: stacked control bounds (T, nu).
+        running_datas, terminal_data: the knots' :class:`ActionData`.
+    """
+
+    def __init__(self, x0: np.ndarray, running_models: Sequence[ActionModel], terminal_model: ActionModel) -> None:
+        running_models = list(running_models)
+        if not running_models:
+            raise InvalidInputError("a shooting problem needs at least one running model")
+        self.state = terminal_model.state
+        nx, ndx = self.state.nx, self.state.ndx
+        nu = running_models[0].nu
+        for k, m in enumerate(running_models):
+            if m.state.nx != nx or m.state.ndx != ndx or m.nu != nu:
+                raise InvalidInputError(
+                    f"running model {k} has (nx, ndx, nu) = ({m.state.nx}, {m.state.ndx}, {m.nu}), expected ({nx}, {ndx}, {nu})"
+                )
+        self.T = len(running_models)
+        self.nx, self.ndx, self.nu = nx, ndx, nu
+        self.running_models = running_models
+        self.terminal_model = terminal_model
+        self.running_datas = [m.create_data() for m in running_models]
+        self.terminal_data = terminal_model.create_data()
+        self._vector_state = all(type(m.state) is StateVector for m in running_models) and type(self.state) is StateVector
+
+        T, n = self.T, 1 + ndx + nu
+        self._x0 = np.zeros(nx)
+        self.x0 = x0
+        self.xs = np.tile(self._x0, (T + 1, 1))
+        self.u_lb = np.array([m.u_lb for m in running_models], dtype=float).reshape(T, nu)
+        self.u_ub = np.array([m.u_ub for m in running_models], dtype=float).reshape(T, nu)
+        if np.any(self.u_lb > self.u_ub):
+            raise InvalidInputError("a running model has u_lb > u_ub")
+        self.us = np.clip(np.zeros((T, nu)), self.u_lb, self.u_ub)
+        self.xnexts = np.zeros((T, nx))
+        self.fs = np.zeros((T + 1, ndx))
+        self.costs = np.zeros(T + 1)
+        self.cost = np.nan
+
+        # stacked homogeneous derivatives (see module docstring)
+        self.F = np.zeros((T, 1 + ndx, n))
+        self.F[:, 0, 0] = 1.0
+        self.L = np.zeros((T, n, n))
+        self.VT = np.zeros((1 + ndx, 1 + ndx))  # terminal cost model [[0, LxTᵀ], [LxT, LxxT]]
+        sx, su = slice(1, 1 + ndx), slice(1 + ndx, n)
+        self.Fx, self.Fu = self.F[:, 1:, sx], self.F[:, 1:, su]
+        self.Lx, self.Lu = self.L[:, 0, sx], self.L[:, 0, su]
+        self.Lxx, self.Lxu, self.Luu = self.L[:, sx, sx], self.L[:, sx, su], self.L[:, su, su]
+        self.LxT, self.LxxT = self.VT[0, 1:], self.VT[1:, 1:]
+        self._calc_valid = False  # datas hold calc() at (xs, us)
+        self._diff_valid = False  # stacked derivatives are those at (xs, us)
+
+    # ------------------------------------------------------------------ x0 / MPC
+    @property
+    def x0(self) -> np.ndarray:
+        return self._x0
+
+    @x0.setter
+    def x0(self, x0: np.ndarray) -> None:
+        self.set_x0(x0)
+
+    def set_x0(self, x0: np.ndarray) -> None:
+        """Copy a new initial state in place (the gap fs[0] changes, the trajectory does not)."""
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (self.nx,) or not np.all(np.isfinite(x0)):
+            raise InvalidInputError(f"x0 must be a finite vector of size {self.nx}, got shape {x0.shape}")
+        self._x0[:] = x0
+        self._calc_valid = self._diff_valid = False
+
+    def shift(self, steps: int = 1) -> None:
+        """Shift the stored trajectory by ``steps`` knots in place (MPC warm start).
+
+        ``xs[k] <- xs[k+steps]``, ``us[k] <- us[k+steps]``; the tail repeats the
+        last state / control.
+        """
+        s = int(steps)
+        if s <= 0:
+            return
+        T = self.T
+        s = min(s, T)
+        self.xs[: T + 1 - s] = self.xs[s:]  # numpy buffers overlapping assignments
+        self.xs[T + 1 - s :] = self.xs[T - s]
+        self.us[: T - s] = self.us[s:]
+        self.us[T - s :] = self.us[T - s - 1] if s < T else self.us[-1]
+        self._calc_valid = self._diff_valid = False
+
+    # ------------------------------------------------------------------ evaluation
+    def _set_trajectory(self, xs: np.ndarray | None, us: np.ndarray | None) -> None:
+        if xs is not None and xs is not self.xs:
+            xs = np.asarray(xs, dtype=float)
+            if xs.shape != self.xs.shape:
+                raise InvalidInputError(f"xs must have shape {self.xs.shape}, got {xs.shape}")
+            self.xs[:] = xs
+            self._calc_valid = self._diff_valid = False
+        if us is not None and us is not self.us:
+            us = np.asarray(us, dtype=float)
+            if us.shape != self.us.shape:
+                raise InvalidInputError(f"us must have shape {self.us.shape}, got {us.shape}")
+            self.us[:] = us
+            self._calc_valid = self._diff_valid = False
+
+    def calc(self, xs: np.ndarray | None = None, us: np.ndarray | None = None) -> float:
+        """Evaluate every knot at (xs, us) (stored as the current trajectory); return the total cost.
+
+        Also fills ``costs``, ``xnexts`` and the gaps ``fs``.
+        """
+        self._set_trajectory(xs, us)
+        xs, us = self.xs, self.us
+        for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True)):
+            m.calc(d, xs[k], us[k])
+        self.terminal_model.calc(self.terminal_data, xs[self.T], None)
+        return self._gather()
+
+    def _gather(self) -> float:
+        """Collect costs, next states and gaps from the datas (after calc at xs, us)."""
+        T, xs = self.T, self.xs
+        for k, d in enumerate(self.running_datas):
+            self.costs[k] = d.cost
+            self.xnexts[k] = d.xnext
+        self.costs[T] = self.terminal_data.cost
+        if self._vector_state:
+            np.subtract(self._x0, xs[0], out=self.fs[0])
+            np.subtract(self.xnexts, xs[1:], out=self.fs[1:])
+        else:
+            st = self.state
+            self.fs[0] = st.diff(xs[0], self._x0)
+            for k in range(T):
+                self.fs[k + 1] = st.diff(xs[k + 1], self.xnexts[k])
+        self.cost = float(self.costs.sum())
+        self._calc_valid = True
+        self._diff_valid = False
+        return self.cost
+
+    def calc_diff(self, xs: np.ndarray | None = None, us: np.ndarray | None = None) -> None:
+        """Derivatives of every knot at (xs, us) into the stacked buffers (calls ``calc`` if needed)."""
+        if xs is not None and xs is not self.xs and not np.array_equal(xs, self.xs):
+            self._set_trajectory(xs, None)
+        if us is not None and us is not self.us and not np.array_equal(us, self.us):
+            self._set_trajectory(None, us)
+        if not self._calc_valid:
+            self.calc()
+        xs, us = self.xs, self.us
+        for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True)):
+            m.calc_diff(d, xs[k], us[k])
+            for name in _FIELDS:  # copy, never alias: a data may share its buffers internally
+                getattr(self, name)[k] = getattr(d, name)
+        td = self.terminal_data
+        self.terminal_model.calc_diff(td, xs[self.T], None)
+        self.LxT[:] = td.Lx
+        self.LxxT[:] = td.Lxx
+        nd = self.ndx
+        F, L = self.F, self.L
+        F[:, 1:, 0] = self.fs[1:]
+        L[:, 1:, 0] = L[:, 0, 1:]
+        L[:, 1 + nd :, 1 : 1 + nd] = L[:, 1 : 1 + nd, 1 + nd :].transpose(0, 2, 1)
+        self.VT[1:, 0] = self.VT[0, 1:]
+        self._diff_valid = True
+
+    def rollout(self, us: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """States (T+1, nx) of the dynamics from x0 under ``us`` (the datas are overwritten)."""
+        us = np.asarray(us, dtype=float)
+        if us.shape != (self.T, self.nu):
+            raise InvalidInputError(f"us must have shape {(self.T, self.nu)}, got {us.shape}")
+        xs = np.empty((self.T + 1, self.nx)) if out is None else out
+        xs[0] = self._x0
+        for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True)):
+            m.calc(d, xs[k], us[k])
+            xs[k + 1] = d.xnext
+        self._calc_valid = self._diff_valid = False
+        return xs
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def gap_norm(self) -> float:
+        """max |fs| (infinity norm of all the gaps) at the last ``calc``."""
+        return float(np.abs(self.fs).max())
+
+    def _invalidate(self) -> None:
+        self._calc_valid = self._diff_valid = False

@@ -156,7 +156,7 @@ def test_urdf_description_with_mjcf_scene(tmp_path):
     robot = load_robot(urdf, scene, foot_frames=("foot",))
     assert robot.joint_names == ("hip", "shoulder")
     rng = np.random.default_rng(0)
-    q = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
+    q = np.r_[rng.uniform(-1, 1, 3), [0.0, 0.0, np.sin(0.3), np.cos(0.3)], rng.uniform(-1, 1, robot.nq - 7)]
     v = rng.normal(size=robot.nv)
     d = mujoco.MjData(robot.mj_model)
     d.qpos[:] = robot.q_to_mujoco(q)

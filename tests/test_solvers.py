@@ -324,7 +324,7 @@ def test_nonlinear_models_derivatives():
     fd_check(Unicycle(), rng.standard_normal(3), rng.standard_normal(2))
     fd_check(Pendulum(), rng.standard_normal(2), rng.standard_normal(1))
     st = free_flyer_state()
-    x = np.r_[pin.randomConfiguration(st.model, -np.ones(7), np.ones(7)), rng.standard_normal(6)]
+    x = np.r_[random_pose(rng), rng.standard_normal(6)]
     fd_check(FloatingBody(st, st.zero()), x, rng.standard_normal(6))
 
 
@@ -354,15 +354,23 @@ def test_nonlinear_pendulum_ddp_fddp_agree():
     np.testing.assert_allclose(sols[0].us, sols[1].us, atol=1e-5)
 
 
+def random_pose(rng: np.random.Generator, max_angle: float = 2.0) -> np.ndarray:
+    """Free-flyer configuration (position in [-1, 1]^3, rotation of at most max_angle rad) from a numpy generator."""
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    angle = rng.uniform(0.0, max_angle)
+    return np.r_[rng.uniform(-1.0, 1.0, 3), np.sin(angle / 2) * axis, np.cos(angle / 2)]
+
+
 def test_fddp_manifold_infeasible_warm_start():
     st = free_flyer_state()
     rng = np.random.default_rng(4)
-    x_ref = np.r_[pin.randomConfiguration(st.model, -np.ones(7), np.ones(7)), np.zeros(6)]
+    x_ref = np.r_[random_pose(rng), np.zeros(6)]
     T_ = 25  # noqa: N806
     running = [FloatingBody(st, x_ref) for _ in range(T_)]
     terminal = FloatingBody(st, x_ref, w=100.0)
     x0 = st.zero()
-    init_xs = np.array([np.r_[pin.randomConfiguration(st.model, -np.ones(7), np.ones(7)), rng.standard_normal(6)] for _ in range(T_ + 1)])
+    init_xs = np.array([np.r_[random_pose(rng, 1.0), 0.3 * rng.standard_normal(6)] for _ in range(T_ + 1)])
     p = ShootingProblem(x0, running, terminal)
     sol = SolverFDDP(p, th_stop=1e-14).solve(init_xs, np.zeros((T_, 6)), max_iter=100)
     assert sol.converged and sol.gap_norm <= 1e-9

@@ -1,0 +1,135 @@
+"""Kinematic features and CasADi residuals: Jacobians against finite differences, compiled == interpreted."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+from conftest import kinematics_at, random_state
+
+from wbc_avoid.costs import CostConfigError
+from wbc_avoid.costs.features import (
+    CenterOfMass,
+    CenterOfMassVelocity,
+    FrameAxis,
+    FrameLinearVelocity,
+    FramePosition,
+    JointPositions,
+    JointVelocities,
+)
+from wbc_avoid.costs.symbolic import SymbolicResidual
+from wbc_avoid.state import StateMultibody
+
+
+def all_features(robot):
+    m = robot.model
+    torso, foot = robot.frame_id("torso_link"), robot.frame_id("left_foot")
+    return [
+        FramePosition("p", m, torso),
+        FrameAxis("z", m, torso, 2),
+        FrameAxis("x", m, foot, 0),
+        CenterOfMass("com", m),
+        CenterOfMassVelocity("vcom", m),
+        FrameLinearVelocity("vfoot", m, foot),
+        JointPositions("qj", m),
+        JointVelocities("vj", m),
+    ]
+
+
+def fd_features(robot, feature, x, eps=1e-6):
+    state = StateMultibody(robot.model)
+    nq = robot.nq
+    out = np.zeros((feature.size, state.ndx))
+    for i in range(state.ndx):
+        dx = np.zeros(state.ndx)
+        dx[i] = eps
+        vals = []
+        for s in (1.0, -1.0):
+            xx = state.integrate(x, s * dx)
+            buf = np.zeros(feature.size)
+            feature.value(kinematics_at(robot, xx[:nq], xx[nq:]), xx, buf)
+            vals.append(buf)
+        out[:, i] = (vals[0] - vals[1]) / (2 * eps)
+    return out
+
+
+def test_feature_jacobians_against_finite_differences(h12):
+    rng = np.random.default_rng(21)
+    for _ in range(2):
+        q, v = random_state(h12, rng)
+        x = np.r_[q, v]
+        pin_data = kinematics_at(h12, q, v)
+        for feature in all_features(h12):
+            jac = np.zeros((feature.size, 2 * h12.nv))
+            feature.jacobian(pin_data, x, jac)
+            fd = fd_features(h12, feature, x)
+            err = np.linalg.norm(jac - fd) / max(np.linalg.norm(fd), 1.0)
+            assert err < 1e-6, (feature.name, err)
+            if not feature.uses_v:
+                assert np.all(jac[:, h12.nv :] == 0)
+
+
+def _expression(phi, p, u):
+    # Mixes features, a parameter and the control so that every chain-rule path is used.
+    h = phi["p"][2] - p["goal"]
+    tilt = phi["z"][2] - 1.0
+    lean = (phi["com"][:2] - phi["p"][:2]) * phi["vcom"][:2]
+    slide = ca.sumsqr(phi["vfoot"]) + phi["x"][0] * phi["qj"][3]
+    effort = ca.dot(phi["vj"], phi["vj"]) + ca.dot(u - p["u0"], u - p["u0"])
+    return ca.vertcat(h, tilt, lean, slide, effort)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_symbolic_residual_end_to_end(h12, compiled, tmp_path, monkeypatch):
+    monkeypatch.setenv("WBC_AVOID_CACHE", str(tmp_path))
+    state = StateMultibody(h12.model)
+    res = SymbolicResidual(
+        "probe", all_features(h12), _expression, {"goal": 0.9, "u0": np.zeros(h12.nu)}, state.ndx, h12.nu, uses_u=True, compile=compiled
+    )
+    assert res.nr == 6
+    if compiled:
+        assert len(list(tmp_path.glob("probe_*.so"))) == 1
+    rng = np.random.default_rng(3)
+    q, v = random_state(h12, rng)
+    x, u = np.r_[q, v], rng.normal(size=h12.nu)
+    res.set_param("u0", 0.1 * np.ones(h12.nu))
+    data = res.create_data()
+    pin_data = kinematics_at(h12, q, v)
+    res.calc(data, x, u, pin_data)
+    res.calc_diff(data, x, u, pin_data)
+
+    def value(xx, uu):
+        d2 = res.create_data()
+        res.calc(d2, xx, uu, kinematics_at(h12, xx[: h12.nq], xx[h12.nq :]))
+        return d2.r.copy()
+
+    eps = 1e-6
+    fd_x = np.stack(
+        [(value(state.integrate(x, eps * e), u) - value(state.integrate(x, -eps * e), u)) / (2 * eps) for e in np.eye(state.ndx)], axis=1
+    )
+    fd_u = np.stack([(value(x, u + eps * e) - value(x, u - eps * e)) / (2 * eps) for e in np.eye(h12.nu)], axis=1)
+    assert np.linalg.norm(data.Rx - fd_x) / np.linalg.norm(fd_x) < 1e-6
+    assert np.linalg.norm(data.Ru - fd_u) / np.linalg.norm(fd_u) < 1e-6
+    # Direct evaluation matches the buffer interface.
+    np.testing.assert_allclose(data.r, np.asarray(res.function(data.phi, data.p, u)[0]).ravel())
+
+
+def test_compiled_library_is_reused(h12, tmp_path, monkeypatch):
+    monkeypatch.setenv("WBC_AVOID_CACHE", str(tmp_path))
+    features = all_features(h12)[:2]
+    args = ("cached", features, lambda phi, p, u: phi["p"] - p["ref"], {"ref": np.zeros(3)}, 54, 21)
+    SymbolicResidual(*args, compile=True)
+    library = next(tmp_path.glob("cached_*.so"))
+    stamp = library.stat().st_mtime_ns
+    SymbolicResidual(*args, compile=True)
+    assert library.stat().st_mtime_ns == stamp and len(list(tmp_path.glob("*.so"))) == 1
+
+
+def test_bad_parameters(h12):
+    res = SymbolicResidual("bad", all_features(h12)[:1], lambda phi, p, u: phi["p"] - p["ref"], {"ref": np.zeros(3)}, 54, 21)
+    with pytest.raises(CostConfigError, match="unknown parameter 'goal'"):
+        res.set_param("goal", 1.0)
+    with pytest.raises(CostConfigError, match="size 3"):
+        res.set_param("ref", np.zeros(2))
+    with pytest.raises(CostConfigError, match="unique"):
+        SymbolicResidual("dup", all_features(h12)[:1] * 2, lambda phi, p, u: phi["p"], None, 54, 21)

@@ -1,0 +1,186 @@
+"""Residuals written once as CasADi expressions of kinematic features.
+
+``r = g(phi, p[, u])``: phi stacks the :mod:`features <wbc_avoid.costs.features>`
+Pinocchio computes at a knot, p the residual's parameters (goals, the obstacle
+position predicted at that knot, ...). CasADi gives the exact ``dg/dphi`` and
+``dg/du``; the chain rule with the features' analytical Jacobians gives
+``Rx = (dg/dphi) Phi`` and ``Ru = dg/du``.
+
+Evaluation goes through CasADi's buffer interface (no Python-side conversion,
+~0.3 us per call for small functions). With ``compile=True`` the function is
+turned into C, compiled once with the system C compiler and cached on disk
+(``$WBC_AVOID_CACHE`` or ``~/.cache/wbc_avoid/casadi``), so a second start
+loads the shared library directly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pinocchio as pin
+
+from . import CostConfigError
+from .features import Feature
+from .residuals import Residual, ResidualData
+
+__all__ = ["SymbolicResidual", "SymbolicResidualData", "compile_function", "cache_dir"]
+
+Expression = Callable[[Mapping[str, ca.SX], Mapping[str, ca.SX], "ca.SX | None"], ca.SX]
+
+
+def cache_dir() -> Path:
+    """Folder of compiled CasADi functions."""
+    return Path(os.environ.get("WBC_AVOID_CACHE", Path.home() / ".cache" / "wbc_avoid" / "casadi"))
+
+
+def compile_function(function: ca.Function, folder: Path | None = None) -> ca.Function:
+    """C-compiled copy of a CasADi function, cached on disk by a hash of its definition."""
+    folder = Path(folder or cache_dir())
+    folder.mkdir(parents=True, exist_ok=True)
+    key = hashlib.sha256(function.serialize().encode()).hexdigest()[:20]
+    name = function.name()
+    library = folder / f"{name}_{key}.so"
+    if not library.is_file():
+        compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+        if compiler is None:
+            raise CostConfigError("compile=True needs a C compiler (set CC or install gcc)")
+        with tempfile.TemporaryDirectory() as tmp:
+            source = f"{name}_{key}.c"
+            generator = ca.CodeGenerator(source)
+            generator.add(function)
+            generator.generate(tmp + os.sep)
+            built = Path(tmp) / library.name
+            cmd = [compiler, "-O2", "-fPIC", "-shared", str(Path(tmp) / source), "-o", str(built)]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise CostConfigError(f"compiling {name} failed: {proc.stderr[-2000:]}")
+            os.replace(built, library)  # atomic: concurrent workers never load a partial file
+    return ca.external(name, str(library))
+
+
+class SymbolicResidualData(ResidualData):
+    """Residual buffers plus the features phi (nphi), their Jacobian Phi (nphi x ndx), dg/dphi, dg/du and the CasADi buffer."""
+
+    __slots__ = ("phi", "Phi", "p", "u", "_Jt", "_Jut", "_buffer", "_eval", "J", "Ju")
+
+    def __init__(self, residual: SymbolicResidual) -> None:
+        super().__init__(residual.nr, residual.ndx, residual.nu)
+        self.phi = np.zeros(residual.nphi)
+        self.Phi = np.zeros((residual.nphi, residual.ndx))
+        self.p = residual.params.copy()
+        self.u = np.zeros(residual.nu if residual.uses_u else 0)
+        # CasADi writes dense matrices column-major: a C-ordered (ncols, nrows) array, transposed.
+        self._Jt = np.zeros((residual.nphi, residual.nr))
+        self._Jut = np.zeros((residual.nu if residual.uses_u else 0, residual.nr))
+        self.J = self._Jt.T
+        self.Ju = self._Jut.T
+        self._buffer, self._eval = residual.function.buffer()
+        self._buffer.set_arg(0, memoryview(self.phi))
+        self._buffer.set_arg(1, memoryview(self.p))
+        self._buffer.set_arg(2, memoryview(self.u))
+        self._buffer.set_res(0, memoryview(self.r))
+        self._buffer.set_res(1, memoryview(self._Jt.reshape(-1)))
+        self._buffer.set_res(2, memoryview(self._Jut.reshape(-1)))
+
+
+class SymbolicResidual(Residual):
+    """A residual ``r = expression(phi, params, u)`` over kinematic features.
+
+    Args:
+        name: function name (also names the compiled library).
+        features: the features phi is stacked from, in order.
+        expression: builds r (CasADi SX column) from dicts of feature symbols
+            (by feature name), parameter symbols (by parameter name) and the
+            control symbol (None unless ``uses_u``).
+        params: parameter name -> default value (arrays of fixed size).
+        ndx, nu: tangent and control sizes of the knot.
+        uses_u: r depends on the control.
+        compile: C-compile the function (cached on disk).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        features: Sequence[Feature],
+        expression: Expression,
+        params: Mapping[str, float | Sequence[float] | np.ndarray] | None,
+        ndx: int,
+        nu: int,
+        *,
+        uses_u: bool = False,
+        compile: bool = False,
+    ) -> None:
+        self.name = name
+        self.features = tuple(features)
+        if len({f.name for f in self.features}) != len(self.features):
+            raise CostConfigError(f"{name}: feature names must be unique")
+        self.uses_u = bool(uses_u)
+        self.uses_x = bool(self.features)
+        params = dict(params or {})
+        self._param_slices: dict[str, slice] = {}
+        values, offset = [], 0
+        for key, value in params.items():
+            arr = np.atleast_1d(np.asarray(value, dtype=float)).ravel()
+            self._param_slices[key] = slice(offset, offset + arr.size)
+            values.append(arr)
+            offset += arr.size
+        self.params = np.concatenate(values) if values else np.zeros(0)
+        self.nphi = sum(f.size for f in self.features)
+        self._feature_slices = []
+        offset = 0
+        for f in self.features:
+            self._feature_slices.append(slice(offset, offset + f.size))
+            offset += f.size
+
+        phi = ca.SX.sym("phi", self.nphi)
+        p = ca.SX.sym("p", self.params.size)
+        u = ca.SX.sym("u", nu if self.uses_u else 0)
+        phi_blocks = {f.name: phi[s] for f, s in zip(self.features, self._feature_slices, strict=True)}
+        p_blocks = {k: p[s] for k, s in self._param_slices.items()}
+        r = ca.vec(ca.SX(expression(phi_blocks, p_blocks, u if self.uses_u else None)))
+        super().__init__(r.numel(), ndx, nu)
+        jac_phi = ca.densify(ca.jacobian(r, phi))
+        jac_u = ca.densify(ca.jacobian(r, u)) if self.uses_u else ca.SX(self.nr, 0)
+        function = ca.Function(name, [phi, p, u], [r, jac_phi, jac_u])
+        self.function = compile_function(function) if compile else function
+        self.compiled = bool(compile)
+
+    def create_data(self) -> SymbolicResidualData:
+        return SymbolicResidualData(self)
+
+    def set_param(self, key: str, value) -> None:
+        """Change a parameter (e.g. the obstacle position predicted at this knot)."""
+        if key not in self._param_slices:
+            raise CostConfigError(f"{self.name}: unknown parameter {key!r}; known: {sorted(self._param_slices)}")
+        s = self._param_slices[key]
+        arr = np.atleast_1d(np.asarray(value, dtype=float)).ravel()
+        if arr.size != s.stop - s.start:
+            raise CostConfigError(f"{self.name}: parameter {key!r} has size {s.stop - s.start}, got {arr.size}")
+        self.params[s] = arr
+
+    def get_param(self, key: str) -> np.ndarray:
+        return self.params[self._param_slices[key]].copy()
+
+    def calc(self, rdata: SymbolicResidualData, x: np.ndarray, u: np.ndarray | None, pin_data: pin.Data | None) -> None:
+        for f, s in zip(self.features, self._feature_slices, strict=True):
+            f.value(pin_data, x, rdata.phi[s])
+        rdata.p[:] = self.params
+        if self.uses_u:
+            rdata.u[:] = u
+        rdata._eval()
+
+    def calc_diff(self, rdata: SymbolicResidualData, x: np.ndarray, u: np.ndarray | None, pin_data: pin.Data | None) -> None:
+        for f, s in zip(self.features, self._feature_slices, strict=True):
+            f.jacobian(pin_data, x, rdata.Phi[s])
+        if self.features:
+            np.dot(rdata.J, rdata.Phi, out=rdata.Rx)
+        if self.uses_u:
+            rdata.Ru[:] = rdata.Ju

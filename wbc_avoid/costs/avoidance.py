@@ -1,0 +1,421 @@
+"""The skin avoidance cost terms of the reference MPC (paper Sec. III-E, Eq. 5-6, Table V).
+
+Four terms, each a :class:`~wbc_avoid.costs.symbolic.SymbolicResidual` over
+:mod:`skin features <wbc_avoid.costs.skin_features>` (the obstacle position
+predicted at the knot is a parameter, set with :func:`set_obstacle`):
+
+``cps_proximity`` (63 entries, quadratic norm)
+    With d_i the site-to-obstacle-surface distance and r = r_max:
+
+    * ``cps_form="paper"`` (Eq. 5): ``c_i = 1 - d_i / r`` for ``d_i <= r``, else 0;
+    * ``cps_form="code"`` (reference task code): ``c_i = 1 - r z_i`` for
+      ``d_i <= r``, else 0, with ``z_i = 1 / max(0.01, d_i)``;
+    * ``sensors="cps_unnormalized"``: the raw reading ``c_i = z_i`` in range, else 0.
+
+``cps_com_offset`` (2, smooth abs p = 0.1), Eq. 6
+    ``c = (d - d_des) (p_com - p_est) / d`` in the xy plane, d = ‖p_com - p_est‖,
+    p_est = Σ w_i p_i / Σ w_i over the CPS sites (xy). Weights ("reading-weighted
+    centroid"): the sensor's own proximity reading, i.e. ``1 - d_i / r`` for
+    the paper form and the capacitance ``z_i`` for the code form and the
+    unnormalized configuration (``1 - r z_i`` is negative). Zero when no sensor
+    is in range. Numerically safe: Σ w is floored at 1e-12 before the division
+    (the result is then switched to 0), d is evaluated as sqrt(Δ·Δ + 1e-18) and
+    the direction as Δ / max(d, 1e-6), so no value or derivative is ever
+    inf/nan, and all are exact for d >= 1e-6 m.
+
+``tof_proximity`` (58 entries, quadratic)
+    ``1 - range_i / r`` when ``0 < range_i < r``, else 0; range_i is the nearest
+    zone depth of sensor i's 8x8 image (:class:`~wbc_avoid.costs.skin_features.ToFRanges`,
+    no hit = r).
+
+``tof_com_offset`` (2, smooth abs p = 0.1)
+    Eq. 6 with p_est the weighted centroid of the estimated hit points
+    ``h_i = p_i + range_i a_i`` (a_i the sensor's viewing axis, its site z-axis),
+    weights ``1 / max(0.1, range_i)`` over the active sensors (0 < range < r).
+    The reference text ("along the weighted mean of active viewing
+    directions") is ambiguous; hit points along the boresight are the
+    "weighted centroid of active sensor detections" of the paper, with the
+    reference's weights.
+
+Weights (Table V; code values in parentheses): CPS proximity 200 (2), CPS CoM
+offset 100 (1), ToF proximity 100 (100), ToF CoM offset 50 (50). With
+``sensors="cps+tof"`` all four terms are used and the CPS terms weigh twice the
+ToF ones: Table V already does so; with ``weights="code"`` the ToF terms get
+half the CPS code weights (1 and 0.5).
+
+Smooth variants (``smooth=True``; the paper's form is the default). Eq. 5 is
+only once differentiable at the range edge (its Gauss-Newton Hessian jumps),
+the raw reading and Eq. 6 jump when a sensor switches on, and ToF ranges jump
+when the obstacle leaves a zone. With ``smooth=True``, with w = smooth_width:
+
+* every proximity entry and every centroid weight is multiplied by the edge
+  gate ``g(s) = S(clip((r - s) / w, 0, 1))``, ``S(t) = 3t² - 2t³`` (C¹, equal
+  to 1 for s <= r - w and 0 for s >= r, s the distance or range): entries are
+  the paper's for s <= r - w and vanish smoothly at the edge;
+* Eq. 6 is multiplied by ``S(clip(W / W_ref, 0, 1))``, W = Σ w_i and W_ref the
+  weight of one sensor at the inner edge r - w of the gate, so the offset
+  grows from zero as the first sensor switches on;
+* the ToF range is replaced by a cone model without zone jumps: the
+  site-to-surface distance ``s_i = ‖p_obs - p_i‖ - R``, multiplied by a
+  field-of-view gate ``S(clip((cos θ_i - cos(fov/2 + β_i)) / tof_fov_width, 0, 1))``
+  (θ_i the angle between the viewing axis and the obstacle centre, β_i the
+  sphere's angular radius asin(R / ‖p_obs - p_i‖)). The hit point is
+  ``p_i + s_i a_i``. It uses the obstacle position parameter ``p_obs`` directly.
+
+The CPS floor ``max(0.01, d)`` of the code form stays a hard max (deep
+contact only).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ..robot import Robot
+from ..sensors.tof import MAX_RANGE
+from . import CostConfigError
+from .cost_sum import CostTerm
+from .features import CenterOfMass, Feature
+from .norms import Norm, NormKind
+from .skin_features import FAR_AWAY, CPSDistances, ObstacleFeature, SiteAxes, SitePositions, SkinKinematics, ToFRanges
+from .symbolic import SymbolicResidual
+
+__all__ = [
+    "SENSOR_SETS",
+    "TERM_NAMES",
+    "AvoidanceConfig",
+    "ObstacleResidual",
+    "avoidance_terms",
+    "set_obstacle",
+]
+
+SENSOR_SETS = ("cps", "tof", "cps+tof", "cps_unnormalized")
+TERM_NAMES = ("cps_proximity", "cps_com_offset", "tof_proximity", "tof_com_offset")
+
+_WEIGHTS = {
+    "paper": {"cps_proximity": 200.0, "cps_com_offset": 100.0, "tof_proximity": 100.0, "tof_com_offset": 50.0},
+    "code": {"cps_proximity": 2.0, "cps_com_offset": 1.0, "tof_proximity": 100.0, "tof_com_offset": 50.0},
+}
+
+_W_FLOOR = 1e-12  # floor of the sum of centroid weights before dividing
+_D_EPS2 = 1e-18  # inside the sqrt of the CoM distance (finite gradient at 0)
+_D_MIN = 1e-6  # floor of the CoM distance in the direction's denominator [m]
+
+
+@dataclass(frozen=True)
+class AvoidanceConfig:
+    """Configuration of the avoidance terms.
+
+    Attributes:
+        sensors: "cps", "tof", "cps+tof" or "cps_unnormalized".
+        sensing_range: r_max [m] (> 0; ToF ranges are capped at 4 m by the hardware).
+        weights: "paper" (Table V) or "code" (the reference task file).
+        cps_form: "paper" (Eq. 5, 1 - d/r) or "code" (1 - r z); ignored for "cps_unnormalized".
+        smooth: use the smooth variants (module docstring); default False = the paper's form.
+        smooth_width: w [m] of the edge gate, in (0, sensing_range]; None = 0.2 sensing_range.
+        d_des: desired CoM-to-obstacle distance of Eq. 6 [m].
+        com_norm_p: parameter p of the smooth-abs norm (id 6) of the CoM offset terms.
+        cps_min_distance: floor of d in the capacitance z = 1 / max(floor, d) [m].
+        tof_weight_floor: floor of the range in the ToF centroid weights 1 / max(floor, range) [m].
+        tof_fov_width: width of the smooth ToF field-of-view gate, in cosine units (smooth only).
+        tof_resolution, tof_fov: ToF zones per side and field of view [rad].
+    """
+
+    sensors: str = "cps"
+    sensing_range: float = 0.25
+    weights: str = "paper"
+    cps_form: str = "paper"
+    smooth: bool = False
+    smooth_width: float | None = None
+    d_des: float = 0.2
+    com_norm_p: float = 0.1
+    cps_min_distance: float = 0.01
+    tof_weight_floor: float = 0.1
+    tof_fov_width: float = 0.1
+    tof_resolution: int = 8
+    tof_fov: float = float(np.deg2rad(45.0))
+
+    def __post_init__(self) -> None:
+        if self.sensors not in SENSOR_SETS:
+            raise CostConfigError(f"AvoidanceConfig: unknown sensor set sensors={self.sensors!r}; known: {SENSOR_SETS}")
+        if self.weights not in _WEIGHTS:
+            raise CostConfigError(f"AvoidanceConfig: unknown weights={self.weights!r}; known: {tuple(_WEIGHTS)}")
+        if self.cps_form not in ("paper", "code"):
+            raise CostConfigError(f"AvoidanceConfig: unknown cps_form={self.cps_form!r}; known: ('paper', 'code')")
+        if not _positive(self.sensing_range):
+            raise CostConfigError(f"AvoidanceConfig: sensing_range must be a positive finite distance in m, got {self.sensing_range!r}")
+        if self.smooth_width is not None and not (_positive(self.smooth_width) and self.smooth_width <= self.sensing_range):
+            raise CostConfigError(
+                f"AvoidanceConfig: smooth_width must be in (0, sensing_range={self.sensing_range}] m, got {self.smooth_width!r}"
+            )
+        for name in ("d_des", "com_norm_p", "cps_min_distance", "tof_weight_floor", "tof_fov_width", "tof_fov"):
+            if not _positive(getattr(self, name)):
+                raise CostConfigError(f"AvoidanceConfig: {name} must be positive and finite, got {getattr(self, name)!r}")
+        if not 0 < self.tof_fov < np.pi:
+            raise CostConfigError(f"AvoidanceConfig: tof_fov must be in (0, pi) rad, got {self.tof_fov!r}")
+        if int(self.tof_resolution) != self.tof_resolution or self.tof_resolution < 1:
+            raise CostConfigError(f"AvoidanceConfig: tof_resolution must be an integer >= 1, got {self.tof_resolution!r}")
+
+    @property
+    def width(self) -> float:
+        """Edge-gate width w [m] of the smooth variants."""
+        return 0.2 * self.sensing_range if self.smooth_width is None else float(self.smooth_width)
+
+    @property
+    def uses_cps(self) -> bool:
+        return self.sensors in ("cps", "cps+tof", "cps_unnormalized")
+
+    @property
+    def uses_tof(self) -> bool:
+        return self.sensors in ("tof", "cps+tof")
+
+    @property
+    def term_names(self) -> tuple[str, ...]:
+        """Names of the terms this configuration uses, in order."""
+        return (TERM_NAMES[:2] if self.uses_cps else ()) + (TERM_NAMES[2:] if self.uses_tof else ())
+
+    def term_weights(self) -> dict[str, float]:
+        """Weight of every term used (Table V or the code's values; CPS = 2 x ToF with both)."""
+        table = dict(_WEIGHTS[self.weights])
+        if self.sensors == "cps+tof":
+            table["tof_proximity"] = 0.5 * table["cps_proximity"]
+            table["tof_com_offset"] = 0.5 * table["cps_com_offset"]
+        return {name: table[name] for name in self.term_names}
+
+
+def _positive(value) -> bool:
+    try:
+        return bool(np.isfinite(value) and value > 0)
+    except TypeError:
+        return False
+
+
+class ObstacleResidual(SymbolicResidual):
+    """A symbolic residual whose features (and optional parameter ``p_obs``) follow the obstacle position.
+
+    Its features must not depend on the velocity (true of the skin features and the CoM).
+    """
+
+    def __init__(self, name, features, expression, params, ndx, nu, *, compile: bool = False) -> None:
+        super().__init__(name, features, expression, params, ndx, nu, compile=compile)
+        if any(f.uses_v for f in self.features):
+            raise CostConfigError(f"{name}: ObstacleResidual features must not depend on the velocity")
+        self._nv = self.features[0].nv
+
+    def set_obstacle(self, p_obs: np.ndarray) -> None:
+        """Set the obstacle centre [m] predicted at this knot on every obstacle feature (and ``p_obs``)."""
+        for f in self.features:
+            if isinstance(f, ObstacleFeature):
+                f.set_obstacle(p_obs)
+        if "p_obs" in self._param_slices:
+            self.set_param("p_obs", p_obs)
+
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        """As :meth:`SymbolicResidual.calc_diff`, multiplying only the Jacobian rows the features wrote.
+
+        Skin features leave the rows of sensors far from the obstacle zero
+        (:meth:`ObstacleFeature.active_rows`), and none of these features
+        depends on v: ``Rx[:, :nv] = J[:, rows] Phi[rows, :nv]`` is the same
+        product as ``J Phi`` at a fraction of the cost.
+        """
+        rows = []
+        for f, s in zip(self.features, self._feature_slices, strict=True):
+            f.jacobian(pin_data, x, rdata.Phi[s])
+            rows.append(s.start + f.active_rows() if isinstance(f, ObstacleFeature) else np.arange(s.start, s.stop))
+        idx = np.concatenate(rows)
+        nv = self._nv
+        rdata.Rx[:, :nv] = rdata.J[:, idx] @ rdata.Phi[idx, :nv]
+
+
+def set_obstacle(terms: Iterable[CostTerm], p_obs: np.ndarray) -> None:
+    """Set the predicted obstacle centre [m] on every avoidance term of a knot (others are skipped)."""
+    for term in terms:
+        res = term.residual
+        if isinstance(res, ObstacleResidual):
+            res.set_obstacle(p_obs)
+
+
+# ---------------------------------------------------------------- expressions
+def _smoothstep(t):
+    t = ca.fmin(ca.fmax(t, 0.0), 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def _edge_gate(s, r: float, w: float):
+    """1 for s <= r - w, 0 for s >= r, C¹ in between."""
+    return _smoothstep((r - s) / w)
+
+
+def _com_offset(weights, points_xy, com, d_des: float, presence_ref: float | None):
+    """Eq. 6 from centroid weights (n), points (n x 2) and the CoM (3); presence_ref=None = the hard switch."""
+    total = ca.sum1(weights)
+    est = ca.mtimes(points_xy.T, weights) / ca.fmax(total, _W_FLOOR)
+    delta = com[:2] - est
+    d = ca.sqrt(ca.dot(delta, delta) + _D_EPS2)
+    c = (d - d_des) * delta / ca.fmax(d, _D_MIN)
+    if presence_ref is None:
+        return ca.if_else(total > 0.0, c, ca.SX.zeros(2))
+    return c * _smoothstep(total / presence_ref)
+
+
+def _rows(block, n: int, cols: int = 3):
+    """(n*cols) stacked vectors -> n x cols matrix."""
+    return ca.reshape(block, cols, n).T
+
+
+def _cps_reading(d, cfg: AvoidanceConfig):
+    """(proximity entries, centroid weights, weight of one sensor at the gate's inner edge)."""
+    r, w = cfg.sensing_range, cfg.width
+    z = 1.0 / ca.fmax(d, cfg.cps_min_distance)
+    if cfg.sensors == "cps_unnormalized":
+        entry, weight, ref = z, z, 1.0 / max(cfg.cps_min_distance, r - w)
+    elif cfg.cps_form == "code":
+        entry, weight, ref = 1.0 - r * z, z, 1.0 / max(cfg.cps_min_distance, r - w)
+    else:
+        entry = 1.0 - d / r
+        weight, ref = entry, w / r
+    if cfg.smooth:
+        gate = _edge_gate(d, r, w)
+        return entry * gate, weight * gate, ref
+    inside = d <= r
+    zero = ca.SX.zeros(d.shape)
+    return ca.if_else(inside, entry, zero), ca.if_else(inside, weight, zero), None
+
+
+def _tof_cone(pos, axes, p_obs, cfg: AvoidanceConfig, radius: float):
+    """Smooth ToF: (surface distance s, gate) per sensor, from positions and axes (n x 3)."""
+    n = pos.shape[0]
+    rel = ca.repmat(p_obs.T, n, 1) - pos  # n x 3
+    dist = ca.sqrt(ca.sum2(rel * rel) + _D_EPS2)
+    s = dist - radius
+    cos_theta = ca.sum2(axes * rel) / ca.fmax(dist, _D_MIN)
+    sin_beta = ca.fmin(radius / ca.fmax(dist, _D_MIN), 1.0)
+    cos_beta = ca.sqrt(ca.fmax(1.0 - sin_beta * sin_beta, 1e-12))
+    half = 0.5 * cfg.tof_fov
+    cos_edge = np.cos(half) * cos_beta - np.sin(half) * sin_beta
+    gate = _edge_gate(s, cfg.sensing_range, cfg.width) * _smoothstep((cos_theta - cos_edge) / cfg.tof_fov_width)
+    return s, gate
+
+
+# ---------------------------------------------------------------- the terms
+def avoidance_terms(
+    robot: Robot,
+    config: AvoidanceConfig | None = None,
+    ndx: int | None = None,
+    nu: int | None = None,
+    obstacle_radius: float = 0.15,
+    compile: bool = False,
+) -> list[CostTerm]:
+    """The avoidance cost terms of one knot (new feature objects: each knot needs its own).
+
+    Args:
+        robot: the robot (its CPS and ToF sites).
+        config: which terms and how; default :class:`AvoidanceConfig()`.
+        ndx, nu: tangent and control sizes of the knot (default 2 nv and nu of the robot).
+        obstacle_radius: R [m] of the obstacle sphere.
+        compile: C-compile the CasADi functions (cached on disk).
+
+    Returns:
+        The terms named in ``config.term_names`` with the weights of
+        ``config.term_weights()``; set the obstacle with :func:`set_obstacle`.
+    """
+    cfg = config or AvoidanceConfig()
+    if not isinstance(cfg, AvoidanceConfig):
+        raise CostConfigError(f"avoidance_terms: config must be an AvoidanceConfig, got {type(cfg).__name__}")
+    ndx = 2 * robot.nv if ndx is None else int(ndx)
+    nu = robot.nu if nu is None else int(nu)
+    radius = float(obstacle_radius)
+    r = cfg.sensing_range
+    weights = cfg.term_weights()
+    com_norm = Norm(NormKind.SMOOTH_ABS, p=cfg.com_norm_p)
+    model = robot.model
+    # one placement/Jacobian reader shared by every skin feature of this knot
+    kin = SkinKinematics(model, list(robot.cps_frame_ids) + list(robot.tof_frame_ids))
+    terms: list[CostTerm] = []
+
+    def make(name: str, features: list[Feature], expression, params: Mapping | None, norm: Norm) -> None:
+        res = ObstacleResidual(name, features, expression, params, ndx, nu, compile=compile)
+        terms.append(CostTerm(name, res, norm, weights[name]))
+
+    if cfg.uses_cps:
+        n = len(robot.cps_sites)
+
+        def cps_prox(phi, p, u):
+            return _cps_reading(phi["d"], cfg)[0]
+
+        make("cps_proximity", [CPSDistances("d", robot, radius, active_range=r, kinematics=kin)], cps_prox, None, Norm(NormKind.QUADRATIC))
+
+        def cps_com(phi, p, u):
+            _, weight, ref = _cps_reading(phi["d"], cfg)
+            points = _rows(phi["p"], n)[:, :2]
+            return _com_offset(weight, points, phi["com"], cfg.d_des, ref)
+
+        feats = [
+            CPSDistances("d", robot, radius, active_range=r, kinematics=kin),
+            SitePositions("p", model, robot.cps_frame_ids, radius, active_range=r, kinematics=kin),
+            CenterOfMass("com", model),
+        ]
+        make("cps_com_offset", feats, cps_com, None, com_norm)
+
+    if cfg.uses_tof:
+        n = len(robot.tof_sites)
+        fid = robot.tof_frame_ids
+        floor = cfg.tof_weight_floor
+        if cfg.smooth:
+            # cone model: positions, axes and the obstacle parameter
+            def tof_read(phi, p):
+                pos, axes = _rows(phi["p"], n), _rows(phi["a"], n)
+                s, gate = _tof_cone(pos, axes, p["p_obs"], cfg, radius)
+                entry = (1.0 - s / r) * gate
+                weight = gate / ca.fmax(s, floor)
+                hits = pos[:, :2] + ca.repmat(s, 1, 2) * axes[:, :2]
+                return entry, weight, hits, 1.0 / max(floor, r - cfg.width)
+
+            def prox_feats():
+                return [
+                    SitePositions("p", model, fid, radius, active_range=r, kinematics=kin),
+                    SiteAxes("a", model, fid, 2, radius, active_range=r, kinematics=kin),
+                ]
+
+            params = {"p_obs": FAR_AWAY}
+        else:
+            tof_range = min(r, MAX_RANGE)
+
+            def tof_read(phi, p):
+                rng = phi["range"]
+                active = (rng > 0.0) * (rng < r)
+                zero = ca.SX.zeros(n)
+                entry = ca.if_else(active, 1.0 - rng / r, zero)
+                weight = ca.if_else(active, 1.0 / ca.fmax(rng, floor), zero)
+                hits = None
+                if "p" in phi:
+                    pos, axes = _rows(phi["p"], n), _rows(phi["a"], n)
+                    hits = pos[:, :2] + ca.repmat(rng, 1, 2) * axes[:, :2]
+                return entry, weight, hits, None
+
+            def prox_feats():
+                return [ToFRanges("range", robot, radius, tof_range, cfg.tof_resolution, cfg.tof_fov, no_hit=r, kinematics=kin)]
+
+            params = None
+
+        def tof_prox(phi, p, u):
+            return tof_read(phi, p)[0]
+
+        make("tof_proximity", prox_feats(), tof_prox, params, Norm(NormKind.QUADRATIC))
+
+        def tof_com(phi, p, u):
+            _, weight, hits, ref = tof_read(phi, p)
+            return _com_offset(weight, hits, phi["com"], cfg.d_des, ref)
+
+        feats = prox_feats()
+        if not cfg.smooth:
+            feats += [
+                SitePositions("p", model, fid, radius, active_range=r, kinematics=kin),
+                SiteAxes("a", model, fid, 2, radius, active_range=r, kinematics=kin),
+            ]
+        feats.append(CenterOfMass("com", model))
+        make("tof_com_offset", feats, tof_com, params, com_norm)
+    return terms

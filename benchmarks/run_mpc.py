@@ -18,6 +18,10 @@ import sys
 import time
 from pathlib import Path
 
+# One BLAS thread per worker process (small matrices; workers already use the cores).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 HERE = Path(__file__).resolve().parent
 
 

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
+import os
 
-from wbc_avoid import Robot, load_h12
+# Small matrices: multi-threaded BLAS only adds contention on a shared machine (and
+# changes timings from run to run). Set before numpy is imported.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from wbc_avoid import Robot, load_h12  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -231,3 +231,15 @@ def test_from_mjpc() -> None:
         Norm.from_mjpc(7, [0.2])
     with pytest.raises(CostConfigError):
         Norm.from_mjpc(4, [])
+
+
+@pytest.mark.parametrize("kind", [K.L22, K.SMOOTH_ABS2])
+def test_radial_norms_do_not_overflow(kind) -> None:
+    """(|r|^q + p^q)^(1/q) - p at |r| = 1e6, q = 4: value ~ |r|, unit gradient, no OverflowError."""
+    norm = Norm(kind, 0.02, 4.0)
+    r = np.array([1e6, -3e5])
+    value, g, H = norm.evaluate(r)
+    expected = np.linalg.norm(r) - 0.02 if kind == K.L22 else np.abs(r).sum() - 2 * 0.02
+    assert value == pytest.approx(expected, rel=1e-9)
+    assert np.all(np.isfinite(g)) and np.all(np.isfinite(H))
+    assert np.linalg.norm(g) == pytest.approx(1.0 if kind == K.L22 else np.sqrt(2.0), rel=1e-6)

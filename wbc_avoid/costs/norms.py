@@ -215,22 +215,43 @@ def _set_diag(H: np.ndarray, diag: float | np.ndarray) -> None:
     H.flat[:: H.shape[0] + 1] = diag
 
 
+def _root_sum(a, p: float, q: float):
+    """T = (a^q + p^q)^(1/q) for a >= 0 without overflow (scalar or array)."""
+    a = np.asarray(a, dtype=float)
+    big = a > p
+    with np.errstate(divide="ignore", over="ignore"):
+        small_form = p * np.exp(np.log1p((np.minimum(a, p) / p) ** q) / q)
+        big_form = a * np.exp(np.log1p((p / np.where(big, a, 1.0)) ** q) / q)
+    return np.where(big, big_form, small_form)
+
+
+def _radial_value(a, p: float, q: float):
+    """(a^q + p^q)^(1/q) - p, exact near 0 (expm1) and without overflow for a >> p."""
+    a = np.asarray(a, dtype=float)
+    big = a > p
+    with np.errstate(divide="ignore", over="ignore"):
+        small_form = p * np.expm1(np.log1p((np.minimum(a, p) / p) ** q) / q)
+        big_form = a * np.exp(np.log1p((p / np.where(big, a, 1.0)) ** q) / q) - p
+    return np.where(big, big_form, small_form)
+
+
 def _l22(r: np.ndarray, p: float, q: float, g: np.ndarray | None, H: np.ndarray | None) -> float:
-    # Radial function phi(s) = (s^q + p^q)^(1/q) - p of s = |r|. With t = s^q + p^q:
-    # g = t^(1/q-1) s^(q-1) u, H = a I + b u u', u = r/s,
-    # a = t^(1/q-1) s^(q-2), b = t^(1/q-2) ((q-2) p^q s^(q-2) - s^(2q-2)).
+    # Radial function phi(s) = (s^q + p^q)^(1/q) - p of s = |r|. With T = (s^q + p^q)^(1/q):
+    # g = (s/T)^(q-1) u, H = a I + b u u', u = r/s,
+    # a = (s/T)^(q-2) / T, b = ((q-2) (p/T)^q (s/T)^(q-2) - (s/T)^(2q-2)) / T.
+    # Every ratio is <= 1, so nothing overflows for large |r|.
     s = float(np.linalg.norm(r))
-    value = p * math.expm1(math.log1p((s / p) ** q) / q)
+    value = float(_radial_value(s, p, q))
     if g is None:
         return value
     n = r.shape[0]
     u = r / s if s > 0.0 else np.zeros(n)
-    t = s**q + p**q
-    np.multiply(t ** (1.0 / q - 1.0) * s ** (q - 1.0), u, out=g)
+    big_t = float(_root_sum(s, p, q))
+    np.multiply((s / big_t) ** (q - 1.0), u, out=g)
     sh = max(s, SINGULAR_HESSIAN_FLOOR) if q < 2.0 else s
-    th = sh**q + p**q
-    a = th ** (1.0 / q - 1.0) * sh ** (q - 2.0)
-    b = th ** (1.0 / q - 2.0) * ((q - 2.0) * p**q * sh ** (q - 2.0) - sh ** (2.0 * q - 2.0))
+    th = float(_root_sum(sh, p, q))
+    a = (sh / th) ** (q - 2.0) / th
+    b = ((q - 2.0) * (p / th) ** q * (sh / th) ** (q - 2.0) - (sh / th) ** (2.0 * q - 2.0)) / th
     np.multiply.outer(u, u, out=H)
     H *= b
     H.flat[:: n + 1] += a
@@ -251,19 +272,17 @@ def _power(r: np.ndarray, p: float, g: np.ndarray | None, H: np.ndarray | None) 
 
 
 def _smooth_abs2(r: np.ndarray, p: float, q: float, g: np.ndarray | None, H: np.ndarray | None) -> float:
-    # Per entry phi(a) = (a^q + p^q)^(1/q) - p, a = |r_i|:
-    # phi' = t^(1/q-1) a^(q-1), phi'' = (q-1) p^q a^(q-2) t^(1/q-2), t = a^q + p^q.
+    # Per entry phi(a) = (a^q + p^q)^(1/q) - p, a = |r_i|, T = (a^q + p^q)^(1/q):
+    # phi' = (a/T)^(q-1), phi'' = (q-1) (p/T)^q (a/T)^(q-2) / T (ratios <= 1: no overflow).
     a = np.abs(r)
-    value = float(np.sum(p * np.expm1(np.log1p((a / p) ** q) / q)))
+    value = float(np.sum(_radial_value(a, p, q)))
     if g is None:
         return value
-    nz = a > 0.0
-    g.fill(0.0)
-    t = a[nz] ** q + p**q
-    g[nz] = t ** (1.0 / q - 1.0) * a[nz] ** (q - 1.0) * np.sign(r[nz])
+    big_t = _root_sum(a, p, q)
+    np.multiply((a / big_t) ** (q - 1.0), np.sign(r), out=g)
     ah = np.maximum(a, SINGULAR_HESSIAN_FLOOR) if q < 2.0 else a
-    th = ah**q + p**q
-    _set_diag(H, (q - 1.0) * p**q * ah ** (q - 2.0) * th ** (1.0 / q - 2.0))
+    th = _root_sum(ah, p, q)
+    _set_diag(H, (q - 1.0) * (p / th) ** q * (ah / th) ** (q - 2.0) / th)
     return value
 
 

@@ -1,0 +1,233 @@
+"""AvoidMPC: the paper's standing + avoidance MPC, solved in receding horizon.
+
+Every knot of the horizon is an :class:`~wbc_avoid.dynamics.IntegratedActionModel`
+(two 6D foot contacts, the PD position loop of the simulator treated
+implicitly, semi-implicit Euler over ``dt``) with the standing terms of Table V
+and the avoidance terms of the configured sensor set. The controls are the 21
+joint position targets of the PD actuators.
+
+Between replans (``replan_rate``, default 50 Hz) the controller applies the
+last plan's feed-forward plus feedback, ``u = u_ff[k] + K[k] (x ⊖ x_plan[k])``
+with k the knot at the elapsed time. Replans warm-start from the previous
+solution shifted by the elapsed knots. The obstacle reaches the costs only
+through an :class:`ObstacleModel` (default: ballistic prediction from the
+observed position and velocity, as the reference planner simulates the obstacle
+body) and through the configured sensors and range.
+
+The controller never emits NaN or Inf: on a solver failure it keeps the last
+good plan, or holds ``home`` if there is none, and counts the failure in
+:meth:`AvoidMPC.stats`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from .costs import CostSum
+from .costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle
+from .costs.standing import standing_terms
+from .dynamics import IntegratedActionModel
+from .errors import InvalidInputError, SolverError
+from .launcher import GRAVITY
+from .robot import Robot
+from .sim import Observation
+from .solvers import ShootingProblem, SolverBoxFDDP, SolverFDDP
+
+__all__ = ["AvoidMPC", "BallisticObstacle", "MPCStats", "ObstacleModel"]
+
+
+class ObstacleModel(Protocol):
+    """Predicts the obstacle centre [m] at given times [s] after the observation."""
+
+    def predict(self, observation: Observation, times: np.ndarray) -> np.ndarray: ...
+
+
+class BallisticObstacle:
+    """Free flight under gravity from the observed position and velocity (no bounce)."""
+
+    def predict(self, observation: Observation, times: np.ndarray) -> np.ndarray:
+        t = np.asarray(times, dtype=float)[:, None]
+        return observation.obstacle_position + observation.obstacle_velocity * t + 0.5 * GRAVITY * t * t
+
+
+@dataclass
+class MPCStats:
+    """Counters of one episode: replans, solver iterations, failures, time spent solving [s]."""
+
+    replans: int = 0
+    iterations: int = 0
+    failures: int = 0
+    solve_time: float = 0.0
+    max_solve_time: float = 0.0
+    last_error: str = ""
+    costs: list[float] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {
+            "replans": self.replans,
+            "iterations": self.iterations,
+            "failures": self.failures,
+            "solve_time": round(self.solve_time, 6),
+            "max_solve_time": round(self.max_solve_time, 6),
+            "mean_iterations": round(self.iterations / self.replans, 3) if self.replans else 0.0,
+            "last_error": self.last_error,
+        }
+
+
+SENSOR_SETS = ("cps", "tof", "cps+tof", "cps_unnormalized")
+
+
+class AvoidMPC:
+    """Receding-horizon whole-body MPC for obstacle avoidance.
+
+    Args:
+        robot: the robot (:func:`wbc_avoid.load_h12`).
+        sensors: "cps", "tof", "cps+tof" or "cps_unnormalized".
+        sensing_range: r_max [m] of the avoidance costs.
+        horizon: [s]; knots = round(horizon / dt).
+        dt: knot duration [s].
+        replan_rate: [Hz]; between replans u_ff + K dx is applied.
+        max_iter: solver iterations per replan.
+        time_budget: wall-clock seconds per replan (None: no budget).
+        weights: "paper" (Table V) or "code" (the reference task file).
+        bounded: keep the position targets inside the joint ranges (box-FDDP).
+        obstacle_model: predictor of the obstacle (default ballistic).
+        smooth: smooth variants of the avoidance terms.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        sensors: str = "cps",
+        sensing_range: float = 0.25,
+        horizon: float = 1.0,
+        dt: float = 0.015,
+        replan_rate: float = 50.0,
+        max_iter: int = 1,
+        time_budget: float | None = None,
+        weights: str = "paper",
+        bounded: bool = True,
+        obstacle_model: ObstacleModel | None = None,
+        smooth: bool = False,
+    ) -> None:
+        if sensors not in SENSOR_SETS:
+            raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
+        if not np.isfinite(sensing_range) or sensing_range <= 0:
+            raise InvalidInputError(f"sensing_range must be a positive distance in m, got {sensing_range}")
+        for name, value in (("horizon", horizon), ("dt", dt), ("replan_rate", replan_rate)):
+            if not np.isfinite(value) or value <= 0:
+                raise InvalidInputError(f"{name} must be positive, got {value}")
+        if max_iter < 1:
+            raise InvalidInputError(f"max_iter must be >= 1, got {max_iter}")
+        self.robot = robot
+        self.sensors, self.sensing_range = sensors, float(sensing_range)
+        self.dt, self.T = float(dt), int(round(horizon / dt))
+        if self.T < 1:
+            raise InvalidInputError(f"horizon {horizon} s is shorter than one knot of {dt} s")
+        self.replan_period = 1.0 / replan_rate
+        self.max_iter, self.time_budget = int(max_iter), time_budget
+        self.obstacle_model = obstacle_model or BallisticObstacle()
+        self.config = AvoidanceConfig(sensors=sensors, sensing_range=sensing_range, weights=weights, smooth=smooth)
+        self.weights = weights
+
+        knots = [self._knot(terminal=False) for _ in range(self.T)] + [self._knot(terminal=True)]
+        self.running = [model for model, _ in knots[:-1]]
+        self.terminal = knots[-1][0]
+        self.avoidance = [terms for _, terms in knots]  # per knot, for the obstacle prediction
+        x0 = np.r_[robot.q_home, np.zeros(robot.nv)]
+        self.problem = ShootingProblem(x0, self.running, self.terminal)
+        self.solver = (SolverBoxFDDP if bounded else SolverFDDP)(self.problem)
+        self.state = self.terminal.state
+        self.knot_times = np.arange(self.T + 1) * self.dt
+        self.u_home = np.array(robot.u_home)
+        self.stats_ = MPCStats()
+        self._plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._plan_time = 0.0
+        self._next_replan = 0.0
+
+    # ------------------------------------------------------------------ building
+    def _knot(self, terminal: bool) -> tuple[IntegratedActionModel, list]:
+        model = IntegratedActionModel.from_robot(self.robot, dt=self.dt, actuation="pd")
+        ndx, nu = model.state.ndx, model.nu
+        costs = CostSum(model.state, nu, terminal=terminal)
+        for term in standing_terms(self.robot, ndx, nu, weights=self.weights):
+            if terminal and term.residual.uses_u:
+                continue
+            costs.add(term)
+        avoid = avoidance_terms(self.robot, self.config, ndx, nu)
+        for term in avoid:
+            costs.add(term)
+        model.costs = costs
+        return model, avoid
+
+    # ------------------------------------------------------------------ control
+    def reset(self, observation: Observation) -> None:
+        """Start an episode at the observed state: a first plan from a cold start (home targets)."""
+        self.stats_ = MPCStats()
+        self._plan = None
+        x = np.r_[observation.q, observation.v]
+        self.problem.set_x0(x)
+        self.problem.xs[:] = x
+        self.problem.us[:] = self.u_home
+        self._next_replan = observation.time
+        self._plan_time = observation.time
+
+    def act(self, observation: Observation) -> np.ndarray:
+        """21 joint position targets [rad] for the PD actuators at this control tick."""
+        x = np.r_[observation.q, observation.v]
+        if not np.all(np.isfinite(x)):
+            raise InvalidInputError("observation holds non-finite state values")
+        if observation.time + 1e-12 >= self._next_replan:
+            self._replan(observation, x)
+            self._next_replan += self.replan_period
+        return self._control(observation.time, x)
+
+    def _replan(self, observation: Observation, x: np.ndarray) -> None:
+        if self._plan is not None:
+            shift = int(round((observation.time - self._plan_time) / self.dt))
+            if shift > 0:
+                self.problem.shift(min(shift, self.T))
+        self.problem.set_x0(x)
+        obstacle = self.obstacle_model.predict(observation, self.knot_times)
+        for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
+            set_obstacle(terms, p_obs)
+        start = time.perf_counter()
+        try:
+            solution = self.solver.solve(max_iter=self.max_iter, time_budget=self.time_budget)
+            if not (np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))):
+                raise SolverError("non-finite plan")
+        except SolverError as exc:
+            self.stats_.failures += 1
+            self.stats_.last_error = str(exc)[:200]
+            # Restart the next replan from home targets; keep applying the last good plan meanwhile.
+            self.problem.xs[:] = x
+            self.problem.us[:] = self.u_home
+            return
+        finally:
+            elapsed = time.perf_counter() - start
+            self.stats_.solve_time += elapsed
+            self.stats_.max_solve_time = max(self.stats_.max_solve_time, elapsed)
+        self.stats_.replans += 1
+        self.stats_.iterations += solution.iterations
+        self.stats_.costs.append(solution.cost)
+        self._plan = (solution.xs.copy(), solution.us.copy(), solution.K.copy())
+        self._plan_time = observation.time
+
+    def _control(self, t: float, x: np.ndarray) -> np.ndarray:
+        if self._plan is None:
+            return self.u_home.copy()
+        xs, us, K = self._plan
+        k = min(int((t - self._plan_time) / self.dt + 1e-9), self.T - 1)
+        u = us[k] + K[k] @ self.state.diff(xs[k], x)
+        if not np.all(np.isfinite(u)):
+            self.stats_.failures += 1
+            return self.u_home.copy()
+        return u
+
+    def stats(self) -> dict:
+        """Solver statistics of the episode so far."""
+        return self.stats_.as_dict()

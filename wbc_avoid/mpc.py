@@ -61,6 +61,7 @@ class MPCStats:
     replans: int = 0
     iterations: int = 0
     failures: int = 0
+    saturated: int = 0
     solve_time: float = 0.0
     max_solve_time: float = 0.0
     last_error: str = ""
@@ -71,6 +72,7 @@ class MPCStats:
             "replans": self.replans,
             "iterations": self.iterations,
             "failures": self.failures,
+            "saturated": self.saturated,
             "solve_time": round(self.solve_time, 6),
             "max_solve_time": round(self.max_solve_time, 6),
             "mean_iterations": round(self.iterations / self.replans, 3) if self.replans else 0.0,
@@ -144,8 +146,13 @@ class AvoidMPC:
         self.state = self.terminal.state
         self.knot_times = np.arange(self.T + 1) * self.dt
         self.u_home = np.array(robot.u_home)
+        act = self.running[0].actuation
+        self._kp, self._kd, self._effort = np.array(act.kp), np.array(act.kd), np.array(robot.effort_limit)
+        self._joint_lb = np.array(self.problem.u_lb[0])
+        self._joint_ub = np.array(self.problem.u_ub[0])
+        self.bounded = bounded
         self.stats_ = MPCStats()
-        self._plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._plan: tuple[np.ndarray, ...] | None = None
         self._plan_time = 0.0
         self._next_replan = 0.0
 
@@ -192,6 +199,8 @@ class AvoidMPC:
             if shift > 0:
                 self.problem.shift(min(shift, self.T))
         self.problem.set_x0(x)
+        if self.bounded:
+            self._effort_bounds()
         obstacle = self.obstacle_model.predict(observation, self.knot_times)
         for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
             set_obstacle(terms, p_obs)
@@ -214,18 +223,40 @@ class AvoidMPC:
         self.stats_.replans += 1
         self.stats_.iterations += solution.iterations
         self.stats_.costs.append(solution.cost)
-        self._plan = (solution.xs.copy(), solution.us.copy(), solution.K.copy())
+        self._plan = (solution.xs.copy(), solution.us.copy(), solution.K.copy(), self.problem.u_lb.copy(), self.problem.u_ub.copy())
         self._plan_time = observation.time
+
+    def _effort_bounds(self) -> None:
+        """Targets whose PD torque stays within the effort limits along the warm start.
+
+        The simulator saturates tau = Kp (u - q) - Kd v at the effort limits; the smooth
+        model does not. Bounding u to q + (Kd v +- tau_max) / Kp at each knot's warm-start
+        state (intersected with the joint ranges) keeps plans inside what the actuators deliver.
+        """
+        nq = self.robot.nq
+        q = self.problem.xs[:-1, 7:nq]
+        v = self.problem.xs[:-1, nq + 6 :]
+        centre = q + self._kd * v / self._kp
+        half = self._effort / self._kp
+        lb = np.maximum(self._joint_lb, centre - half)
+        ub = np.minimum(self._joint_ub, centre + half)
+        self.problem.u_lb[:] = np.minimum(lb, ub)
+        self.problem.u_ub[:] = np.maximum(lb, ub)
 
     def _control(self, t: float, x: np.ndarray) -> np.ndarray:
         if self._plan is None:
             return self.u_home.copy()
-        xs, us, K = self._plan
+        xs, us, K, lb, ub = self._plan
         k = min(int((t - self._plan_time) / self.dt + 1e-9), self.T - 1)
         u = us[k] + K[k] @ self.state.diff(xs[k], x)
         if not np.all(np.isfinite(u)):
             self.stats_.failures += 1
             return self.u_home.copy()
+        if self.bounded:
+            # The plan's bounds (joint ranges, effort limits); saturations are counted, not hidden.
+            clipped = np.clip(u, lb[k], ub[k])
+            self.stats_.saturated += int(np.count_nonzero(clipped != u))
+            u = clipped
         return u
 
     def stats(self) -> dict:

@@ -6,8 +6,8 @@
 
 Results are appended per episode to OUT/results.csv (an interrupted run resumes);
 OUT/summary.md holds the success table beside the paper's figures, OUT/*.png the
-plots. Until AvoidMPC lands (issue 5) the ``mpc`` controller is unavailable and
-the run falls back to ``hold`` (the PD loop at home), saying so.
+plots. The default controller is ``hold`` (the PD loop at home) until AvoidMPC
+is fast enough for the default run (issue 5); ``--controller mpc`` evaluates it.
 """
 
 from __future__ import annotations
@@ -37,7 +37,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--limit", type=int, default=None, help="only the first N trajectories")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
     p.add_argument("--out", type=Path, default=Path("results") / "run_mpc", help="output folder")
-    p.add_argument("--controller", choices=CONTROLLERS, default="mpc")
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default="hold",
+        help="hold: the PD loop at home (default until AvoidMPC is fast enough, issue 5); mpc: AvoidMPC",
+    )
     p.add_argument("--duration", type=float, default=3.0, help="episode length [s]")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -59,7 +64,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import wbc_avoid
-    from wbc_avoid.evaluation import make_controller, run_grid
+    from wbc_avoid.evaluation import make_controller, run_grid, validate_cell
     from wbc_avoid.launcher import load_trajectories, sample_trajectories, save_trajectories
     from wbc_avoid.report import summarize, summary_markdown, write_figures
     from wbc_avoid.sim import EpisodeConfig
@@ -74,13 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.limit:
         trajectories = trajectories[: args.limit]
     controller = args.controller
-    if controller == "mpc" and not hasattr(wbc_avoid, "AvoidMPC"):
-        print("AvoidMPC is not built yet (issue 5): evaluating the 'hold' controller (PD loop at home) instead.")
-        controller = "hold"
+    if controller == "hold":
+        print("Evaluating 'hold' (PD loop at home). AvoidMPC runs at ~0.02x real time so far: use --controller mpc for it.")
     # Validate every grid cell's controller before any simulation starts.
     for config in args.config:
         for rng in args.ranges:
-            make_controller(robot, controller, config, rng)
+            validate_cell(controller, config, rng)
     episode = EpisodeConfig(duration=args.duration)
     n = len(args.config) * len(args.ranges) * len(trajectories)
     grid = f"{len(args.config)} config(s) x {len(args.ranges)} range(s) x {len(trajectories)} trajectories"

@@ -237,14 +237,25 @@ class _Progress:
 CONTROLLERS = ("mpc", "hold")
 
 
+def validate_cell(controller: str, config: str, sensing_range: float) -> None:
+    """Raise InvalidInputError for a grid cell that cannot run (checked before any simulation)."""
+    if controller not in CONTROLLERS:
+        raise InvalidInputError(f"unknown controller {controller!r}; choose from {CONTROLLERS}")
+    if config not in SENSOR_CONFIGS:
+        raise InvalidInputError(f"unknown sensor configuration {config!r}; choose from {SENSOR_CONFIGS}")
+    if not np.isfinite(sensing_range) or sensing_range <= 0:
+        raise InvalidInputError(f"sensing range must be a positive distance in m, got {sensing_range}")
+
+
 def make_controller(robot: Robot, controller: str, config: str, sensing_range: float) -> Controller:
     """Controller of a grid cell: ``hold`` (PD loop at home) or ``mpc`` (AvoidMPC with the sensor set and range)."""
     from .sim import HoldHome
 
+    validate_cell(controller, config, sensing_range)
     if controller == "hold":
         return HoldHome(robot)
     if controller == "mpc":
-        from . import AvoidMPC  # type: ignore[attr-defined]
+        from .mpc import AvoidMPC
 
         return AvoidMPC(robot, sensors=config, sensing_range=sensing_range)
-    raise InvalidInputError(f"unknown controller {controller!r}; choose from {CONTROLLERS}")
+    raise AssertionError("unreachable: validate_cell checked the controller")

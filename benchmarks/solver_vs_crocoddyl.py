@@ -2,10 +2,12 @@
 
 The OCP (both sides built from the same numbers): the H12 with torque actuation,
 two 6D foot contacts (LOCAL, no Baumgarte), knots of 0.015 s, semi-implicit
-Euler, quadratic costs (running costs integrated over dt, as Crocoddyl's Euler knots do): state regularisation to x0, control regularisation,
+Euler, quadratic costs (running costs integrated over dt, as Crocoddyl's Euler knots do):
+state regularisation to x0, control regularisation,
 CoM target 5 cm sideways, torso frame 10 cm down (running and terminal).
 Both solvers start from the same warm start (x0 repeated, Crocoddyl's
-quasi-static torques) with the same stopping threshold, one thread each.
+quasi-static torques) with the same stopping threshold, one thread each
+(Crocoddyl's ShootingProblem.nthreads is set to 1; ``--croc-threads`` changes it).
 
 Needs Crocoddyl and a Pinocchio it was built against (crocoddyl 3.2.1 wheel:
 ``pip install pin==4.0.0 crocoddyl==3.2.1``); the script checks the versions.
@@ -139,10 +141,37 @@ def check_versions() -> None:
         )
 
 
-def run(T: int, robot: wbc_avoid.Robot, ocp: StandingOCP, max_iter: int, th_stop: float) -> dict:
+def _median_ms(f, reps: int) -> float:
+    f()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def crocoddyl_split(solver, reps: int = 10) -> dict:
+    """Crocoddyl's phases timed separately at its final iterate (medians of ``reps`` calls)."""
+    problem = solver.problem
+    xs, us = [np.array(x) for x in solver.xs], [np.array(u) for u in solver.us]
+    solver.setCandidate(xs, us, False)
+    problem.calc(xs, us)
+    problem.calcDiff(xs, us)
+    return {
+        "calc_diff": _median_ms(lambda: problem.calcDiff(xs, us), reps),
+        "backward": _median_ms(solver.backwardPass, reps),
+        "forward_trial": _median_ms(lambda: solver.tryStep(0.5), reps),
+    }
+
+
+def run(T: int, robot: wbc_avoid.Robot, ocp: StandingOCP, max_iter: int, th_stop: float, croc_threads: int = 1) -> dict:
     import crocoddyl
 
     croc_problem = build_crocoddyl(robot, ocp, T)
+    # Crocoddyl's ShootingProblem parallelises calc/calcDiff over the knots with OpenMP
+    # (its default nthreads is the number of cores); ours is single-threaded.
+    croc_problem.nthreads = croc_threads
     x0 = croc_problem.x0
     init_xs = [x0.copy() for _ in range(T + 1)]
     # Copy at once: the binding returns references into a temporary vector.
@@ -163,11 +192,25 @@ def run(T: int, robot: wbc_avoid.Robot, ocp: StandingOCP, max_iter: int, th_stop
     t0 = time.perf_counter()
     solver.solve(init_xs, init_us, max_iter, False)
     croc_times = np.diff(np.r_[t0, stamps])
-    croc = {"iterations": int(solver.iter) + 1, "cost": float(solver.cost), "ms_per_iter": 1e3 * float(np.median(croc_times))}
+    croc = {
+        "iterations": int(solver.iter) + 1,
+        "cost": float(solver.cost),
+        "ms_per_iter": 1e3 * float(np.median(croc_times)),
+        "threads": int(croc_problem.nthreads),
+    }
+    croc["split_ms"] = crocoddyl_split(solver)
 
     # Ours
     problem = build_ours(robot, ocp, T)
     ours_solver = SolverFDDP(problem, th_stop=th_stop, stop_criterion="gradient")  # Crocoddyl's criterion
+    trials = [0]
+    forward_pass = ours_solver.forward_pass
+
+    def counted_forward_pass(alpha: float):
+        trials[0] += 1
+        return forward_pass(alpha)
+
+    ours_solver.forward_pass = counted_forward_pass  # line-search trials per iteration
     sol = ours_solver.solve(np.array(init_xs), np.array(init_us), max_iter=max_iter)
     durations = np.array([h.duration for h in sol.history])
     ours = {
@@ -180,6 +223,7 @@ def run(T: int, robot: wbc_avoid.Robot, ocp: StandingOCP, max_iter: int, th_stop
             "backward": 1e3 * sol.time_backward / sol.iterations,
             "forward": 1e3 * sol.time_forward / sol.iterations,
         },
+        "trials_per_iter": trials[0] / max(sol.iterations, 1),
     }
     rel = abs(ours["cost"] - croc["cost"]) / abs(croc["cost"])
     return {"T": T, "ours": ours, "crocoddyl": croc, "ratio": ours["ms_per_iter"] / croc["ms_per_iter"], "cost_rel_diff": rel}
@@ -192,16 +236,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--th-stop", type=float, default=1e-9)
     parser.add_argument("--repeats", type=int, default=1, help="solve each horizon this many times; medians over all")
     parser.add_argument("--json", type=str, default=None)
+    parser.add_argument(
+        "--croc-threads",
+        type=int,
+        default=1,
+        help="Crocoddyl's ShootingProblem.nthreads (default 1: one thread each, as ours; Crocoddyl's own default is the core count)",
+    )
     args = parser.parse_args(argv)
     check_versions()
     robot = wbc_avoid.load_h12()
     ocp = StandingOCP()
     results = []
-    print(
-        f"{'T':>4} {'ours ms/it':>11} {'croc ms/it':>11} {'ratio':>6} {'iters ours/croc':>16} {'cost ours':>14} {'cost croc':>14} {'rel diff':>9}"
-    )
+    header = f"{'T':>4} {'ours ms/it':>11} {'croc ms/it':>11} {'ratio':>6} {'iters ours/croc':>16}"
+    print(header + f" {'cost ours':>14} {'cost croc':>14} {'rel diff':>9}")
     for T in args.horizons:
-        runs = [run(T, robot, ocp, args.max_iter, args.th_stop) for _ in range(args.repeats)]
+        runs = [run(T, robot, ocp, args.max_iter, args.th_stop, args.croc_threads) for _ in range(args.repeats)]
         r = runs[0]
         r["ours"]["ms_per_iter"] = float(np.median([x["ours"]["ms_per_iter"] for x in runs]))
         r["crocoddyl"]["ms_per_iter"] = float(np.median([x["crocoddyl"]["ms_per_iter"] for x in runs]))
@@ -214,7 +263,14 @@ def main(argv: list[str] | None = None) -> int:
         )
         split = r["ours"]["split_ms"]
         print(
-            f"      ours per iteration: calc_diff {split['calc_diff']:.2f} ms, backward {split['backward']:.2f} ms, forward {split['forward']:.2f} ms"
+            f"      ours per iteration: calc_diff {split['calc_diff']:.2f} ms, backward {split['backward']:.2f} ms, "
+            f"forward {split['forward']:.2f} ms "
+            f"({r['ours']['trials_per_iter']:.2f} line-search trials per iteration)"
+        )
+        cs = r["crocoddyl"]["split_ms"]
+        print(
+            f"      crocoddyl ({r['crocoddyl']['threads']} thread(s)) at its solution: calcDiff {cs['calc_diff']:.2f} ms, "
+            f"backwardPass {cs['backward']:.2f} ms, one tryStep {cs['forward_trial']:.2f} ms"
         )
     if len(results) > 1:
         per_knot = [r["ours"]["ms_per_iter"] / r["T"] for r in results]

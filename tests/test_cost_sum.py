@@ -326,3 +326,62 @@ def test_configuration_errors(h12, state) -> None:
         costs.calc(cdata, x[:-1], u, kinematics(model, x))
     with pytest.raises(InvalidInputError):
         costs.calc(cdata, x, u[:-1], kinematics(model, x))
+
+
+class _DenseState(StateResidual):
+    def calc_diff(self, rdata, x, u, pin_data) -> None:  # same Jacobian, through the dense path
+        super().calc_diff(rdata, x, u, pin_data)
+
+
+class _DenseCoM(CoMPositionResidual):
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        super().calc_diff(rdata, x, u, pin_data)
+
+
+class _DenseFrame(FrameTranslationResidual):
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        super().calc_diff(rdata, x, u, pin_data)
+
+
+class _DenseControl(ControlResidual):
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        super().calc_diff(rdata, x, u, pin_data)
+
+
+@pytest.mark.parametrize("terminal", (False, True))
+def test_quadratic_fast_paths_match_the_dense_path(h12, state, terminal: bool) -> None:
+    """The structured quadratic paths (state, control, q-only residuals) give the dense path's numbers."""
+    model, nu = h12.model, h12.nu
+    x, u = sample(h12, 7)
+    x_ref, _ = sample(h12, 8)
+    data = kinematics(model, x)
+    fid = h12.frame_id("torso_link")
+    quad = Norm(K.QUADRATIC)
+
+    def build(dense: bool) -> CostSum:
+        st, com, fr, ctl = (
+            (_DenseState, _DenseCoM, _DenseFrame, _DenseControl)
+            if dense
+            else (StateResidual, CoMPositionResidual, FrameTranslationResidual, ControlResidual)
+        )
+        costs = CostSum(state, nu, terminal=terminal)
+        costs.add(CostTerm("state", st(state, x_ref, nu), quad, 0.3))
+        if not terminal:
+            costs.add(CostTerm("control", ctl(nu, h12.u_home, ndx=state.ndx), quad, 0.01))
+        costs.add(CostTerm("com", com(model, np.array([0.0, 0.1, 0.9]), nu), quad, 50.0))
+        costs.add(CostTerm("torso", fr(model, fid, np.array([0.1, 0.0, 1.0]), nu), quad, 20.0))
+        costs.add(CostTerm("smooth", com(model, np.zeros(3), nu), Norm(K.SMOOTH_ABS, 0.1), 2.0))
+        return costs
+
+    uu = None if terminal else u
+    out = []
+    for dense in (False, True):
+        costs = build(dense)
+        cdata = costs.create_data()
+        costs.calc(cdata, x, uu, data)
+        costs.calc_diff(cdata, x, uu, data)
+        out.append((cdata.cost, cdata.Lx.copy(), cdata.Lu.copy(), cdata.Lxx.copy(), cdata.Lxu.copy(), cdata.Luu.copy()))
+    (c0, *fast), (c1, *dense) = out
+    assert c0 == pytest.approx(c1, rel=1e-14)
+    for a, b in zip(fast, dense, strict=True):
+        assert rel_err(a, b) <= 1e-12

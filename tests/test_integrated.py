@@ -279,3 +279,34 @@ def test_control_bounds_follow_the_actuation(h12):
     tq = IntegratedActionModel.from_robot(h12, actuation="torque")
     np.testing.assert_allclose(tq.u_ub, h12.effort_limit)
     assert pd_model.dt == 0.015 and pd_model.nu == 21
+
+
+@pytest.mark.parametrize("actuation", ("pd", "torque"))
+def test_structured_step_derivatives_match_the_general_path(h12, actuation):
+    """The free-flyer block shortcut for Fx/Fu and the binding into a problem's stacked buffers
+    give the numbers of the general path on a stand-alone data."""
+    from wbc_avoid.solvers import ShootingProblem
+
+    am = IntegratedActionModel.from_robot(h12, actuation=actuation)
+    assert am._nbase == 6
+    rng = np.random.default_rng(11)
+    q, v = random_state(h12, rng)
+    x, u = np.r_[q, v], h12.u_home + 0.1 * rng.normal(size=h12.nu)
+    fast = am.create_data()
+    am.calc(fast, x, u)
+    am.calc_diff(fast, x, u)
+    am._nbase = None  # general dense path
+    try:
+        ref = am.create_data()
+        am.calc(ref, x, u)
+        am.calc_diff(ref, x, u)
+    finally:
+        am._nbase = 6
+    np.testing.assert_allclose(fast.Fx, ref.Fx, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fast.Fu, ref.Fu, rtol=1e-12, atol=1e-12)
+    problem = ShootingProblem(x, [am, am], am)
+    problem.calc_diff(np.array([x, x, x]), np.array([u, u]))
+    d = problem.running_datas[1]
+    for name in ("Fx", "Fu", "Lx", "Lu", "Lxx", "Lxu", "Luu"):
+        np.testing.assert_allclose(getattr(problem, name)[1], getattr(fast, name), rtol=1e-12, atol=1e-12)
+        assert np.shares_memory(getattr(problem, name)[1], getattr(d, name))  # bound, not copied

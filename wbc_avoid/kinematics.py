@@ -16,12 +16,12 @@ import pinocchio as pin
 
 def update_kinematics(model: pin.Model, data: pin.Data, q: np.ndarray, v: np.ndarray) -> None:
     """Joint and frame placements, joint velocities, CoM position and velocity."""
-    pin.forwardKinematics(model, data, q, v)
-    pin.updateFramePlacements(model, data)
+    # centerOfMass(q, v) runs forwardKinematics(q, v) itself (joint placements and velocities).
     pin.centerOfMass(model, data, q, v, False)
+    pin.updateFramePlacements(model, data)
 
 
 def update_kinematics_derivatives(model: pin.Model, data: pin.Data, q: np.ndarray) -> None:
     """Joint Jacobians (for ``pin.getFrameJacobian``) and the CoM Jacobian ``data.Jcom``."""
-    pin.computeJointJacobians(model, data, q)
+    # jacobianCenterOfMass(q) fills the joint Jacobians data.J on its way (same as computeJointJacobians).
     pin.jacobianCenterOfMass(model, data, q, False)

@@ -22,11 +22,11 @@ class StateVector:
     def zero(self) -> np.ndarray:
         return np.zeros(self.nx)
 
-    def integrate(self, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
-        return x + dx
+    def integrate(self, x: np.ndarray, dx: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        return np.add(x, dx, out=out)
 
-    def diff(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-        return x1 - x0
+    def diff(self, x0: np.ndarray, x1: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        return np.subtract(x1, x0, out=out)
 
     def Jdiff(self, x0: np.ndarray, x1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
         eye = np.eye(self.ndx)
@@ -49,13 +49,23 @@ class StateMultibody:
     def zero(self) -> np.ndarray:
         return np.r_[pin.neutral(self.model), np.zeros(self.nv)]
 
-    def integrate(self, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    def integrate(self, x: np.ndarray, dx: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """x ⊕ dx (into ``out`` (nx) when given; it must not overlap x or dx)."""
         nq, nv = self.nq, self.nv
-        return np.r_[pin.integrate(self.model, x[:nq], dx[:nv]), x[nq:] + dx[nv:]]
+        if out is None:
+            out = np.empty(self.nx)
+        out[:nq] = pin.integrate(self.model, x[:nq], dx[:nv])
+        np.add(x[nq:], dx[nv:], out=out[nq:])
+        return out
 
-    def diff(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    def diff(self, x0: np.ndarray, x1: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """x1 ⊖ x0 (into ``out`` (ndx) when given; it must not overlap x0 or x1)."""
         nq, nv = self.nq, self.nv
-        return np.r_[pin.difference(self.model, x0[:nq], x1[:nq]), x1[nq:] - x0[nq:]][: 2 * nv]
+        if out is None:
+            out = np.empty(self.ndx)
+        out[:nv] = pin.difference(self.model, x0[:nq], x1[:nq])
+        np.subtract(x1[nq:], x0[nq:], out=out[nv:])
+        return out
 
     def Jdiff(self, x0: np.ndarray, x1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
         nq, nv = self.nq, self.nv

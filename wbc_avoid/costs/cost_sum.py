@@ -27,8 +27,16 @@ import pinocchio as pin
 
 from ..errors import InvalidInputError
 from . import CostConfigError
-from .norms import Norm
-from .residuals import Residual, ResidualData
+from .norms import Norm, NormKind
+from .residuals import (
+    CoMPositionResidual,
+    ControlResidual,
+    FramePlacementResidual,
+    FrameTranslationResidual,
+    Residual,
+    ResidualData,
+    StateResidual,
+)
 
 __all__ = ["CostSum", "CostSumData", "CostTerm", "CostTermData"]
 
@@ -123,6 +131,37 @@ class CostSumData:
         self._xx = np.zeros((ndx, ndx))
         self._xu = np.zeros((ndx, nu))
         self._uu = np.zeros((nu, nu))
+        # Stacked configuration Jacobians sqrt(w) Rq and residuals sqrt(w) r of the quadratic
+        # terms with zero velocity columns (one product for all of them in calc_diff).
+        rows = sum(t.residual.nr for t in terms.values())
+        nvq = ndx // 2
+        self._S = np.zeros((rows, nvq))
+        self._sr = np.zeros(rows)
+        self._xq = np.zeros(nvq)
+        self._xxq = np.zeros((nvq, nvq))
+        self._make_views()
+
+    def _make_views(self) -> None:
+        ndx, nu = self.Lxx.shape[0], self.Luu.shape[0]
+        self._Lxx_vdiag = _diagonal(self.Lxx, ndx // 2, ndx)  # velocity diagonal (view)
+        self._Luu_diag = _diagonal(self.Luu, 0, nu)  # view
+
+    def _bind_buffers(self, **buffers: np.ndarray) -> None:
+        """Use the given arrays (same shapes, any strides) as Lx, Lu, Lxx, Lxu, Luu (contents kept)."""
+        for name, buf in buffers.items():
+            old = getattr(self, name)
+            if buf.shape != old.shape:
+                raise InvalidInputError(f"{name}: buffer of shape {buf.shape}, expected {old.shape}")
+            if buf is not old:
+                buf[...] = old
+                setattr(self, name, buf)
+        self._make_views()
+
+
+def _diagonal(a: np.ndarray, start: int, stop: int) -> np.ndarray:
+    """Writable view of the diagonal entries a[i, i], start <= i < stop, of a 2-D array (any strides)."""
+    s0, s1 = a.strides
+    return np.lib.stride_tricks.as_strided(a[start:, start:], shape=(max(stop - start, 0),), strides=(s0 + s1,))
 
 
 class CostSum:
@@ -216,9 +255,9 @@ class CostSum:
         return td
 
     def _check(self, x: np.ndarray, u: np.ndarray | None) -> None:
-        if np.shape(x) != (self.nx,):
+        if x.shape != (self.nx,) if isinstance(x, np.ndarray) else np.shape(x) != (self.nx,):
             raise InvalidInputError(f"x must have shape ({self.nx},), got {np.shape(x)}")
-        if u is not None and np.shape(u) != (self.nu,):
+        if u is not None and (u.shape != (self.nu,) if isinstance(u, np.ndarray) else np.shape(u) != (self.nu,)):
             raise InvalidInputError(f"u must have shape ({self.nu},), got {np.shape(u)}")
 
     def _needs_u(self, term: CostTerm, u: np.ndarray | None) -> None:
@@ -230,51 +269,145 @@ class CostSum:
         """Total cost ``Σ w norm(r)`` over active terms; stores per-term values in ``cdata.values``."""
         self._check(x, u)
         total = 0.0
+        values, tdatas = cdata.values, cdata.terms
         for name, term in self._terms.items():
-            td = self._term_data(cdata, term)
-            if not term.active:
+            td = tdatas.get(name)
+            res = term.residual
+            if td is None or td.residual is not res:
+                self._term_data(cdata, term)  # raises
+            if not term._active:
                 td.cost = 0.0
-                cdata.values[name] = 0.0
+                values[name] = 0.0
                 continue
-            self._needs_u(term, u)
-            term.residual.calc(td.rdata, x, u, pin_data)
-            td.value = term.norm.value(td.rdata.r)
-            td.cost = term.weight * td.value
-            cdata.values[name] = td.cost
-            total += td.cost
+            if u is None and res.uses_u:
+                self._needs_u(term, u)
+            rd = td.rdata
+            res.calc(rd, x, u, pin_data)
+            norm = term.norm
+            if norm.kind is _QUADRATIC:
+                r = rd.r
+                td.value = value = 0.5 * float(r @ r)
+            else:
+                td.value = value = norm.value(rd.r)
+            td.cost = c = term._weight * value
+            values[name] = c
+            total += c
         cdata.cost = total
         return total
 
     def calc_diff(self, cdata: CostSumData, x: np.ndarray, u: np.ndarray | None = None, pin_data: pin.Data | None = None) -> None:
-        """Gauss–Newton gradient and Hessian; ``calc`` has been called at the same (x, u)."""
+        """Gauss–Newton gradient and Hessian; ``calc`` has been called at the same (x, u).
+
+        Fast paths (same numbers, fewer operations) for the quadratic norm (g = r, H = I,
+        ``td.g``/``td.H``/``td.HRx``/``td.HRu`` are then not written) combined with the
+        known sparsity of the library's residuals: state residual on a multibody state
+        (Rx = blockdiag(Jq, I)), control residual (Ru = I), and the kinematic residuals
+        whose velocity columns are zero (only the nv x nv block of Lxx is touched).
+        """
         self._check(x, u)
-        for buf in (cdata.Lx, cdata.Lu, cdata.Lxx, cdata.Lxu, cdata.Luu):
+        Lx, Lu, Lxx, Lxu, Luu = cdata.Lx, cdata.Lu, cdata.Lxx, cdata.Lxu, cdata.Luu
+        for buf in (Lx, Lu, Lxx, Lxu, Luu):
             buf.fill(0.0)
         with_u = u is not None
-        for term in self._terms.values():
-            td = self._term_data(cdata, term)
-            if not term.active:
+        tdatas = cdata.terms
+        S, sr, off = cdata._S, cdata._sr, 0  # noqa: N806
+        for name, term in self._terms.items():
+            td = tdatas.get(name)
+            res = term.residual
+            if td is None or td.residual is not res:
+                self._term_data(cdata, term)  # raises
+            if not term._active:
                 continue
-            self._needs_u(term, u)
-            res, rd, w = term.residual, td.rdata, term.weight
+            if not with_u and res.uses_u:
+                self._needs_u(term, u)
+            rd, w = td.rdata, term._weight
             res.calc_diff(rd, x, u, pin_data)
+            if term.norm.kind is _QUADRATIC:
+                kind = _STRUCTURE.get(type(res).calc_diff)
+                if kind is _Q_ONLY or (kind is _STATE and res._multibody):
+                    # Lx_q += w Rqᵀ r_q and Lxx_qq += w Rqᵀ Rq, accumulated as Sᵀ sr and SᵀS below.
+                    nv = res.ndx // 2
+                    sw = math.sqrt(w)
+                    if kind is _STATE:  # Rx = blockdiag(Rq, I): the velocity part is diagonal
+                        nr = nv
+                        r = rd.r
+                        np.multiply(r[nv:], w, out=cdata._x[nv:])
+                        Lx[nv:] += cdata._x[nv:]
+                        cdata._Lxx_vdiag += w
+                        np.multiply(rd.Rx[:nv, :nv], sw, out=S[off : off + nr])
+                        np.multiply(r[:nv], sw, out=sr[off : off + nr])
+                    else:
+                        nr = res.nr
+                        np.multiply(rd.Rx[:, :nv], sw, out=S[off : off + nr])
+                        np.multiply(rd.r, sw, out=sr[off : off + nr])
+                    off += nr
+                    continue
+                if kind is _CONTROL:
+                    if with_u:
+                        np.multiply(rd.r, w, out=cdata._u)
+                        Lu += cdata._u
+                        cdata._Luu_diag += w
+                    continue
+                # quadratic, dense Jacobians: H = I
+                if res.uses_x:
+                    np.dot(rd.r, rd.Rx, out=cdata._x)
+                    cdata._x *= w
+                    Lx += cdata._x
+                    np.matmul(rd.Rx.T, rd.Rx, out=cdata._xx)
+                    cdata._xx *= w
+                    Lxx += cdata._xx
+                if res.uses_u and with_u:
+                    np.dot(rd.r, rd.Ru, out=cdata._u)
+                    cdata._u *= w
+                    Lu += cdata._u
+                    np.matmul(rd.Ru.T, rd.Ru, out=cdata._uu)
+                    cdata._uu *= w
+                    Luu += cdata._uu
+                    if res.uses_x:
+                        np.matmul(rd.Rx.T, rd.Ru, out=cdata._xu)
+                        cdata._xu *= w
+                        Lxu += cdata._xu
+                continue
             term.norm.evaluate_into(rd.r, td.g, td.H)
             use_x, use_u = res.uses_x, res.uses_u and with_u
             if use_x:
                 np.dot(rd.Rx.T, td.g, out=cdata._x)
-                cdata.Lx += w * cdata._x
+                cdata._x *= w
+                Lx += cdata._x
                 np.dot(td.H, rd.Rx, out=td.HRx)
                 np.dot(rd.Rx.T, td.HRx, out=cdata._xx)
                 cdata._xx *= w
-                cdata.Lxx += cdata._xx
+                Lxx += cdata._xx
             if use_u:
                 np.dot(rd.Ru.T, td.g, out=cdata._u)
-                cdata.Lu += w * cdata._u
+                cdata._u *= w
+                Lu += cdata._u
                 np.dot(td.H, rd.Ru, out=td.HRu)
                 np.dot(rd.Ru.T, td.HRu, out=cdata._uu)
                 cdata._uu *= w
-                cdata.Luu += cdata._uu
+                Luu += cdata._uu
                 if use_x:
                     np.dot(rd.Rx.T, td.HRu, out=cdata._xu)
                     cdata._xu *= w
-                    cdata.Lxu += cdata._xu
+                    Lxu += cdata._xu
+
+        if off:
+            nv = S.shape[1]
+            Sm = S[:off]  # noqa: N806
+            np.matmul(sr[:off], Sm, out=cdata._xq)
+            Lx[:nv] += cdata._xq
+            np.matmul(Sm.T, Sm, out=cdata._xxq)
+            Lxx[:nv, :nv] += cdata._xxq
+
+
+# Sparsity of the library's residuals, keyed by their calc_diff implementation (a subclass
+# overriding calc_diff falls back to the dense path).
+_QUADRATIC = NormKind.QUADRATIC
+_Q_ONLY, _STATE, _CONTROL = "q_only", "state", "control"
+_STRUCTURE = {
+    CoMPositionResidual.calc_diff: _Q_ONLY,
+    FrameTranslationResidual.calc_diff: _Q_ONLY,
+    FramePlacementResidual.calc_diff: _Q_ONLY,
+    StateResidual.calc_diff: _STATE,
+    ControlResidual.calc_diff: _CONTROL,
+}

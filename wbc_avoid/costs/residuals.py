@@ -24,6 +24,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import InvalidInputError
+from ..state import StateMultibody
 from . import CostConfigError
 
 __all__ = [
@@ -114,6 +115,9 @@ class StateResidual(Residual):
     def __init__(self, state, x_ref: np.ndarray, nu: int) -> None:
         super().__init__(state.ndx, state.ndx, nu)
         self.state = state
+        # For a multibody state Rx = [[dDifference(q_ref, q, ARG1), 0], [0, I]]: only the
+        # configuration block varies (the constant identity is written once into the data).
+        self._multibody = type(state) is StateMultibody
         self.x_ref = x_ref
 
     @property
@@ -124,12 +128,32 @@ class StateResidual(Residual):
     @x_ref.setter
     def x_ref(self, value: np.ndarray) -> None:
         self._x_ref = _vec(value, self.state.nx, "x_ref")
+        if self._multibody:
+            self._q_ref = self._x_ref[: self.state.nq]
+            self._v_ref = self._x_ref[self.state.nq :]
+
+    def create_data(self) -> ResidualData:
+        data = super().create_data()
+        if self._multibody:
+            nv = self.state.nv
+            data.Rx[nv:, nv:] = np.eye(nv)  # d(v - v_ref)/dv: constant, written once
+        return data
 
     def calc(self, rdata, x, u, pin_data) -> None:
-        rdata.r[:] = self.state.diff(self._x_ref, x)
+        if self._multibody:
+            st = self.state
+            nq, nv = st.nq, st.nv
+            rdata.r[:nv] = pin.difference(st.model, self._q_ref, x[:nq])
+            np.subtract(x[nq:], self._v_ref, out=rdata.r[nv:])
+        else:
+            rdata.r[:] = self.state.diff(self._x_ref, x)
 
     def calc_diff(self, rdata, x, u, pin_data) -> None:
-        rdata.Rx[:] = self.state.Jdiff(self._x_ref, x)[1]
+        if self._multibody:
+            st = self.state
+            rdata.Rx[: st.nv, : st.nv] = pin.dDifference(st.model, self._q_ref, x[: st.nq], pin.ARG1)
+        else:
+            rdata.Rx[:] = self.state.Jdiff(self._x_ref, x)[1]
 
 
 # --------------------------------------------------------------------- control
@@ -227,7 +251,7 @@ class FrameTranslationResidual(Residual):
 
     def calc_diff(self, rdata, x, u, pin_data) -> None:
         J = pin.getFrameJacobian(self.model, pin_data, self.frame_id, pin.LOCAL)
-        rdata.Rx[:, : self.model.nv] = pin_data.oMf[self.frame_id].rotation @ J[:3]
+        np.matmul(pin_data.oMf[self.frame_id].rotation, J[:3], out=rdata.Rx[:, : self.model.nv])
 
 
 class FramePlacementData(ResidualData):

@@ -66,6 +66,25 @@ from .contact import ContactDynamics
 __all__ = ["IntegratedActionModel", "IntegratedActionData"]
 
 
+def _diagonal(a: np.ndarray, start: int, stop: int) -> np.ndarray:
+    """Writable view of the diagonal entries a[i, i], start <= i < stop, of a 2-D array (any strides)."""
+    s0, s1 = a.strides
+    return np.lib.stride_tricks.as_strided(a[start:, start:], shape=(max(stop - start, 0),), strides=(s0 + s1,))
+
+
+def _identity_tail(model: pin.Model) -> int | None:
+    """6 when the model is a free flyer followed by 1-dof joints with nq = nv (revolute,
+    prismatic): ``pin.dIntegrate`` is then exactly the identity outside its leading 6 x 6
+    block; None otherwise (general path)."""
+    joints = list(model.joints)[1:]
+    if not joints or joints[0].shortname() != "JointModelFreeFlyer" or joints[0].idx_v != 0:
+        return None
+    for j in joints[1:]:
+        if j.nq != 1 or j.nv != 1:
+            return None
+    return 6
+
+
 class IntegratedActionData(ActionData):
     """Buffers of one knot.
 
@@ -76,8 +95,10 @@ class IntegratedActionData(ActionData):
             (armature-augmented) dynamics.
         actuation: :class:`~wbc_avoid.dynamics.actuation.ActuationData` (tau is
             the explicit torque tau_e of the step).
-        pin_data: Pinocchio data of the robot model with the kinematics at x
-            (what the costs read).
+        pin_data: Pinocchio data with the kinematics at x (what the costs read); it is
+            the dynamics' Pinocchio data (``dynamics.pin_data``), completed by
+            :func:`~wbc_avoid.kinematics.update_kinematics` and
+            :func:`~wbc_avoid.kinematics.update_kinematics_derivatives`.
         costs: the cost data (None without costs).
         a: acceleration of the step (nv), v+ = v + dt a.
         forces: contact forces (6 per contact, LOCAL frame) at the knot.
@@ -91,8 +112,24 @@ class IntegratedActionData(ActionData):
         nv, nc = state.nv, model.dynamics.nc
         self.dynamics = model.dynamics.create_data()
         self.actuation = model.actuation.create_data()
-        self.pin_data = model.state.model.createData()
+        # The costs read the kinematics from the dynamics' own Pinocchio data: it is hot in
+        # the cache right after the dynamics, and the armature of the implicit-PD model copy
+        # does not change any kinematic quantity. update_kinematics (after the dynamics in
+        # calc) and update_kinematics_derivatives (after the dynamics derivatives in
+        # calc_diff) complete it exactly as on a separate data; neither disturbs what the
+        # dynamics derivatives read from the dynamics' calc.
+        self.pin_data = self.dynamics.pin_data
         self.costs = None if model.costs is None else model.costs.create_data()
+        # Share the cost data's derivative buffers when they fit (no copy per calc_diff).
+        self._shared_cost_buffers = self.costs is not None and all(
+            isinstance(getattr(self.costs, name, None), np.ndarray)
+            and getattr(self.costs, name).shape == getattr(self, name).shape
+            and getattr(self.costs, name).dtype == np.float64
+            for name in ("Lx", "Lu", "Lxx", "Lxu", "Luu")
+        )
+        if self._shared_cost_buffers:
+            c = self.costs
+            self.Lx, self.Lu, self.Lxx, self.Lxu, self.Luu = c.Lx, c.Lu, c.Lxx, c.Lxu, c.Luu
         self.a = self.dynamics.a
         self.forces = self.dynamics.lam
         self.da_dx = np.zeros((nv, state.ndx))
@@ -100,17 +137,42 @@ class IntegratedActionData(ActionData):
         self.dforces_dx = np.zeros((nc, state.ndx))
         self.dforces_du = np.zeros((nc, model.nu))
         self._dt_vnext = np.zeros(nv)
-        # dtau_j/dx (nu, ndx): two diagonal blocks, refreshed from the actuation derivatives.
-        ndx, nu = state.ndx, model.nu
-        self._dtauj_dx = np.zeros((nu, ndx))
-        flat = self._dtauj_dx.reshape(-1)
-        self._dtauj_dq_diag = flat[6 :: ndx + 1]
-        self._dtauj_dv_diag = flat[nv + 6 :: ndx + 1]
-        self._tmp_a = np.zeros((nv, ndx))
-        self._tmp_f = np.zeros((nc, ndx))
-        # Diagonal of Fx's velocity-velocity block, as a strided view of the contiguous Fx.
-        ndx = state.ndx
-        self._fx_vv_diag = self.Fx.reshape(-1)[nv * (ndx + 1) :: ndx + 1]
+        # Column-scaled copies of d(a, lambda)/dtau_j (diagonal actuation derivatives).
+        nu = model.nu
+        self._tmp_a = np.zeros((nv, nu))
+        self._tmp_f = np.zeros((nc, nu))
+        self._nb = model._nbase or 0
+        self._make_views()
+
+    def _make_views(self) -> None:
+        nv = self.da_dx.shape[0]
+        # Diagonals of Fx's velocity-velocity block and of its configuration block past the
+        # free-flyer dofs (see _identity_tail), as strided views of Fx (any strides).
+        self._fx_vv_diag = _diagonal(self.Fx, nv, 2 * nv)
+        self._fx_qq_diag_joints = _diagonal(self.Fx, self._nb, nv)
+
+    def _bind_buffers(self, **buffers: np.ndarray) -> tuple[str, ...]:
+        """Use the given arrays (e.g. views of a problem's stacked derivatives) as this data's
+        ``Fx``, ``Fu``, ``Lx``, ``Lu``, ``Lxx``, ``Lxu``, ``Luu``; returns the names bound.
+
+        The cost buffers are bound only when they are a :class:`CostSumData`'s (shared with it).
+        """
+        bound = []
+        cost_names = ("Lx", "Lu", "Lxx", "Lxu", "Luu")
+        can_bind_costs = self.costs is None or (self._shared_cost_buffers and hasattr(self.costs, "_bind_buffers"))
+        for name, buf in buffers.items():
+            if name in cost_names and not can_bind_costs:
+                continue
+            old = getattr(self, name)
+            if buf.shape != old.shape:
+                raise InvalidInputError(f"{name}: buffer of shape {buf.shape}, expected {old.shape}")
+            buf[...] = old
+            setattr(self, name, buf)
+            bound.append(name)
+        if self.costs is not None and self._shared_cost_buffers and can_bind_costs:
+            self.costs._bind_buffers(**{n: getattr(self, n) for n in cost_names})
+        self._make_views()
+        return tuple(bound)
 
 
 class IntegratedActionModel(ActionModel):
@@ -144,6 +206,10 @@ class IntegratedActionModel(ActionModel):
         extra = actuation.implicit_armature(self.implicit_dt)
         self.dynamics = dynamics.with_added_armature(extra) if np.any(extra) else dynamics
         self.nc = dynamics.nc
+        # Structure used by the derivatives (fixed at construction; the model stays stateless).
+        self._zero_dtau_dx = type(actuation) is TorqueActuation  # dtau/dq = dtau/dv = 0
+        self._unit_dtau_du = type(actuation) is TorqueActuation  # dtau/du = I
+        self._nbase = _identity_tail(state.model)
 
     @classmethod
     def from_robot(
@@ -203,6 +269,15 @@ class IntegratedActionModel(ActionModel):
             update_kinematics_derivatives(state.model, data.pin_data, q)
             cd = data.costs
             self.costs.calc_diff(cd, x, u, data.pin_data)
+            if (
+                data._shared_cost_buffers
+                and data.Lx is cd.Lx
+                and data.Lxx is cd.Lxx
+                and data.Lu is cd.Lu
+                and data.Lxu is cd.Lxu
+                and data.Luu is cd.Luu
+            ):
+                return  # the knot's L* are the cost data's buffers
             data.Lx[:] = cd.Lx
             data.Lxx[:] = cd.Lxx
             if u is not None:
@@ -211,12 +286,26 @@ class IntegratedActionModel(ActionModel):
                 data.Luu[:] = cd.Luu
 
     def _chain(self, d_dq, d_dv, d_dtauj, data, out_x, out_u, tmp) -> None:
-        """out_x = [d_dq  d_dv] + d_dtau_j dtau_j/dx, out_u = d_dtau_j dtau_j/du (diagonal actuation)."""
+        """out_x = [d_dq  d_dv] + d_dtau_j dtau_j/dx, out_u = d_dtau_j dtau_j/du.
+
+        The actuation derivatives are diagonal (dtau_j/dq_j, dtau_j/dv_j, dtau_j/du_j), so the
+        products are column scalings of d_dtau_j; they are skipped when known to be zero
+        (torque actuation).
+        """
         nv = self.state.nv
-        np.matmul(d_dtauj, data._dtauj_dx, out=tmp)
-        np.add(d_dq, tmp[:, :nv], out=out_x[:, :nv])
-        np.add(d_dv, tmp[:, nv:], out=out_x[:, nv:])
-        np.multiply(d_dtauj, data.actuation.dtau_du, out=out_u)
+        ad = data.actuation
+        out_x[:, :nv] = d_dq
+        out_x[:, nv:] = d_dv
+        if not self._zero_dtau_dx:
+            na = nv - d_dtauj.shape[1]  # unactuated (base) dofs: 6
+            np.multiply(d_dtauj, ad.dtau_dqj, out=tmp)
+            out_x[:, na:nv] += tmp
+            np.multiply(d_dtauj, ad.dtau_dvj, out=tmp)
+            out_x[:, nv + na :] += tmp
+        if self._unit_dtau_du:
+            out_u[:] = d_dtauj
+        else:
+            np.multiply(d_dtauj, ad.dtau_du, out=out_u)
 
     def _step_diff(self, data: IntegratedActionData, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> None:
         nv, dt = self.state.nv, self.dt
@@ -224,21 +313,35 @@ class IntegratedActionModel(ActionModel):
         self.dynamics.calc_diff(dd, q, v, ad.tau)
         self.actuation.calc_diff(ad, q, v, u, self.implicit_dt)
         # Chain rule through tau_e: only its actuated columns (6:) depend on x, u, diagonally.
-        data._dtauj_dq_diag[:] = ad.dtau_dqj
-        data._dtauj_dv_diag[:] = ad.dtau_dvj
         self._chain(dd.da_dq, dd.da_dv, dd.da_dtau[:, 6:], data, data.da_dx, data.da_du, data._tmp_a)
         if self.nc:
             self._chain(dd.dlam_dq, dd.dlam_dv, dd.dlam_dtau[:, 6:], data, data.dforces_dx, data.dforces_du, data._tmp_f)
         # Velocity rows: dv+/dx = [0 I] + dt da/dx, dv+/du = dt da/du.
-        fv = data.Fx[nv:]
+        Fx, Fu = data.Fx, data.Fu  # noqa: N806
+        fv = Fx[nv:]
         np.multiply(data.da_dx, dt, out=fv)
         data._fx_vv_diag += 1.0
-        np.multiply(data.da_du, dt, out=data.Fu[nv:])
+        fuv = Fu[nv:]
+        np.multiply(data.da_du, dt, out=fuv)
         # Configuration rows: dq+/dx = [Jq 0] + dt Jv dv+/dx, dq+/du = dt Jv dv+/du.
         model = self.state.model
-        jq = pin.dIntegrate(model, q, data._dt_vnext, pin.ARG0)
-        jv = pin.dIntegrate(model, q, data._dt_vnext, pin.ARG1)
-        jv *= dt
-        np.matmul(jv, fv, out=data.Fx[:nv])
-        data.Fx[:nv, :nv] += jq
-        np.matmul(jv, data.Fu[nv:], out=data.Fu[:nv])
+        nb = self._nbase
+        if nb is not None:
+            # Free flyer + 1-dof joints: Jq and Jv are identity outside their leading nb x nb block.
+            jq = pin.dIntegrate(model, q, data._dt_vnext, pin.ARG0)
+            jv = pin.dIntegrate(model, q, data._dt_vnext, pin.ARG1)
+            jvb = jv[:nb, :nb]
+            jvb *= dt
+            np.matmul(jvb, fv[:nb], out=Fx[:nb])
+            np.multiply(fv[nb:], dt, out=Fx[nb:nv])
+            Fx[:nb, :nb] += jq[:nb, :nb]
+            data._fx_qq_diag_joints += 1.0
+            np.matmul(jvb, fuv[:nb], out=Fu[:nb])
+            np.multiply(fuv[nb:], dt, out=Fu[nb:nv])
+        else:
+            jq = pin.dIntegrate(model, q, data._dt_vnext, pin.ARG0)
+            jv = pin.dIntegrate(model, q, data._dt_vnext, pin.ARG1)
+            jv *= dt
+            np.matmul(jv, fv, out=Fx[:nv])
+            Fx[:nv, :nv] += jq
+            np.matmul(jv, fuv, out=Fu[:nv])

@@ -44,6 +44,7 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf, dpotrs, dtrtri
 
 from ..errors import InvalidInputError, SolverError
+from ..state import StateMultibody
 from .problem import ShootingProblem
 
 
@@ -272,6 +273,7 @@ class SolverFDDP:
         self._S = np.zeros((z, z))
         self._Vr = np.zeros((z, z))
         self._za = np.zeros(z)
+        self._scaled_fs = np.zeros((T + 1, ndx))  # (α - 1) fs of a contracted rollout
         self._eye_u = np.eye(nu)
         self._eye_x = np.diag(np.r_[0.0, np.ones(ndx)])
         self._bounded = np.zeros(T, dtype=bool)
@@ -334,7 +336,7 @@ class SolverFDDP:
                 except _NotPositiveDefinite:
                     return self._not_pd(t, Q)
             else:
-                # Quu_r = UᵀU; G = -U⁻¹ U⁻ᵀ [Qu | Qux] (two small GEMMs beat a multi-rhs dpotrs here)
+                # Quu_r = UᵀU; W = U⁻ᵀ [Qu | Qux], G = -U⁻¹ W (two small GEMMs beat a multi-rhs dpotrs here)
                 c, info = dpotrf(Quu_r, lower=0, clean=1)
                 if info != 0:
                     return self._not_pd(t, Q)
@@ -402,17 +404,24 @@ class SolverFDDP:
         vec = p._vector_state
         box = self._box
         lb, ub = p.u_lb, p.u_ub
+        multibody = type(st) is StateMultibody  # diff/integrate write into given buffers
         if contract:
             xt[0] = st.integrate(xs[0], alpha * fs[0])
         else:
             xt[0] = p.x0
         za[0] = alpha
+        dza = za[1:]
         cost = 0.0
+        if contract:
+            scaled_fs = self._scaled_fs
+            np.multiply(fs, alpha - 1.0, out=scaled_fs)
         for t, (m, d) in enumerate(zip(p.running_models, p.running_datas, strict=True)):
             if vec:
-                np.subtract(xt[t], xs[t], out=za[1:])
+                np.subtract(xt[t], xs[t], out=dza)
+            elif multibody:
+                st.diff(xs[t], xt[t], out=dza)
             else:
-                za[1:] = st.diff(xs[t], xt[t])
+                dza[:] = st.diff(xs[t], xt[t])
             u = ut[t]
             np.matmul(KK[t], za, out=u)
             u += us[t]
@@ -421,7 +430,12 @@ class SolverFDDP:
             m.calc(d, xt[t], u)
             cost += d.cost
             if contract:
-                xt[t + 1] = d.xnext + (alpha - 1.0) * fs[t + 1] if vec else st.integrate(d.xnext, (alpha - 1.0) * fs[t + 1])
+                if vec:
+                    np.add(d.xnext, scaled_fs[t + 1], out=xt[t + 1])
+                elif multibody:
+                    st.integrate(d.xnext, scaled_fs[t + 1], out=xt[t + 1])
+                else:
+                    xt[t + 1] = st.integrate(d.xnext, scaled_fs[t + 1])
             else:
                 xt[t + 1] = d.xnext
         p.terminal_model.calc(p.terminal_data, xt[T], None)

@@ -34,7 +34,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..state import StateVector
+from ..state import StateMultibody, StateVector
 from .action import ActionModel
 
 _FIELDS = ("Fx", "Fu", "Lx", "Lu", "Lxx", "Lxu", "Luu")
@@ -104,6 +104,16 @@ class ShootingProblem:
         self.LxT, self.LxxT = self.VT[0, 1:], self.VT[1:, 1:]
         self._calc_valid = False  # datas hold calc() at (xs, us)
         self._diff_valid = False  # stacked derivatives are those at (xs, us)
+        # Datas that can write their derivatives straight into the stacked buffers (views of
+        # F, L, VT) skip the copy after calc_diff; the others are copied field by field.
+        self._copy_fields: list[tuple[str, ...]] = []
+        for k, d in enumerate(self.running_datas):
+            bind = getattr(d, "_bind_buffers", None)
+            bound = bind(**{name: getattr(self, name)[k] for name in _FIELDS}) if bind is not None else ()
+            self._copy_fields.append(tuple(n for n in _FIELDS if n not in bound))
+        bind = getattr(self.terminal_data, "_bind_buffers", None)
+        bound = bind(Lx=self.LxT, Lxx=self.LxxT) if bind is not None else ()
+        self._copy_terminal = tuple(n for n in ("Lx", "Lxx") if n not in bound)
 
     # ------------------------------------------------------------------ x0 / MPC
     @property
@@ -178,9 +188,15 @@ class ShootingProblem:
             np.subtract(self.xnexts, xs[1:], out=self.fs[1:])
         else:
             st = self.state
-            self.fs[0] = st.diff(xs[0], self._x0)
-            for k in range(T):
-                self.fs[k + 1] = st.diff(xs[k + 1], self.xnexts[k])
+            if type(st) is StateMultibody:  # diff writes into the rows of fs
+                fs, xn = self.fs, self.xnexts
+                st.diff(xs[0], self._x0, out=fs[0])
+                for k in range(T):
+                    st.diff(xs[k + 1], xn[k], out=fs[k + 1])
+            else:
+                self.fs[0] = st.diff(xs[0], self._x0)
+                for k in range(T):
+                    self.fs[k + 1] = st.diff(xs[k + 1], self.xnexts[k])
         self.cost = float(self.costs.sum())
         self._calc_valid = True
         self._diff_valid = False
@@ -195,14 +211,16 @@ class ShootingProblem:
         if not self._calc_valid:
             self.calc()
         xs, us = self.xs, self.us
-        for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True)):
+        for k, (m, d, names) in enumerate(zip(self.running_models, self.running_datas, self._copy_fields, strict=True)):
             m.calc_diff(d, xs[k], us[k])
-            for name in _FIELDS:  # copy, never alias: a data may share its buffers internally
+            for name in names:  # copy, never alias: a data may share its buffers internally
                 getattr(self, name)[k] = getattr(d, name)
         td = self.terminal_data
         self.terminal_model.calc_diff(td, xs[self.T], None)
-        self.LxT[:] = td.Lx
-        self.LxxT[:] = td.Lxx
+        if "Lx" in self._copy_terminal:
+            self.LxT[:] = td.Lx
+        if "Lxx" in self._copy_terminal:
+            self.LxxT[:] = td.Lxx
         nd = self.ndx
         F, L = self.F, self.L
         F[:, 1:, 0] = self.fs[1:]

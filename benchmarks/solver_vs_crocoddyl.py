@@ -19,15 +19,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass
 
-import numpy as np
-import pinocchio as pin
+# One thread each: no multi-threaded BLAS under our numpy either (set before numpy is imported).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-import wbc_avoid
-from wbc_avoid.costs import (
+import numpy as np  # noqa: E402
+import pinocchio as pin  # noqa: E402
+
+import wbc_avoid  # noqa: E402
+from wbc_avoid.costs import (  # noqa: E402
     CoMPositionResidual,
     ControlResidual,
     CostSum,
@@ -37,8 +42,8 @@ from wbc_avoid.costs import (
     NormKind,
     StateResidual,
 )
-from wbc_avoid.dynamics import IntegratedActionModel
-from wbc_avoid.solvers import ShootingProblem, SolverFDDP
+from wbc_avoid.dynamics import IntegratedActionModel  # noqa: E402
+from wbc_avoid.solvers import ShootingProblem, SolverFDDP  # noqa: E402
 
 
 @dataclass(frozen=True)

@@ -310,3 +310,93 @@ def test_structured_step_derivatives_match_the_general_path(h12, actuation):
     for name in ("Fx", "Fu", "Lx", "Lu", "Lxx", "Lxu", "Luu"):
         np.testing.assert_allclose(getattr(problem, name)[1], getattr(fast, name), rtol=1e-12, atol=1e-12)
         assert np.shares_memory(getattr(problem, name)[1], getattr(d, name))  # bound, not copied
+
+
+def _batch_problem(h12, actuation: str, T: int = 5):
+    """A shooting problem of integrated knots with the library's quadratic costs, at a random trajectory."""
+    from wbc_avoid.costs import (
+        CoMPositionResidual,
+        ControlResidual,
+        CostSum,
+        CostTerm,
+        FrameTranslationResidual,
+        Norm,
+        NormKind,
+        StateResidual,
+    )
+    from wbc_avoid.solvers import ShootingProblem
+
+    rng = np.random.default_rng(7)
+    x0 = np.r_[h12.q_home, np.zeros(h12.nv)]
+    quad = Norm(NormKind.QUADRATIC)
+    frame = h12.frame_id("torso_link")
+
+    def knot(terminal: bool, w: float):
+        am = IntegratedActionModel.from_robot(h12, dt=0.015 + 0.001 * w, actuation=actuation)
+        c = CostSum(am.state, am.nu, terminal=terminal)
+        c.add(CostTerm("state", StateResidual(am.state, x0, am.nu), quad, 0.1 * w))
+        if not terminal:
+            c.add(CostTerm("control", ControlResidual(am.nu, rng.normal(size=am.nu), ndx=am.state.ndx), quad, 1e-3 * w))
+        c.add(CostTerm("com", CoMPositionResidual(h12.model, rng.normal(size=3), am.nu), quad, 10.0 * w))
+        c.add(CostTerm("torso", FrameTranslationResidual(h12.model, frame, rng.normal(size=3), am.nu), quad, 5.0 + w))
+        am.costs = c
+        return am
+
+    problem = ShootingProblem(x0, [knot(False, 1.0 + k) for k in range(T)], knot(True, 1.0))
+    xs, us = [], []
+    for _ in range(T + 1):
+        q, v = random_state(h12, rng)
+        xs.append(np.r_[q, v])
+    for k in range(T):
+        us.append(random_control(h12, actuation, xs[k][: h12.model.nq], rng))
+    return problem, np.array(xs), np.array(us)
+
+
+@pytest.mark.parametrize("actuation", ["torque", "pd"])
+def test_batched_problem_derivatives_match_the_per_knot_path(h12, actuation):
+    problem, xs, us = _batch_problem(h12, actuation)
+    assert problem._batch is not None
+    problem.calc(xs, us)
+    problem.calc_diff()
+    names = ("Fx", "Fu", "Lx", "Lu", "Lxx", "Lxu", "Luu", "da_dx", "da_du", "dforces_dx", "dforces_du")
+    batched_F, batched_L = problem.F.copy(), problem.L.copy()  # noqa: N806
+    batched = [{n: getattr(d, n).copy() for n in names} for d in problem.running_datas]
+    problem.use_batch = False
+    problem._diff_valid = False
+    problem.calc_diff()
+    scale_F, scale_L = max(np.abs(problem.F).max(), 1.0), max(np.abs(problem.L).max(), 1.0)  # noqa: N806
+    np.testing.assert_allclose(batched_F, problem.F, rtol=0, atol=1e-12 * scale_F)
+    np.testing.assert_allclose(batched_L, problem.L, rtol=0, atol=1e-12 * scale_L)
+    for b, d in zip(batched, problem.running_datas, strict=True):
+        for n in names:
+            np.testing.assert_allclose(b[n], getattr(d, n), rtol=0, atol=1e-12 * max(np.abs(getattr(d, n)).max(), 1.0), err_msg=n)
+    # the knot's own calc_diff writes the same numbers into the same (bound) buffers
+    m, d = problem.running_models[2], problem.running_datas[2]
+    m.calc(d, xs[2], us[2])
+    m.calc_diff(d, xs[2], us[2])
+    np.testing.assert_allclose(d.Fx, batched[2]["Fx"], rtol=0, atol=1e-12 * scale_F)
+
+
+def test_batched_problem_falls_back_when_the_costs_change(h12):
+    problem, xs, us = _batch_problem(h12, "torque", T=4)
+    problem.calc(xs, us)
+    problem.running_models[1].costs.set_active("com", False)  # structure differs at one knot: per-knot path
+    problem.running_models[3].costs.set_weight("torso", 123.0)
+    assert not problem._batch.calc_diff(problem.xs, problem.us)
+    problem.calc()
+    problem.calc_diff()
+    L = problem.L.copy()  # noqa: N806
+    problem.use_batch = False
+    problem._diff_valid = False
+    problem.calc_diff()
+    np.testing.assert_array_equal(L, problem.L)
+    problem.running_models[1].costs.set_active("com", True)  # batchable again, with the new weight
+    problem.use_batch = True
+    problem.calc()
+    assert problem._batch.cost_batch.prepare()
+    problem.calc_diff()
+    L = problem.L.copy()  # noqa: N806
+    problem.use_batch = False
+    problem._diff_valid = False
+    problem.calc_diff()
+    np.testing.assert_allclose(L, problem.L, rtol=0, atol=1e-12 * np.abs(L).max())

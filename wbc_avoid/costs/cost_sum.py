@@ -411,3 +411,141 @@ _STRUCTURE = {
     StateResidual.calc_diff: _STATE,
     ControlResidual.calc_diff: _CONTROL,
 }
+
+
+class CostSumBatch:
+    """Gauss–Newton derivatives of the costs of T knots at once, written into stacked arrays.
+
+    Built by a problem-level batch (see :class:`wbc_avoid.dynamics.integrated.IntegratedActionModel`)
+    for knots whose :class:`CostSum` objects have the same terms (names, residual kinds, sizes) with
+    quadratic norms and the library's sparse residuals (state, control, CoM, frame translation /
+    placement). Per call, :meth:`prepare` checks that the structure still holds (terms can be
+    edited, switched or reweighted between calls) and gathers the weights; the caller then runs
+    each term's residual ``calc_diff`` per knot (``knot_terms[k]``, after the kinematics contract of
+    :mod:`wbc_avoid.kinematics`) and :meth:`finish` does the products for all knots with a few
+    batched numpy calls: the same numbers as :meth:`CostSum.calc_diff` knot by knot, up to the
+    rounding of the summation order.
+
+    ``L`` is the problem's (T, n, n) homogeneous cost array (``L[k, 0, 1:1+ndx]`` is Lx, ...);
+    the knots' cost datas must have their buffers bound to its views.
+    """
+
+    def __init__(self, costs: list[CostSum], cdatas: list[CostSumData], L: np.ndarray, plan) -> None:  # noqa: N803
+        self.costs, self.cdatas, self.L = costs, cdatas, L
+        self._names, self._kinds, self._rows = plan
+        T, ndx, nu = len(costs), costs[0].ndx, costs[0].nu
+        self.T, self.ndx, self.nu, self.nv = T, ndx, nu, ndx // 2
+        nt = len(self._names)
+        self.W = np.zeros((T, nt))
+        self.knot_terms: list[list[tuple[Residual, ResidualData]]] = []
+        self._residuals = []
+        for c, cd in zip(costs, cdatas, strict=True):
+            terms = list(c._terms.values())
+            self._residuals.append(tuple(t.residual for t in terms))
+            self.knot_terms.append([(t.residual, cd.terms[t.name].rdata) for t in terms])
+        nv = self.nv
+        # Stacked sqrt(w)-free configuration Jacobians / residuals of the q-only and state terms,
+        # and lists of the per-knot views they are gathered from (one np.stack per term).
+        rows = sum(self._rows[j] for j, kd in enumerate(self._kinds) if kd in (_Q_ONLY, _STATE))
+        self._S = np.zeros((T, rows, nv))
+        self._sr = np.zeros((T, rows))
+        self._sw = np.zeros((T, rows))
+        self._xq = np.zeros((T, 1, nv))
+        self._gather = []  # (term index, kind, row offset, nr, Rx views, r views, r velocity views)
+        off = 0
+        for j, kd in enumerate(self._kinds):
+            rds = [kt[j][1] for kt in self.knot_terms]
+            if kd is _STATE:
+                self._gather.append((j, kd, off, nv, [rd.Rx[:nv, :nv] for rd in rds], [rd.r[:nv] for rd in rds], [rd.r[nv:] for rd in rds]))
+                off += nv
+            elif kd is _Q_ONLY:
+                nr = self._rows[j]
+                self._gather.append((j, kd, off, nr, [rd.Rx[:, :nv] for rd in rds], [rd.r for rd in rds], None))
+                off += nr
+            else:  # control
+                self._gather.append((j, kd, 0, 0, None, [rd.r for rd in rds], None))
+        self._rv = np.zeros((T, nv))
+        self._ru = np.zeros((T, nu))
+        self._iv = np.arange(1 + nv, 1 + ndx)
+        self._iu = np.arange(1 + ndx, 1 + ndx + nu)
+
+    @classmethod
+    def create(cls, costs, cdatas, L) -> CostSumBatch | None:  # noqa: N803
+        """The batch, or None when these costs do not fit it (then use :meth:`CostSum.calc_diff`)."""
+        if not costs or any(type(c) is not CostSum for c in costs) or any(type(cd) is not CostSumData for cd in cdatas):
+            return None
+        plan = cls._plan(costs[0])
+        if plan is None or any(cls._plan(c) != plan for c in costs[1:]):
+            return None
+        for cd in cdatas:
+            if cd.Lx.base is None or not np.shares_memory(cd.Lxx, L):
+                return None
+        return cls(list(costs), list(cdatas), L, plan)
+
+    @staticmethod
+    def _plan(c: CostSum):
+        if c.terminal or c.ndx % 2 or not c._terms:
+            return None
+        names, kinds, rows = [], [], []
+        for name, t in c._terms.items():
+            res = t.residual
+            kind = _STRUCTURE.get(type(res).calc_diff)
+            if kind is None or (kind is _STATE and not res._multibody) or t.norm.kind is not _QUADRATIC:
+                return None
+            names.append(name)
+            kinds.append(kind)
+            rows.append(res.nr)
+        return tuple(names), tuple(kinds), tuple(rows)
+
+    def prepare(self) -> bool:
+        """True when every knot still has the planned terms, all active and quadratic (weights gathered)."""
+        W, names = self.W, self._names  # noqa: N806
+        nt = len(names)
+        for k, c in enumerate(self.costs):
+            terms = c._terms
+            if len(terms) != nt:
+                return False
+            res_k, tdatas = self._residuals[k], self.cdatas[k].terms
+            for j, t in enumerate(terms.values()):
+                if t.residual is not res_k[j] or not t._active or t.norm.kind is not _QUADRATIC:
+                    return False
+                td = tdatas.get(t.name)
+                if td is None or td.residual is not t.residual:
+                    return False
+                W[k, j] = t._weight
+        return True
+
+    def finish(self) -> None:
+        """Lx, Lu, Lxx, Lxu, Luu of every knot into L (after the residuals' calc_diff at each knot)."""
+        L, W, S, sr, sw = self.L, self.W, self._S, self._sr, self._sw  # noqa: N806
+        nv, ndx = self.nv, self.ndx
+        L[:, 0, 1:] = 0.0
+        L[:, 1:, 1:] = 0.0
+        Lx = L[:, 0, 1 : 1 + ndx]  # noqa: N806
+        Lu = L[:, 0, 1 + ndx :]  # noqa: N806
+        rv, ru = self._rv, self._ru
+        nrows = 0
+        for j, kind, off, nr, rx_views, r_views, rv_views in self._gather:
+            w = W[:, j : j + 1]
+            if kind is _CONTROL:
+                np.stack(r_views, out=ru)
+                ru *= w
+                Lu += ru
+                L[:, self._iu, self._iu] += w
+                continue
+            np.stack(rx_views, out=S[:, off : off + nr])
+            np.stack(r_views, out=sr[:, off : off + nr])
+            sw[:, off : off + nr] = np.sqrt(w)
+            nrows = off + nr
+            if kind is _STATE:
+                np.stack(rv_views, out=rv)
+                rv *= w
+                Lx[:, nv:] += rv
+                L[:, self._iv, self._iv] += w
+        if nrows:
+            Sm, srm, swm = S[:, :nrows], sr[:, :nrows], sw[:, :nrows]  # noqa: N806
+            Sm *= swm[:, :, None]
+            srm *= swm
+            np.matmul(srm[:, None, :], Sm, out=self._xq)
+            Lx[:, :nv] += self._xq[:, 0]
+            np.matmul(Sm.transpose(0, 2, 1), Sm, out=L[:, 1 : 1 + nv, 1 : 1 + nv])

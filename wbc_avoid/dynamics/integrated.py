@@ -238,6 +238,11 @@ class IntegratedActionModel(ActionModel):
     def create_data(self) -> IntegratedActionData:
         return IntegratedActionData(self)
 
+    @staticmethod
+    def _create_batch(models, datas, F, L) -> _KnotBatch | None:  # noqa: N803
+        """Problem-level batch of the derivatives of these running knots (see :class:`_KnotBatch`), or None."""
+        return _KnotBatch.create(models, datas, F, L)
+
     # ------------------------------------------------------------------- calc
     def calc(self, data: IntegratedActionData, x: np.ndarray, u: np.ndarray | None = None) -> None:
         state = self.state
@@ -345,3 +350,145 @@ class IntegratedActionModel(ActionModel):
             np.matmul(jv, fv, out=Fx[:nv])
             Fx[:nv, :nv] += jq
             np.matmul(jv, fuv, out=Fu[:nv])
+
+
+class _KnotBatch:
+    """``calc_diff`` of T running :class:`IntegratedActionModel` knots at once.
+
+    The Pinocchio work stays per knot (dynamics derivatives, ``dIntegrate``, the kinematics
+    derivatives and the residual Jacobians of the costs); the chain rules, the assembly of
+    ``Fx``/``Fu`` and the Gauss–Newton cost products are done for all knots with a few batched
+    numpy calls on stacked arrays (the problem's ``F`` (T, 1+ndx, n) and ``L`` (T, n, n)). The
+    results are those of :meth:`IntegratedActionModel.calc_diff` knot by knot (up to the rounding
+    of the summation order). The knots' ``da_dx``, ``da_du``, ``dforces_dx``, ``dforces_du`` become
+    views of stacked buffers (same shapes; the per-knot path writes them the same way).
+
+    Supported: exact :class:`IntegratedActionModel` knots (no subclass) on the same state with a
+    free-flyer + 1-dof joints model, the same number of contacts, :class:`TorqueActuation` or
+    :class:`PDActuation`, costs a :class:`~wbc_avoid.costs.cost_sum.CostSumBatch` accepts, and
+    datas bound to the problem's stacked arrays. :meth:`calc_diff` returns False (the caller then
+    uses the per-knot path) when the costs' structure changed.
+    """
+
+    def __init__(self, models, datas, F, L, cost_batch) -> None:  # noqa: N803
+        self.models, self.datas, self.F, self.L, self.cost_batch = models, datas, F, L, cost_batch
+        m0 = models[0]
+        T, nv, nu, nc = len(models), m0.state.nv, m0.nu, m0.nc
+        ndx = 2 * nv
+        self.T, self.nq, self.nv, self.nu, self.nc, self.nb = T, m0.state.nq, nv, nu, nc, m0._nbase
+        self.GA = np.zeros((T, nv, ndx + nu))  # [da_dq, da_dv, da_du] of every knot
+        self.GF = np.zeros((T, nc, ndx + nu))  # the same for the contact forces
+        for k, d in enumerate(datas):
+            self.GA[k, :, :ndx], self.GA[k, :, ndx:] = d.da_dx, d.da_du
+            self.GF[k, :, :ndx], self.GF[k, :, ndx:] = d.dforces_dx, d.dforces_du
+            d.da_dx, d.da_du = self.GA[k, :, :ndx], self.GA[k, :, ndx:]
+            d.dforces_dx, d.dforces_du = self.GF[k, :, :ndx], self.GF[k, :, ndx:]
+        dds = [d.dynamics for d in datas]
+        self._views_a = ([dd.da_dq for dd in dds], [dd.da_dv for dd in dds], [dd.da_dtau[:, 6:] for dd in dds])
+        self._views_f = ([dd.dlam_dq for dd in dds], [dd.dlam_dv for dd in dds], [dd.dlam_dtau[:, 6:] for dd in dds])
+        self._pd = any(type(m.actuation) is not TorqueActuation for m in models)
+        ads = [d.actuation for d in datas]
+        self._views_act = ([ad.dtau_dqj for ad in ads], [ad.dtau_dvj for ad in ads], [ad.dtau_du for ad in ads])
+        self._act = np.zeros((3, T, 1, nu))
+        self._tmp = np.zeros((T, max(nv, nc), nu))
+        nb = self.nb
+        self._jq: list = [None] * T
+        self._jv: list = [None] * T
+        self._JQ = np.zeros((T, nb, nb))
+        self._JV = np.zeros((T, nb, nb))
+        self._dts = np.zeros((T, 1, 1))
+        # Constant parts: dv+/dv = I (velocity rows) and dq+/dq = I past the free-flyer block.
+        self._Ev = np.zeros((nv, ndx + nu))
+        self._Ev[:, nv:ndx] = np.eye(nv)
+        self._Eq = np.zeros((nv - nb, ndx + nu))
+        self._Eq[:, nb:nv] = np.eye(nv - nb)
+
+    @classmethod
+    def create(cls, models, datas, F, L) -> _KnotBatch | None:  # noqa: N803
+        from ..costs.cost_sum import CostSumBatch
+
+        if len(models) < 2 or any(type(m) is not IntegratedActionModel for m in models):
+            return None
+        m0 = models[0]
+        nq, nv, nc = m0.state.nq, m0.state.nv, m0.nc
+        for m, d in zip(models, datas, strict=True):
+            if (
+                type(d) is not IntegratedActionData
+                or m.state.nq != nq
+                or m.state.nv != nv
+                or m.nc != nc
+                or m._nbase != 6
+                or type(m.actuation) not in (TorqueActuation, PDActuation)
+                or m.costs is None
+                or d.costs is None
+                or not np.shares_memory(d.Fx, F)
+                or not np.shares_memory(d.Lxx, L)
+            ):
+                return None
+        cost_batch = CostSumBatch.create([m.costs for m in models], [d.costs for d in datas], L)
+        if cost_batch is None:
+            return None
+        return cls(list(models), list(datas), F, L, cost_batch)
+
+    def calc_diff(self, xs: np.ndarray, us: np.ndarray) -> bool:
+        """Derivatives of every knot at (xs[k], us[k]) (``calc`` ran there); False: not done (use the per-knot path)."""
+        cb = self.cost_batch
+        if not cb.prepare():
+            return False
+        nq, nb, nv = self.nq, self.nb, self.nv
+        jq, jv, dts = self._jq, self._jv, self._dts
+        arg0, arg1 = pin.ARG0, pin.ARG1
+        for k, (m, d, kterms) in enumerate(zip(self.models, self.datas, cb.knot_terms, strict=True)):
+            x, u = xs[k], us[k]
+            q, v = x[:nq], x[nq:]
+            ad = d.actuation
+            m.dynamics.calc_diff(d.dynamics, q, v, ad.tau)
+            m.actuation.calc_diff(ad, q, v, u, m.implicit_dt)
+            model = m.state.model
+            jq[k] = pin.dIntegrate(model, q, d._dt_vnext, arg0)[:nb, :nb]
+            jv[k] = pin.dIntegrate(model, q, d._dt_vnext, arg1)[:nb, :nb]
+            dts[k] = m.dt
+            pd = d.pin_data
+            update_kinematics_derivatives(model, pd, q)
+            for res, rd in kterms:
+                res.calc_diff(rd, x, u, pd)
+        self._chain(self.GA, self._views_a)
+        if self.nc:
+            self._chain(self.GF, self._views_f)
+        # Velocity rows: dv+/d(x, u) = [0 I 0] + dt da/d(x, u).
+        F = self.F  # noqa: N806
+        fv = F[:, 1 + nv :, 1:]
+        np.multiply(self.GA, dts, out=fv)
+        fv += self._Ev
+        # Configuration rows: dq+/d(x, u) = [Jq 0 0] + dt Jv dv+/d(x, u) (Jq, Jv identity past nb).
+        JV = self._JV  # noqa: N806
+        np.stack(jv, out=JV)
+        JV *= dts
+        np.matmul(JV, fv[:, :nb], out=F[:, 1 : 1 + nb, 1:])
+        fq = F[:, 1 + nb : 1 + nv, 1:]
+        np.multiply(fv[:, nb:], dts, out=fq)
+        fq += self._Eq
+        np.stack(jq, out=self._JQ)
+        F[:, 1 : 1 + nb, 1 : 1 + nb] += self._JQ
+        cb.finish()
+        return True
+
+    def _chain(self, G, views) -> None:  # noqa: N803
+        """G = [d_dq, d_dv, d_dtau_j] stacked, then the diagonal actuation chain rule (as ``_chain``)."""
+        nv, nu = self.nv, self.nu
+        ndx = 2 * nv
+        np.stack(views[0], out=G[:, :, :nv])
+        np.stack(views[1], out=G[:, :, nv:ndx])
+        np.stack(views[2], out=G[:, :, ndx:])
+        if self._pd:
+            act = self._act
+            for i in range(3):
+                np.stack(self._views_act[i], out=act[i, :, 0])
+            dtau = G[:, :, ndx:]
+            tmp = self._tmp[:, : G.shape[1]]
+            na = nv - nu
+            np.multiply(dtau, act[0], out=tmp)
+            G[:, :, na:nv] += tmp
+            np.multiply(dtau, act[1], out=tmp)
+            G[:, :, nv + na : ndx] += tmp
+            dtau *= act[2]

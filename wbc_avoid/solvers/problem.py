@@ -114,6 +114,15 @@ class ShootingProblem:
         bind = getattr(self.terminal_data, "_bind_buffers", None)
         bound = bind(Lx=self.LxT, Lxx=self.LxxT) if bind is not None else ()
         self._copy_terminal = tuple(n for n in ("Lx", "Lxx") if n not in bound)
+        # Problem-level batch of the running knots' calc_diff (chain rules, Fx/Fu assembly and
+        # cost products over all knots at once; same numbers as the per-knot loop), when the
+        # models offer one and every data writes into the stacked buffers. ``use_batch`` False
+        # forces the per-knot path.
+        self._batch = None
+        self.use_batch = True
+        create = getattr(type(running_models[0]), "_create_batch", None)
+        if create is not None and not any(self._copy_fields):
+            self._batch = create(running_models, self.running_datas, self.F, self.L)
 
     # ------------------------------------------------------------------ x0 / MPC
     @property
@@ -211,10 +220,12 @@ class ShootingProblem:
         if not self._calc_valid:
             self.calc()
         xs, us = self.xs, self.us
-        for k, (m, d, names) in enumerate(zip(self.running_models, self.running_datas, self._copy_fields, strict=True)):
-            m.calc_diff(d, xs[k], us[k])
-            for name in names:  # copy, never alias: a data may share its buffers internally
-                getattr(self, name)[k] = getattr(d, name)
+        batch = self._batch if self.use_batch else None
+        if batch is None or not batch.calc_diff(xs, us):
+            for k, (m, d, names) in enumerate(zip(self.running_models, self.running_datas, self._copy_fields, strict=True)):
+                m.calc_diff(d, xs[k], us[k])
+                for name in names:  # copy, never alias: a data may share its buffers internally
+                    getattr(self, name)[k] = getattr(d, name)
         td = self.terminal_data
         self.terminal_model.calc_diff(td, xs[self.T], None)
         if "Lx" in self._copy_terminal:

@@ -372,3 +372,31 @@ def test_standing_factor_flips_sign_when_lying(h12, terms):
     for foot in (r["upright"][2:5], r["upright"][5:8]):  # sole z-axis is now +x: 0.1 s (1, 0, -1)
         np.testing.assert_allclose(foot, 0.1 * info["s"] * np.array([1.0, 0.0, -1.0]), atol=1e-9)
         assert foot[0] < 0.0 < foot[2]
+
+
+def test_shared_feature_cache_follows_the_point_and_the_data(h12):
+    """Terms share one feature evaluation per (Pinocchio data, x): reusing a data at a new point recomputes it."""
+    from wbc_avoid.kinematics import update_kinematics, update_kinematics_derivatives
+
+    terms = standing_terms(h12, 2 * h12.nv, h12.nu)
+    again = standing_terms(h12, 2 * h12.nv, h12.nu)
+    for a, b in zip(terms, again, strict=True):
+        assert a.residual.function is b.residual.function  # one CasADi function for every knot
+    rng = np.random.default_rng(11)
+    u = h12.q_home[7:] + 0.1
+    points = [np.r_[q, v] for q, v in (random_state(h12, rng), random_state(h12, rng))]
+    reference = [derivatives(h12, {t.name: t for t in terms}, x, u) for x in points]
+    shared = h12.model.createData()
+    datas = [t.residual.create_data() for t in terms]
+    nq = h12.nq
+    for _ in range(2):
+        for x, ref in zip(points, reference, strict=True):
+            update_kinematics(h12.model, shared, x[:nq], x[nq:])
+            update_kinematics_derivatives(h12.model, shared, x[:nq])
+            for t, rd in zip(terms, datas, strict=True):
+                t.residual.calc(rd, x, u, shared)
+                t.residual.calc_diff(rd, x, u, shared)
+                r, Rx, Ru = ref[t.name]
+                np.testing.assert_array_equal(rd.r, r)
+                np.testing.assert_allclose(rd.Rx, Rx, rtol=0, atol=1e-12)
+                np.testing.assert_array_equal(rd.Ru, Ru)

@@ -78,7 +78,7 @@ from ..robot import Robot
 from ..sensors.tof import MAX_RANGE
 from . import CostConfigError
 from .cost_sum import CostTerm
-from .features import CenterOfMass, Feature
+from .features import CenterOfMass, Feature, FeatureGroup
 from .norms import Norm, NormKind
 from .skin_features import FAR_AWAY, CPSDistances, ObstacleFeature, SiteAxes, SitePositions, SkinKinematics, ToFRanges
 from .symbolic import SymbolicResidual
@@ -199,8 +199,8 @@ class ObstacleResidual(SymbolicResidual):
     Its features must not depend on the velocity (true of the skin features and the CoM).
     """
 
-    def __init__(self, name, features, expression, params, ndx, nu, *, compile: bool = False) -> None:
-        super().__init__(name, features, expression, params, ndx, nu, compile=compile)
+    def __init__(self, name, features, expression, params, ndx, nu, *, compile: bool = False, group=None, cache_key=None) -> None:
+        super().__init__(name, features, expression, params, ndx, nu, compile=compile, group=group, cache_key=cache_key)
         if any(f.uses_v for f in self.features):
             raise CostConfigError(f"{name}: ObstacleResidual features must not depend on the velocity")
         self._nv = self.features[0].nv
@@ -222,12 +222,17 @@ class ObstacleResidual(SymbolicResidual):
         product as ``J Phi`` at a fraction of the cost.
         """
         rows = []
-        for f, s in zip(self.features, self._feature_slices, strict=True):
-            f.jacobian(pin_data, x, rdata.Phi[s])
-            rows.append(s.start + f.active_rows() if isinstance(f, ObstacleFeature) else np.arange(s.start, s.stop))
+        gd = self._jacobians(rdata, x, pin_data)
+        for k, (f, s) in enumerate(zip(self.features, self._feature_slices, strict=True)):
+            if isinstance(f, ObstacleFeature):
+                active = f.active_rows() if gd is None else gd.active[self._group_feature[k]]
+                rows.append(s.start + active)
+            else:
+                rows.append(np.arange(s.start, s.stop))
         idx = np.concatenate(rows)
         nv = self._nv
-        rdata.Rx[:, :nv] = rdata.J[:, idx] @ rdata.Phi[idx, :nv]
+        # row gathers of the C-ordered J^T and Phi (a column gather of the transposed view is slower)
+        np.matmul(rdata._Jt[idx].T, rdata.Phi[idx, :nv], out=rdata.Rx[:, :nv])
 
 
 def set_obstacle(terms: Iterable[CostTerm], p_obs: np.ndarray) -> None:
@@ -335,39 +340,40 @@ def avoidance_terms(
     # one placement/Jacobian reader shared by every skin feature of this knot
     kin = SkinKinematics(model, list(robot.cps_frame_ids) + list(robot.tof_frame_ids))
     terms: list[CostTerm] = []
+    made: list[tuple] = []
+    # the expressions depend on the configuration, the radius and the site counts only
+    key = ("wbc_avoid.avoidance", cfg, radius, len(robot.cps_sites), len(robot.tof_sites))
 
     def make(name: str, features: list[Feature], expression, params: Mapping | None, norm: Norm) -> None:
-        res = ObstacleResidual(name, features, expression, params, ndx, nu, compile=compile)
-        terms.append(CostTerm(name, res, norm, weights[name]))
+        made.append((name, features, expression, params, norm))
 
     if cfg.uses_cps:
-        n = len(robot.cps_sites)
+        n_cps = len(robot.cps_sites)
 
         def cps_prox(phi, p, u):
             return _cps_reading(phi["d"], cfg)[0]
 
-        make("cps_proximity", [CPSDistances("d", robot, radius, active_range=r, kinematics=kin)], cps_prox, None, Norm(NormKind.QUADRATIC))
+        cps_d = CPSDistances("d", robot, radius, active_range=r, kinematics=kin)  # shared by both CPS terms
+        make("cps_proximity", [cps_d], cps_prox, None, Norm(NormKind.QUADRATIC))
 
         def cps_com(phi, p, u):
             _, weight, ref = _cps_reading(phi["d"], cfg)
-            points = _rows(phi["p"], n)[:, :2]
+            points = _rows(phi["p"], n_cps)[:, :2]
             return _com_offset(weight, points, phi["com"], cfg.d_des, ref)
 
-        feats = [
-            CPSDistances("d", robot, radius, active_range=r, kinematics=kin),
-            SitePositions("p", model, robot.cps_frame_ids, radius, active_range=r, kinematics=kin),
-            CenterOfMass("com", model),
-        ]
+        com = CenterOfMass("com", model)
+        feats = [cps_d, SitePositions("p", model, robot.cps_frame_ids, radius, active_range=r, kinematics=kin), com]
         make("cps_com_offset", feats, cps_com, None, com_norm)
 
     if cfg.uses_tof:
-        n = len(robot.tof_sites)
+        com = com if cfg.uses_cps else CenterOfMass("com", model)
+        n_tof = len(robot.tof_sites)
         fid = robot.tof_frame_ids
         floor = cfg.tof_weight_floor
         if cfg.smooth:
             # cone model: positions, axes and the obstacle parameter
             def tof_read(phi, p):
-                pos, axes = _rows(phi["p"], n), _rows(phi["a"], n)
+                pos, axes = _rows(phi["p"], n_tof), _rows(phi["a"], n_tof)
                 s, gate = _tof_cone(pos, axes, p["p_obs"], cfg, radius)
                 entry = (1.0 - s / r) * gate
                 weight = gate / ca.fmax(s, floor)
@@ -387,12 +393,12 @@ def avoidance_terms(
             def tof_read(phi, p):
                 rng = phi["range"]
                 active = (rng > 0.0) * (rng < r)
-                zero = ca.SX.zeros(n)
+                zero = ca.SX.zeros(n_tof)
                 entry = ca.if_else(active, 1.0 - rng / r, zero)
                 weight = ca.if_else(active, 1.0 / ca.fmax(rng, floor), zero)
                 hits = None
                 if "p" in phi:
-                    pos, axes = _rows(phi["p"], n), _rows(phi["a"], n)
+                    pos, axes = _rows(phi["p"], n_tof), _rows(phi["a"], n_tof)
                     hits = pos[:, :2] + ca.repmat(rng, 1, 2) * axes[:, :2]
                 return entry, weight, hits, None
 
@@ -404,18 +410,29 @@ def avoidance_terms(
         def tof_prox(phi, p, u):
             return tof_read(phi, p)[0]
 
-        make("tof_proximity", prox_feats(), tof_prox, params, Norm(NormKind.QUADRATIC))
+        tof_feats = prox_feats()  # shared by both ToF terms
+        make("tof_proximity", tof_feats, tof_prox, params, Norm(NormKind.QUADRATIC))
 
         def tof_com(phi, p, u):
             _, weight, hits, ref = tof_read(phi, p)
             return _com_offset(weight, hits, phi["com"], cfg.d_des, ref)
 
-        feats = prox_feats()
+        feats = list(tof_feats)
         if not cfg.smooth:
             feats += [
                 SitePositions("p", model, fid, radius, active_range=r, kinematics=kin),
                 SiteAxes("a", model, fid, 2, radius, active_range=r, kinematics=kin),
             ]
-        feats.append(CenterOfMass("com", model))
+        feats.append(com)
         make("tof_com_offset", feats, tof_com, params, com_norm)
+
+    # every feature of the knot evaluated once per point, whichever terms read it
+    unique: dict[int, Feature] = {}
+    for _, features, _, _, _ in made:
+        for f in features:
+            unique.setdefault(id(f), f)
+    group = FeatureGroup(unique.values())
+    for name, features, expression, params, norm in made:
+        res = ObstacleResidual(name, features, expression, params, ndx, nu, compile=compile, group=group, cache_key=key)
+        terms.append(CostTerm(name, res, norm, weights[name]))
     return terms

@@ -21,6 +21,8 @@ __all__ = [
     "CenterOfMass",
     "CenterOfMassVelocity",
     "Feature",
+    "FeatureGroup",
+    "FeatureGroupData",
     "FrameAxis",
     "FrameLinearVelocity",
     "FramePosition",
@@ -142,10 +144,12 @@ class FrameLinearVelocity(Feature):
     def value(self, pin_data, x, out):
         out[:] = pin.getFrameVelocity(self.model, pin_data, self.frame_id, pin.LOCAL_WORLD_ALIGNED).linear
 
-    def jacobian(self, pin_data, x, out):
+    def jacobian(self, pin_data, x, out, derivatives_ready: bool = False):
+        """``derivatives_ready``: ``computeForwardKinematicsDerivatives`` already ran on ``pin_data`` at x (a group does it once)."""
         # v_world = R v_local: d/dq = R dv_local/dq - [v_world]x J_ang (world-aligned), d/dv = R dv_local/dv.
-        q, v = x[: self.nq], x[self.nq :]
-        pin.computeForwardKinematicsDerivatives(self.model, pin_data, q, v, np.zeros(self.nv))
+        if not derivatives_ready:
+            q, v = x[: self.nq], x[self.nq :]
+            pin.computeForwardKinematicsDerivatives(self.model, pin_data, q, v, np.zeros(self.nv))
         dq, dv = pin.getFrameVelocityDerivatives(self.model, pin_data, self.frame_id, pin.LOCAL)
         rot = pin_data.oMf[self.frame_id].rotation
         v_world = rot @ pin.getFrameVelocity(self.model, pin_data, self.frame_id, pin.LOCAL).linear
@@ -180,3 +184,96 @@ class JointVelocities(Feature):
 
     def jacobian(self, pin_data, x, out):
         out[:, self.nv + 6 :] = np.eye(self.size)
+
+
+class FeatureGroupData:
+    """Stacked values and Jacobians of a :class:`FeatureGroup` at one point, stored on the Pinocchio data."""
+
+    __slots__ = ("x", "phi", "Phi", "has_value", "has_jacobian", "active")
+
+    def __init__(self, group: FeatureGroup, nx: int) -> None:
+        self.x = b""  # bytes of the state the buffers hold (b"": none)
+        self.phi = np.zeros(group.nphi)
+        self.Phi = np.zeros((group.nphi, 2 * group.nv))
+        self.has_value = False
+        self.has_jacobian = False
+        self.active: list[np.ndarray | None] = [None] * len(group.features)  # rows a gated feature wrote (None: all)
+
+
+class FeatureGroup:
+    """Features shared by several residuals of a knot, each evaluated once per point.
+
+    The stacked values phi and Jacobians Phi live in a :class:`FeatureGroupData`
+    attached to the Pinocchio data (``pin_data._wbc_feature_groups[group]``), so
+    the group itself stays stateless: every knot (Pinocchio data) has its own
+    buffers, and they are valid for the state x they were computed at (a new x
+    recomputes them; the kinematics contract makes the Pinocchio data a function
+    of x). Frame-velocity features share one ``computeForwardKinematicsDerivatives``.
+    """
+
+    _ATTR = "_wbc_feature_groups"
+
+    def __init__(self, features) -> None:
+        self.features = tuple(features)
+        if not self.features:
+            raise ValueError("FeatureGroup needs at least one feature")
+        if len({id(f) for f in self.features}) != len(self.features):
+            raise ValueError("FeatureGroup: a feature is listed twice")
+        self.nv = self.features[0].nv
+        self.slices: dict[int, slice] = {}
+        offset = 0
+        self._slices = []
+        for f in self.features:
+            s = slice(offset, offset + f.size)
+            self.slices[id(f)] = s
+            self._slices.append(s)
+            offset += f.size
+        self.nphi = offset
+        self.index = {id(f): k for k, f in enumerate(self.features)}
+
+    def __contains__(self, feature: Feature) -> bool:
+        return id(feature) in self.index
+
+    def rows(self, feature: Feature) -> slice:
+        """Rows of a feature in the stacked phi."""
+        return self.slices[id(feature)]
+
+    def data(self, pin_data: pin.Data, x: np.ndarray) -> FeatureGroupData:
+        """This group's buffers on ``pin_data``, invalidated when x changed."""
+        store = getattr(pin_data, self._ATTR, None)
+        if store is None:
+            store = {}
+            setattr(pin_data, self._ATTR, store)
+        gd = store.get(self)
+        if gd is None:
+            gd = store[self] = FeatureGroupData(self, x.shape[0])
+        key = np.ascontiguousarray(x, dtype=float).tobytes()  # exact equality, ~10x cheaper than array_equal
+        if gd.x != key:
+            gd.x = key
+            gd.has_value = gd.has_jacobian = False
+        return gd
+
+    def values(self, pin_data: pin.Data, x: np.ndarray) -> FeatureGroupData:
+        gd = self.data(pin_data, x)
+        if not gd.has_value:
+            phi = gd.phi
+            for f, s in zip(self.features, self._slices, strict=True):
+                f.value(pin_data, x, phi[s])
+            gd.has_value = True
+        return gd
+
+    def jacobians(self, pin_data: pin.Data, x: np.ndarray) -> FeatureGroupData:
+        gd = self.data(pin_data, x)
+        if not gd.has_jacobian:
+            Phi = gd.Phi  # noqa: N806
+            fkd = False
+            for k, (f, s) in enumerate(zip(self.features, self._slices, strict=True)):
+                if isinstance(f, FrameLinearVelocity):
+                    f.jacobian(pin_data, x, Phi[s], derivatives_ready=fkd)
+                    fkd = True
+                else:
+                    f.jacobian(pin_data, x, Phi[s])
+                active = getattr(f, "active_rows", None)
+                gd.active[k] = None if active is None else active().copy()
+            gd.has_jacobian = True
+        return gd

@@ -72,6 +72,7 @@ from .features import (
     CenterOfMass,
     CenterOfMassVelocity,
     Feature,
+    FeatureGroup,
     FrameAxis,
     FrameLinearVelocity,
     FramePosition,
@@ -186,6 +187,10 @@ def _features(robot) -> dict[str, Feature]:
     }
 
 
+_KEY = "wbc_avoid.standing"
+"""Cache key of the standing expressions (they depend on module constants only)."""
+
+
 def _pick(robot, features: Mapping[str, Feature] | None, names: Sequence[str]) -> list[Feature]:
     features = _features(robot) if features is None else features
     return [features[n] for n in names]
@@ -214,7 +219,7 @@ def _check_sizes(robot, ndx: int, nu: int) -> None:
         raise CostConfigError(f"standing terms need ndx = 2 nv = {2 * robot.nv}, got {ndx}")
 
 
-def height_residual(robot, ndx, nu, *, h_goal=None, compile=False, features=None) -> SymbolicResidual:
+def height_residual(robot, ndx, nu, *, h_goal=None, compile=False, features=None, group=None) -> SymbolicResidual:
     """r = h − h_goal [m] (1); parameter ``h_goal`` (default: h at the home posture)."""
     _check_sizes(robot, ndx, nu)
     goal = home_torso_height(robot) if h_goal is None else float(h_goal)
@@ -222,22 +227,48 @@ def height_residual(robot, ndx, nu, *, h_goal=None, compile=False, features=None
     def expr(phi, p, u):
         return _torso_height(phi) - p["h_goal"]
 
-    return SymbolicResidual("standing_height", _pick(robot, features, _HEIGHT_FEATURES), expr, {"h_goal": goal}, ndx, nu, compile=compile)
-
-
-def com_velocity_residual(robot, ndx, nu, *, compile=False, features=None) -> SymbolicResidual:
-    """r = vcom_xy [m/s] (2): the whole-body CoM's horizontal velocity."""
-    _check_sizes(robot, ndx, nu)
     return SymbolicResidual(
-        "standing_com_velocity", _pick(robot, features, ("vcom",)), lambda phi, p, u: phi["vcom"][:2], None, ndx, nu, compile=compile
+        "standing_height",
+        _pick(robot, features, _HEIGHT_FEATURES),
+        expr,
+        {"h_goal": goal},
+        ndx,
+        nu,
+        compile=compile,
+        group=group,
+        cache_key=_KEY,
     )
 
 
-def joint_velocity_residual(robot, ndx, nu, *, compile=False, features=None) -> SymbolicResidual:
+def com_velocity_residual(robot, ndx, nu, *, compile=False, features=None, group=None) -> SymbolicResidual:
+    """r = vcom_xy [m/s] (2): the whole-body CoM's horizontal velocity."""
+    _check_sizes(robot, ndx, nu)
+    return SymbolicResidual(
+        "standing_com_velocity",
+        _pick(robot, features, ("vcom",)),
+        lambda phi, p, u: phi["vcom"][:2],
+        None,
+        ndx,
+        nu,
+        compile=compile,
+        group=group,
+        cache_key=_KEY,
+    )
+
+
+def joint_velocity_residual(robot, ndx, nu, *, compile=False, features=None, group=None) -> SymbolicResidual:
     """r = v[6:] [rad/s] (21): the actuated joint velocities."""
     _check_sizes(robot, ndx, nu)
     return SymbolicResidual(
-        "standing_joint_velocity", _pick(robot, features, ("v_joints",)), lambda phi, p, u: phi["v_joints"], None, ndx, nu, compile=compile
+        "standing_joint_velocity",
+        _pick(robot, features, ("v_joints",)),
+        lambda phi, p, u: phi["v_joints"],
+        None,
+        ndx,
+        nu,
+        compile=compile,
+        group=group,
+        cache_key=_KEY,
     )
 
 
@@ -253,12 +284,20 @@ def _balance(phi):
     return standing_factor(_torso_height(phi)) * (cp - (centre + t * axis))
 
 
-def balance_residual(robot, ndx, nu, *, compile=False, features=None) -> SymbolicResidual:
+def balance_residual(robot, ndx, nu, *, compile=False, features=None, group=None) -> SymbolicResidual:
     """r = s(h) (cp − P(cp)) [m] (2): capture point minus its projection P on the shortened foot segment (xy)."""
     _check_sizes(robot, ndx, nu)
     names = ("com", "vcom", *_HEIGHT_FEATURES)
     return SymbolicResidual(
-        "standing_balance", _pick(robot, features, names), lambda phi, p, u: _balance(phi), None, ndx, nu, compile=compile
+        "standing_balance",
+        _pick(robot, features, names),
+        lambda phi, p, u: _balance(phi),
+        None,
+        ndx,
+        nu,
+        compile=compile,
+        group=group,
+        cache_key=_KEY,
     )
 
 
@@ -273,16 +312,24 @@ def _upright(phi):
     )
 
 
-def upright_residual(robot, ndx, nu, *, compile=False, features=None) -> SymbolicResidual:
+def upright_residual(robot, ndx, nu, *, compile=False, features=None, group=None) -> SymbolicResidual:
     """r (8) = [torso z-axis z − 1; 0.3 (pelvis z-axis z − 1); 0.1 s(h) (left sole z-axis − e_z); 0.1 s(h) (right − e_z)]."""
     _check_sizes(robot, ndx, nu)
     names = ("z_torso", "z_pelvis", "z_left", "z_right", *_HEIGHT_FEATURES)
     return SymbolicResidual(
-        "standing_upright", _pick(robot, features, names), lambda phi, p, u: _upright(phi), None, ndx, nu, compile=compile
+        "standing_upright",
+        _pick(robot, features, names),
+        lambda phi, p, u: _upright(phi),
+        None,
+        ndx,
+        nu,
+        compile=compile,
+        group=group,
+        cache_key=_KEY,
     )
 
 
-def posture_residual(robot, ndx, nu, *, q_ref=None, compile=False, features=None) -> SymbolicResidual:
+def posture_residual(robot, ndx, nu, *, q_ref=None, compile=False, features=None, group=None) -> SymbolicResidual:
     """r = q[7:] − q_ref [rad] (21); parameter ``q_ref`` (default ``q_home[7:]``)."""
     _check_sizes(robot, ndx, nu)
     ref = np.array(robot.q_home[7:] if q_ref is None else q_ref, dtype=float)
@@ -294,6 +341,8 @@ def posture_residual(robot, ndx, nu, *, q_ref=None, compile=False, features=None
         ndx,
         nu,
         compile=compile,
+        group=group,
+        cache_key=_KEY,
     )
 
 
@@ -302,12 +351,20 @@ def _foot_velocity(phi):
     return s * (phi["vcom"][:2] - 0.5 * (phi["v_left"][:2] + phi["v_right"][:2]))
 
 
-def foot_velocity_residual(robot, ndx, nu, *, compile=False, features=None) -> SymbolicResidual:
+def foot_velocity_residual(robot, ndx, nu, *, compile=False, features=None, group=None) -> SymbolicResidual:
     """r = s(h) (vcom_xy − ½ (v_left,xy + v_right,xy)) [m/s] (2), sole-frame world velocities."""
     _check_sizes(robot, ndx, nu)
     names = ("vcom", "v_left", "v_right", *_HEIGHT_FEATURES)
     return SymbolicResidual(
-        "standing_foot_velocity", _pick(robot, features, names), lambda phi, p, u: _foot_velocity(phi), None, ndx, nu, compile=compile
+        "standing_foot_velocity",
+        _pick(robot, features, names),
+        lambda phi, p, u: _foot_velocity(phi),
+        None,
+        ndx,
+        nu,
+        compile=compile,
+        group=group,
+        cache_key=_KEY,
     )
 
 
@@ -317,7 +374,9 @@ def control_residual(robot, ndx, nu, *, u_ref=None, compile=False) -> SymbolicRe
     ref = np.array(robot.q_home[7:] if u_ref is None else u_ref, dtype=float)
     if nu != ref.size:
         raise CostConfigError(f"control term: u are {ref.size} joint position targets, got nu = {nu}")
-    return SymbolicResidual("standing_control", (), lambda phi, p, u: u - p["u_ref"], {"u_ref": ref}, ndx, nu, uses_u=True, compile=compile)
+    return SymbolicResidual(
+        "standing_control", (), lambda phi, p, u: u - p["u_ref"], {"u_ref": ref}, ndx, nu, uses_u=True, compile=compile, cache_key=_KEY
+    )
 
 
 # ------------------------------------------------------------------ builders
@@ -376,7 +435,8 @@ def standing_terms(
     if unknown:
         raise CostConfigError(f"unknown standing terms {unknown}; terms: {list(STANDING_TERM_NAMES)}")
     feats = _features(robot)
-    kw = {"compile": compile}
+    # one evaluation of every feature per knot and point, shared by the terms
+    kw = {"compile": compile, "group": FeatureGroup(feats.values())}
     builders = {
         "height": lambda: height_residual(robot, ndx, nu, h_goal=h_goal, features=feats, **kw),
         "com_velocity": lambda: com_velocity_residual(robot, ndx, nu, features=feats, **kw),
@@ -385,7 +445,7 @@ def standing_terms(
         "upright": lambda: upright_residual(robot, ndx, nu, features=feats, **kw),
         "posture": lambda: posture_residual(robot, ndx, nu, q_ref=q_ref, features=feats, **kw),
         "foot_velocity": lambda: foot_velocity_residual(robot, ndx, nu, features=feats, **kw),
-        "control": lambda: control_residual(robot, ndx, nu, u_ref=u_ref, **kw),
+        "control": lambda: control_residual(robot, ndx, nu, u_ref=u_ref, compile=compile),
     }
     terms = []
     for name in names:

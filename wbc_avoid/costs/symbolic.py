@@ -28,10 +28,19 @@ import numpy as np
 import pinocchio as pin
 
 from . import CostConfigError
-from .features import Feature
+from .features import Feature, FeatureGroup
 from .residuals import Residual, ResidualData
 
-__all__ = ["SymbolicResidual", "SymbolicResidualData", "compile_function", "cache_dir"]
+__all__ = ["SymbolicResidual", "SymbolicResidualData", "compile_function", "cache_dir", "clear_function_cache"]
+
+_FUNCTIONS: dict = {}
+"""CasADi functions by (cache_key, sizes, compile): knots with the same expression share one Function."""
+
+
+def clear_function_cache() -> None:
+    """Forget the shared CasADi functions (the next residual rebuilds its function)."""
+    _FUNCTIONS.clear()
+
 
 Expression = Callable[[Mapping[str, ca.SX], Mapping[str, ca.SX], "ca.SX | None"], ca.SX]
 
@@ -104,6 +113,12 @@ class SymbolicResidual(Residual):
         ndx, nu: tangent and control sizes of the knot.
         uses_u: r depends on the control.
         compile: C-compile the function (cached on disk).
+        group: a :class:`~wbc_avoid.costs.features.FeatureGroup` holding every
+            feature of this residual, shared with the other residuals of the
+            knot: features are then evaluated once per knot and point.
+        cache_key: hashable identity of ``expression`` (with everything it
+            closes over). Residuals with equal keys and sizes share one CasADi
+            Function, built once per process (None: always build).
     """
 
     def __init__(
@@ -117,6 +132,8 @@ class SymbolicResidual(Residual):
         *,
         uses_u: bool = False,
         compile: bool = False,
+        group: FeatureGroup | None = None,
+        cache_key=None,
     ) -> None:
         self.name = name
         self.features = tuple(features)
@@ -140,17 +157,38 @@ class SymbolicResidual(Residual):
             self._feature_slices.append(slice(offset, offset + f.size))
             offset += f.size
 
-        phi = ca.SX.sym("phi", self.nphi)
-        p = ca.SX.sym("p", self.params.size)
-        u = ca.SX.sym("u", nu if self.uses_u else 0)
-        phi_blocks = {f.name: phi[s] for f, s in zip(self.features, self._feature_slices, strict=True)}
-        p_blocks = {k: p[s] for k, s in self._param_slices.items()}
-        r = ca.vec(ca.SX(expression(phi_blocks, p_blocks, u if self.uses_u else None)))
-        super().__init__(r.numel(), ndx, nu)
-        jac_phi = ca.densify(ca.jacobian(r, phi))
-        jac_u = ca.densify(ca.jacobian(r, u)) if self.uses_u else ca.SX(self.nr, 0)
-        function = ca.Function(name, [phi, p, u], [r, jac_phi, jac_u])
-        self.function = compile_function(function) if compile else function
+        self.group = group
+        if group is not None:
+            missing = [f.name for f in self.features if f not in group]
+            if missing:
+                raise CostConfigError(f"{name}: features {missing} are not in the given FeatureGroup")
+            rows = [np.arange(group.rows(f).start, group.rows(f).stop) for f in self.features]
+            self._group_rows = np.concatenate(rows) if rows else np.zeros(0, dtype=int)
+            self._group_feature = [group.index[id(f)] for f in self.features]
+
+        key = None
+        if cache_key is not None:
+            sizes = tuple((f.name, f.size) for f in self.features)
+            params_key = tuple((k, s.stop - s.start) for k, s in self._param_slices.items())
+            key = (cache_key, name, sizes, params_key, int(ndx), int(nu), self.uses_u, bool(compile))
+        cached = _FUNCTIONS.get(key) if key is not None else None
+        if cached is None:
+            phi = ca.SX.sym("phi", self.nphi)
+            p = ca.SX.sym("p", self.params.size)
+            u = ca.SX.sym("u", nu if self.uses_u else 0)
+            phi_blocks = {f.name: phi[s] for f, s in zip(self.features, self._feature_slices, strict=True)}
+            p_blocks = {k: p[s] for k, s in self._param_slices.items()}
+            r = ca.vec(ca.SX(expression(phi_blocks, p_blocks, u if self.uses_u else None)))
+            nr = r.numel()
+            jac_phi = ca.densify(ca.jacobian(r, phi))
+            jac_u = ca.densify(ca.jacobian(r, u)) if self.uses_u else ca.SX(nr, 0)
+            function = ca.Function(name, [phi, p, u], [r, jac_phi, jac_u])
+            function = compile_function(function) if compile else function
+            cached = (function, nr)
+            if key is not None:
+                _FUNCTIONS[key] = cached
+        self.function, nr = cached
+        super().__init__(nr, ndx, nu)
         self.compiled = bool(compile)
 
     def create_data(self) -> SymbolicResidualData:
@@ -170,16 +208,28 @@ class SymbolicResidual(Residual):
         return self.params[self._param_slices[key]].copy()
 
     def calc(self, rdata: SymbolicResidualData, x: np.ndarray, u: np.ndarray | None, pin_data: pin.Data | None) -> None:
-        for f, s in zip(self.features, self._feature_slices, strict=True):
-            f.value(pin_data, x, rdata.phi[s])
+        if self.group is not None:
+            np.take(self.group.values(pin_data, x).phi, self._group_rows, out=rdata.phi)
+        else:
+            for f, s in zip(self.features, self._feature_slices, strict=True):
+                f.value(pin_data, x, rdata.phi[s])
         rdata.p[:] = self.params
         if self.uses_u:
             rdata.u[:] = u
         rdata._eval()
 
-    def calc_diff(self, rdata: SymbolicResidualData, x: np.ndarray, u: np.ndarray | None, pin_data: pin.Data | None) -> None:
+    def _jacobians(self, rdata: SymbolicResidualData, x: np.ndarray, pin_data: pin.Data | None):
+        """Fill ``rdata.Phi``; returns the group data (None without a group)."""
+        if self.group is not None:
+            gd = self.group.jacobians(pin_data, x)
+            np.take(gd.Phi, self._group_rows, axis=0, out=rdata.Phi)
+            return gd
         for f, s in zip(self.features, self._feature_slices, strict=True):
             f.jacobian(pin_data, x, rdata.Phi[s])
+        return None
+
+    def calc_diff(self, rdata: SymbolicResidualData, x: np.ndarray, u: np.ndarray | None, pin_data: pin.Data | None) -> None:
+        self._jacobians(rdata, x, pin_data)
         if self.features:
             np.dot(rdata.J, rdata.Phi, out=rdata.Rx)
         if self.uses_u:

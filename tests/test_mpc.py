@@ -81,3 +81,38 @@ def test_never_emits_nan(h12, mpc):
     bad = Observation(0.02, np.array(h12.q_home), np.full(h12.nv, 1e6), np.array([5.0, 0.0, 1.0]), np.zeros(3))
     u = mpc.act(bad)
     assert np.all(np.isfinite(u))
+
+
+def test_effort_term(h12):
+    """The optional actuator-effort term: PD torque over the effort limit, exact Jacobians."""
+    from conftest import kinematics_at, random_state
+
+    from wbc_avoid.mpc import _effort_residual
+    from wbc_avoid.state import StateMultibody
+
+    mpc = AvoidMPC(h12, horizon=0.045, effort_weight=10.0)
+    assert "effort" in mpc.running[0].costs and "effort" not in mpc.terminal.costs
+    model = mpc.running[0]
+    res = _effort_residual(h12, model, 2 * h12.nv, h12.nu)
+    rng = np.random.default_rng(4)
+    q, v = random_state(h12, rng)
+    x, u = np.r_[q, v], q[7:] + 0.1 * rng.normal(size=h12.nu)
+    data = res.create_data()
+    res.calc(data, x, u, kinematics_at(h12, q, v))
+    res.calc_diff(data, x, u, kinematics_at(h12, q, v))
+    act = model.actuation
+    np.testing.assert_allclose(data.r, (act.kp * (u - q[7:]) - act.kd * v[6:]) / h12.effort_limit)
+    state = StateMultibody(h12.model)
+    eps = 1e-6
+
+    def r_at(xx, uu):
+        d2 = res.create_data()
+        res.calc(d2, xx, uu, kinematics_at(h12, xx[: h12.nq], xx[h12.nq :]))
+        return d2.r.copy()
+
+    fd_x = np.stack([(r_at(state.integrate(x, eps * e), u) - r_at(state.integrate(x, -eps * e), u)) / (2 * eps) for e in np.eye(54)], 1)
+    fd_u = np.stack([(r_at(x, u + eps * e) - r_at(x, u - eps * e)) / (2 * eps) for e in np.eye(21)], 1)
+    np.testing.assert_allclose(data.Rx, fd_x, atol=1e-6)
+    np.testing.assert_allclose(data.Ru, fd_u, atol=1e-6)
+    with pytest.raises(InvalidInputError, match="effort_weight"):
+        AvoidMPC(h12, horizon=0.045, effort_weight=-1.0)

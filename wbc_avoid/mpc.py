@@ -27,9 +27,11 @@ from typing import Protocol
 
 import numpy as np
 
-from .costs import CostSum
+from .costs import CostSum, CostTerm, Norm, NormKind
 from .costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle
+from .costs.features import JointPositions, JointVelocities
 from .costs.standing import standing_terms
+from .costs.symbolic import SymbolicResidual
 from .dynamics import IntegratedActionModel
 from .errors import InvalidInputError, SolverError
 from .launcher import GRAVITY
@@ -83,6 +85,18 @@ class MPCStats:
 SENSOR_SETS = ("cps", "tof", "cps+tof", "cps_unnormalized")
 
 
+def _effort_residual(robot: Robot, model: IntegratedActionModel, ndx: int, nu: int) -> SymbolicResidual:
+    """PD torque over the effort limit, (Kp (u - q_j) - Kd v_j) / tau_max, per actuated joint."""
+    act = model.actuation
+    features = [JointPositions("qj", robot.model), JointVelocities("vj", robot.model)]
+
+    def expression(phi, p, u):
+        return (p["kp"] * (u - phi["qj"]) - p["kd"] * phi["vj"]) / p["tau_max"]
+
+    params = {"kp": act.kp, "kd": act.kd, "tau_max": robot.effort_limit}
+    return SymbolicResidual("effort", features, expression, params, ndx, nu, uses_u=True, cache_key=("effort", robot.name))
+
+
 class AvoidMPC:
     """Receding-horizon whole-body MPC for obstacle avoidance.
 
@@ -99,6 +113,10 @@ class AvoidMPC:
         bounded: keep the position targets inside the joint ranges (box-FDDP).
         obstacle_model: predictor of the obstacle (default ballistic).
         smooth: smooth variants of the avoidance terms.
+        effort_weight: weight of an actuator-effort term ``(Kp (u - q_j) - Kd v_j) / tau_max``
+            (quadratic; 0 = off, the paper's cost). Not in the paper: it keeps the targets
+            near what the PD loop can track.
+        warmup_iter: solver iterations of the first plan of an episode (cold start).
     """
 
     def __init__(
@@ -115,6 +133,8 @@ class AvoidMPC:
         bounded: bool = True,
         obstacle_model: ObstacleModel | None = None,
         smooth: bool = False,
+        effort_weight: float = 0.0,
+        warmup_iter: int = 10,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -135,6 +155,10 @@ class AvoidMPC:
         self.obstacle_model = obstacle_model or BallisticObstacle()
         self.config = AvoidanceConfig(sensors=sensors, sensing_range=sensing_range, weights=weights, smooth=smooth)
         self.weights = weights
+        if effort_weight < 0 or not np.isfinite(effort_weight):
+            raise InvalidInputError(f"effort_weight must be >= 0, got {effort_weight}")
+        self.effort_weight = float(effort_weight)
+        self.warmup_iter = int(warmup_iter)
 
         knots = [self._knot(terminal=False) for _ in range(self.T)] + [self._knot(terminal=True)]
         self.running = [model for model, _ in knots[:-1]]
@@ -165,6 +189,8 @@ class AvoidMPC:
             if terminal and term.residual.uses_u:
                 continue
             costs.add(term)
+        if self.effort_weight > 0 and not terminal:
+            costs.add(CostTerm("effort", _effort_residual(self.robot, model, ndx, nu), Norm(NormKind.QUADRATIC), self.effort_weight))
         avoid = avoidance_terms(self.robot, self.config, ndx, nu)
         for term in avoid:
             costs.add(term)
@@ -205,8 +231,9 @@ class AvoidMPC:
         for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
             set_obstacle(terms, p_obs)
         start = time.perf_counter()
+        iterations = self.max_iter if self._plan is not None else max(self.max_iter, self.warmup_iter)
         try:
-            solution = self.solver.solve(max_iter=self.max_iter, time_budget=self.time_budget)
+            solution = self.solver.solve(max_iter=iterations, time_budget=self.time_budget)
             if not (np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))):
                 raise SolverError("non-finite plan")
         except SolverError as exc:

@@ -207,7 +207,9 @@ def run(T: int, robot: wbc_avoid.Robot, ocp: StandingOCP, max_iter: int, th_stop
 
     # Ours
     problem = build_ours(robot, ocp, T)
-    ours_solver = SolverFDDP(problem, th_stop=th_stop, stop_criterion="gradient")  # Crocoddyl's criterion
+    # Crocoddyl 2.x/3.x's criterion: max(gap norm, |expected full-step improvement|) < th_stop (the
+    # older sum |Qu|^2 stops at T = 132 after 31 iterations, ~1e-6 above Crocoddyl's cost).
+    ours_solver = SolverFDDP(problem, th_stop=th_stop, stop_criterion="expected")
     trials = [0]
     forward_pass = ours_solver.forward_pass
 

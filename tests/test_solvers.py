@@ -415,7 +415,7 @@ def test_boxfddp_matches_bound_constrained_qp():
     assert clamped.any() and np.all(sol.K[clamped] == 0.0)  # no feedback through a clamped control
 
 
-@pytest.mark.parametrize("criterion", ["decrement", "gradient"])
+@pytest.mark.parametrize("criterion", ["decrement", "gradient", "expected"])
 def test_stop_criteria_box_lq(criterion):
     p = lq_problem(seed=2, u_bound=0.4)
     _, us_ref = box_qp_solution(p)
@@ -424,6 +424,23 @@ def test_stop_criteria_box_lq(criterion):
     np.testing.assert_allclose(sol.us, us_ref, atol=1e-6)
     with pytest.raises(ValueError):
         SolverFDDP(p, stop_criterion="nope")
+
+
+def test_expected_stop_criterion_is_half_the_decrement_when_feasible():
+    """Crocoddyl 2.x/3.x's criterion max(|f|, |g + h/2|): half the Newton decrement -Σ Quᵀk at a
+    feasible iterate (unregularised: h = -g), and at least the gap norm otherwise."""
+    p = lq_problem(seed=3)
+    s = SolverFDDP(p, stop_criterion="expected")
+    p.calc(p.rollout(p.us), p.us)  # feasible
+    p.calc_diff()
+    assert s.backward_pass(0.0) is None
+    dec = float(-np.einsum("ti,ti->", s.Qu, s.k))
+    assert s.stopping_criterion() == pytest.approx(0.5 * dec, rel=1e-9)
+    p.xs[3] += 0.1  # a gap
+    p.calc()
+    p.calc_diff()
+    assert s.backward_pass(0.0) is None
+    assert s.stopping_criterion() >= p.gap_norm > 0.0
 
 
 def test_boxfddp_nonlinear_bounds_respected():

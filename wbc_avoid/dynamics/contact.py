@@ -59,7 +59,7 @@ class ContactDynamicsData:
             kinematics at q, v of that model).
         constraint_models, constraint_datas: Pinocchio constraint models (a copy per
             data, so references can be changed without touching the model) and datas.
-        a: acceleration (nv).
+        a: acceleration (nv; view of Pinocchio's ``ddq``).
         lam: contact forces (6 per contact, LOCAL frame; view of Pinocchio's ``lambda_c``).
         da_dq, da_dv, da_dtau: (nv, nv).
         dlam_dq, dlam_dv, dlam_dtau: (nc, nv) with nc = 6 * number of contacts.
@@ -87,6 +87,8 @@ class ContactDynamicsData:
         # Evaluate once at the neutral configuration so they exist and have their size.
         q0, z = pin.neutral(model.model), np.zeros(nv)
         model.calc(self, q0, z, z)
+        # ``a`` is Pinocchio's own ``ddq`` (which constraintDynamics and aba fill), as ``lam`` below.
+        self.a = self.pin_data.ddq
         if nc:
             self.lam = self.pin_data.lambda_c
             derivs = pin.computeConstraintDynamicsDerivatives(
@@ -175,13 +177,10 @@ class ContactDynamics:
     def calc(self, data: ContactDynamicsData, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """Acceleration ``data.a`` (returned) and contact forces ``data.lam`` at (q, v, tau)."""
         if self.nc:
-            a = pin.constraintDynamics(
-                self.model, data.pin_data, q, v, tau, data.constraint_models, data.constraint_datas, self.prox_settings
-            )
+            pin.constraintDynamics(self.model, data.pin_data, q, v, tau, data.constraint_models, data.constraint_datas, self.prox_settings)
         else:
-            a = pin.aba(self.model, data.pin_data, q, v, tau)
-        data.a[:] = a
-        return data.a
+            pin.aba(self.model, data.pin_data, q, v, tau)
+        return data.a  # a view of pin_data.ddq, which both algorithms fill
 
     def calc_diff(self, data: ContactDynamicsData, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> None:
         """Derivatives of ``a`` and ``lam`` w.r.t. q (tangent), v and tau; ``calc`` was called at the same point.

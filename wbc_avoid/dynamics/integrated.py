@@ -137,6 +137,7 @@ class IntegratedActionData(ActionData):
         self.dforces_dx = np.zeros((nc, state.ndx))
         self.dforces_du = np.zeros((nc, model.nu))
         self._dt_vnext = np.zeros(nv)
+        self._xnext_q, self._xnext_v = self.xnext[: state.nq], self.xnext[state.nq :]
         # Column-scaled copies of d(a, lambda)/dtau_j (diagonal actuation derivatives).
         nu = model.nu
         self._tmp_a = np.zeros((nv, nu))
@@ -251,13 +252,17 @@ class IntegratedActionModel(ActionModel):
         if u is None:
             data.xnext[:] = x
         else:
-            tau = self.actuation.calc(data.actuation, q, v, u, self.implicit_dt)
+            if self._unit_dtau_du:  # TorqueActuation: tau = [0, u] (its base rows stay zero)
+                tau = data.actuation.tau
+                tau[6:] = u
+            else:
+                tau = self.actuation.calc(data.actuation, q, v, u, self.implicit_dt)
             a = self.dynamics.calc(data.dynamics, q, v, tau)
-            vnext = data.xnext[nq:]
+            vnext = data._xnext_v
             np.multiply(a, self.dt, out=vnext)
             vnext += v
             np.multiply(vnext, self.dt, out=data._dt_vnext)
-            data.xnext[:nq] = pin.integrate(state.model, q, data._dt_vnext)
+            data._xnext_q[:] = pin.integrate(state.model, q, data._dt_vnext)
         if self.costs is None:
             data.cost = 0.0
         else:

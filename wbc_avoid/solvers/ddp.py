@@ -29,7 +29,9 @@ cost something). Trials with non-finite values are rejected.
 
 Stopping criterion: ``stop = -Σ Quᵀk`` (the Newton decrement; for the box QP,
 the decrease of the per-knot QPs' linear term; always >= 0), converged when
-``stop <= th_stop`` and the gaps' infinity norm ``<= th_gap``.
+``stop <= th_stop`` and the gaps' infinity norm ``<= th_gap``. Alternatives:
+``"gradient"`` (``Σ |Qu|²``, Crocoddyl 1.x) and ``"expected"`` (``max(|f|∞, |g + ½h|)``,
+the gap norm or the expected full-step improvement, Crocoddyl ≥ 2's criterion).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
+import pinocchio as pin
 from scipy.linalg.lapack import dpotrf, dpotrs, dtrtri
 
 from ..errors import InvalidInputError, SolverError
@@ -193,8 +196,11 @@ class SolverFDDP:
         problem: the :class:`ShootingProblem`.
         th_stop: threshold on the stopping criterion.
         stop_criterion: "decrement" (``-Σ Quᵀk``, the Newton decrement, scale
-            of a cost change) or "gradient" (``Σ |Qu|²`` as in Crocoddyl, free
-            controls only for the box solver).
+            of a cost change), "gradient" (``Σ |Qu|²`` as in Crocoddyl 1.x, free
+            controls only for the box solver) or "expected" (``max(|f|∞, |g + ½h|)``:
+            the gap norm or the expected improvement of the full step, as in
+            Crocoddyl 2.x/3.x; ``|g + ½h|`` is half the Newton decrement on a
+            feasible iterate).
         th_gap: threshold on the gaps' infinity norm for convergence.
         reg_init, reg_min, reg_max, reg_factor: Levenberg–Marquardt μ on Quu
             (and on Vxx when ``reg_vxx``): multiplied by ``reg_factor`` (from at
@@ -236,8 +242,8 @@ class SolverFDDP:
     ) -> None:
         self.problem = problem
         self.th_stop, self.th_gap = float(th_stop), float(th_gap)
-        if stop_criterion not in ("decrement", "gradient"):
-            raise InvalidInputError(f"stop_criterion must be 'decrement' or 'gradient', got {stop_criterion!r}")
+        if stop_criterion not in ("decrement", "gradient", "expected"):
+            raise InvalidInputError(f"stop_criterion must be 'decrement', 'gradient' or 'expected', got {stop_criterion!r}")
         self.stop_criterion = stop_criterion
         self.reg_init, self.reg_min, self.reg_max = float(reg_init), float(reg_min), float(reg_max)
         if reg_factor <= 1.0:
@@ -368,9 +374,14 @@ class SolverFDDP:
     def _box_step(self, t: int, Q: np.ndarray, Quu_r: np.ndarray, Gt: np.ndarray) -> None:  # noqa: N803
         raise NotImplementedError  # pragma: no cover (SolverBoxFDDP)
 
-    def stopping_criterion(self) -> float:
-        """Of the last backward pass: ``-Σ Quᵀ k`` ("decrement", >= 0) or ``Σ |Qu_free|²``
-        ("gradient", Crocoddyl's criterion; the clamped controls of the box QPs excluded)."""
+    def stopping_criterion(self, expected: tuple[float, float] | None = None) -> float:
+        """Of the last backward pass: ``-Σ Quᵀ k`` ("decrement", >= 0), ``Σ |Qu_free|²``
+        ("gradient", Crocoddyl 1.x's criterion; the clamped controls of the box QPs excluded) or
+        ``max(|f|∞, |g + ½h|)`` ("expected", Crocoddyl 2.x/3.x's; ``expected`` is (g, h) of
+        :meth:`expected_model`, computed when not given)."""
+        if self.stop_criterion == "expected":
+            g, h = self.expected_model() if expected is None else expected
+            return max(self.problem.gap_norm, abs(g + 0.5 * h))
         if self.stop_criterion == "gradient":
             return float(np.einsum("ti,ti->", self.Qu, self.Qu * self._free))
         return float(-np.einsum("ti,ti->", self.Qu, self.KK[:, :, 0]))
@@ -405,6 +416,8 @@ class SolverFDDP:
         box = self._box
         lb, ub = p.u_lb, p.u_ub
         multibody = type(st) is StateMultibody  # diff/integrate write into given buffers
+        if multibody and not vec and all(type(m.state) is StateMultibody for m in p.running_models[:1]):
+            return self._forward_pass_multibody(alpha, contract)
         if contract:
             xt[0] = st.integrate(xs[0], alpha * fs[0])
         else:
@@ -438,6 +451,67 @@ class SolverFDDP:
                     xt[t + 1] = st.integrate(d.xnext, scaled_fs[t + 1])
             else:
                 xt[t + 1] = d.xnext
+        p.terminal_model.calc(p.terminal_data, xt[T], None)
+        cost += p.terminal_data.cost
+        if not (np.isfinite(cost) and np.all(np.isfinite(xt)) and np.all(np.isfinite(ut))):
+            return None
+        return float(cost)
+
+    def _rollout_views(self) -> list:
+        """Per-knot views (q, v of xs and xs_try, the scaled gaps, the next knot's rows), cached."""
+        p = self.problem
+        key = (p.xs, p.us, self.xs_try, self.us_try, self._scaled_fs, p.fs)
+        cached = getattr(self, "_views_cache", None)
+        if cached is not None and len(cached[0]) == len(key) and all(a is b for a, b in zip(cached[0], key, strict=True)):
+            return cached[1]
+        nq, nv = p.state.nq, p.state.nv
+        xs, xt, sf = p.xs, self.xs_try, self._scaled_fs
+        views = [
+            (xs[t, :nq], xs[t, nq:], xt[t, :nq], xt[t, nq:], xt[t + 1], xt[t + 1, :nq], xt[t + 1, nq:], sf[t + 1, :nv], sf[t + 1, nv:])
+            for t in range(p.T)
+        ]
+        self._views_cache = (key, views)
+        return views
+
+    def _forward_pass_multibody(self, alpha: float, contract: bool) -> float | None:
+        """:meth:`forward_pass` on a :class:`StateMultibody` (same operations, per-knot views cached,
+        the state's diff/integrate inlined)."""
+        p = self.problem
+        st, T = p.state, p.T
+        model, nv = st.model, st.nv
+        xs, us, fs = p.xs, p.us, p.fs
+        xt, ut, KK, za = self.xs_try, self.us_try, self.KK, self._za
+        box = self._box
+        lb, ub = p.u_lb, p.u_ub
+        bounded = self._bounded
+        if contract:
+            st.integrate(xs[0], alpha * fs[0], out=xt[0])
+            np.multiply(fs, alpha - 1.0, out=self._scaled_fs)
+        else:
+            xt[0] = p.x0
+        za[0] = alpha
+        dza = za[1:]
+        dza_q, dza_v = dza[:nv], dza[nv:]
+        difference, integrate, subtract, add, matmul = pin.difference, pin.integrate, np.subtract, np.add, np.matmul
+        cost = 0.0
+        views = self._rollout_views()
+        for t, (m, d, (sq, sv, xq, xv, xn, xnq, xnv, fq, fv)) in enumerate(zip(p.running_models, p.running_datas, views, strict=True)):
+            dza_q[:] = difference(model, sq, xq)
+            subtract(xv, sv, out=dza_v)
+            u = ut[t]
+            matmul(KK[t], za, out=u)
+            u += us[t]
+            if box and bounded[t]:
+                np.clip(u, lb[t], ub[t], out=u)
+            m.calc(d, xt[t], u)
+            cost += d.cost
+            xnext = d.xnext
+            if contract:
+                nq = xnq.shape[0]
+                xnq[:] = integrate(model, xnext[:nq], fq)
+                add(xnext[nq:], fv, out=xnv)
+            else:
+                xn[:] = xnext
         p.terminal_model.calc(p.terminal_data, xt[T], None)
         cost += p.terminal_data.cost
         if not (np.isfinite(cost) and np.all(np.isfinite(xt)) and np.all(np.isfinite(ut))):
@@ -499,12 +573,12 @@ class SolverFDDP:
                     raise SolverError(f"Quu is not positive definite at knot {bad} even with regularisation {self.reg_max:g}")
             reg_used = reg
             gains_current = True
-            stop = self.stopping_criterion()
-            if not np.isfinite(stop):
-                raise SolverError("non-finite feedback terms in the backward pass")
             gap = p.gap_norm
             self._has_gaps = gap > 0.0
             g, h = self.expected_model()
+            stop = self.stopping_criterion((g, h))
+            if not np.isfinite(stop):
+                raise SolverError("non-finite feedback terms in the backward pass")
             t2 = time.perf_counter()
             t_bwd += t2 - t1
             if stop <= self.th_stop and gap <= self.th_gap:

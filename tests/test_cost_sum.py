@@ -385,3 +385,169 @@ def test_quadratic_fast_paths_match_the_dense_path(h12, state, terminal: bool) -
     assert c0 == pytest.approx(c1, rel=1e-14)
     for a, b in zip(fast, dense, strict=True):
         assert rel_err(a, b) <= 1e-12
+
+
+# ----------------------------------------------------- stacked products vs the dense reference
+def dense_reference(costs: CostSum, model: pin.Model, x: np.ndarray, u: np.ndarray | None):
+    """Σ w norm(r), Σ w Rxᵀ g, ..., Σ w Rxᵀ H Rx with the dense norm Hessian, term by term on fresh data."""
+    ndx, nu = costs.ndx, costs.nu
+    data = kinematics(model, x)
+    cost, Lx, Lu = 0.0, np.zeros(ndx), np.zeros(nu)
+    Lxx, Lxu, Luu = np.zeros((ndx, ndx)), np.zeros((ndx, nu)), np.zeros((nu, nu))
+    for term in costs:
+        if not term.active:
+            continue
+        res, w = term.residual, term.weight
+        rd = res.create_data()
+        res.calc(rd, x, u, data)
+        res.calc_diff(rd, x, u, data)
+        value, g, H = term.norm.evaluate(rd.r)
+        Rx = rd.Rx if res.uses_x else np.zeros((res.nr, ndx))
+        Ru = rd.Ru if (res.uses_u and u is not None) else np.zeros((res.nr, nu))
+        cost += w * value
+        Lx += w * Rx.T @ g
+        Lu += w * Ru.T @ g
+        Lxx += w * Rx.T @ H @ Rx
+        Lxu += w * Rx.T @ H @ Ru
+        Luu += w * Ru.T @ H @ Ru
+    return cost, Lx, Lu, Lxx, Lxu, Luu
+
+
+def library_sum(h12, state: StateMultibody, terminal: bool = False) -> tuple[CostSum, list]:
+    from wbc_avoid.costs.avoidance import AvoidanceConfig, avoidance_terms
+    from wbc_avoid.costs.standing import standing_terms
+
+    costs = CostSum(state, h12.nu, terminal=terminal)
+    for t in standing_terms(h12, state.ndx, h12.nu):
+        if not (terminal and t.residual.uses_u):
+            costs.add(t)
+    avoid = avoidance_terms(h12, AvoidanceConfig(sensors="cps+tof"), state.ndx, h12.nu)
+    for t in avoid:
+        costs.add(t)
+    return costs, avoid
+
+
+def near_state(h12, rng: np.random.Generator) -> np.ndarray:
+    q = h12.q_home.copy()
+    q[7:] += rng.uniform(-0.2, 0.2, h12.nu)
+    return np.r_[q, rng.normal(scale=0.5, size=h12.nv)]
+
+
+def compare(costs: CostSum, cdata, model, x, u, tol: float = 1e-12) -> None:
+    data = kinematics(model, x)
+    cost = costs.calc(cdata, x, u, data)
+    costs.calc_diff(cdata, x, u, data)
+    ref = dense_reference(costs, model, x, u)
+    assert cost == pytest.approx(ref[0], rel=1e-13, abs=1e-14)
+    scale = max(np.linalg.norm(ref[3]), np.linalg.norm(ref[5]), 1e-12)
+    for name, a, b in zip(("Lx", "Lu", "Lxx", "Lxu", "Luu"), (cdata.Lx, cdata.Lu, cdata.Lxx, cdata.Lxu, cdata.Luu), ref[1:], strict=True):
+        err = np.linalg.norm(a - b) / max(np.linalg.norm(b), scale if name != "Lx" and name != "Lu" else 1e-12)
+        assert err <= tol, f"{name}: {err:.2e}"
+
+
+@pytest.mark.parametrize("seed", (0, 1, 2))
+def test_standing_and_avoidance_match_the_dense_reference(h12, state, seed: int) -> None:
+    """The stacked Gauss–Newton products give the term-by-term dense products (standing + CPS/ToF terms)."""
+    from wbc_avoid.costs.avoidance import set_obstacle
+
+    model = h12.model
+    rng = np.random.default_rng(seed)
+    costs, avoid = library_sum(h12, state)
+    cdata = costs.create_data()
+    x = near_state(h12, rng)
+    u = h12.u_home + rng.normal(scale=0.3, size=h12.nu)
+    data = kinematics(model, x)
+    site = data.oMf[int(h12.cps_frame_ids[rng.integers(len(h12.cps_frame_ids))])].translation
+    set_obstacle(avoid, site + rng.normal(size=3) * 0.05 + np.array([0.2, 0.0, 0.0]))
+    compare(costs, cdata, model, x, u)
+    assert np.any(cdata.terms["cps_proximity"].rdata.Rx), "obstacle out of range: the avoidance rows are not tested"
+    # switched off, reweighted, back on: the same data keeps matching
+    costs.set_active("balance", False)
+    costs.set_active("cps_com_offset", False)
+    costs.set_weight("upright", 3.0)
+    compare(costs, cdata, model, near_state(h12, rng), u)
+    costs.set_active("balance", True)
+    costs.set_weight("control", 0.0)
+    compare(costs, cdata, model, near_state(h12, rng), u)
+    costs.set_active("cps_com_offset", True)
+    compare(costs, cdata, model, near_state(h12, rng), u)
+    # a removed term no longer counts
+    costs.remove("posture")
+    compare(costs, cdata, model, near_state(h12, rng), u)
+
+
+def test_terminal_library_sum_matches_the_dense_reference(h12, state) -> None:
+    costs, _ = library_sum(h12, state, terminal=True)
+    cdata = costs.create_data()
+    rng = np.random.default_rng(5)
+    compare(costs, cdata, h12.model, near_state(h12, rng), None)
+    assert not cdata.Lu.any() and not cdata.Lxu.any() and not cdata.Luu.any()
+
+
+def test_all_norms_and_structures_match_the_dense_reference(h12, state) -> None:
+    """Every norm on every row group (q-only, full x, x and u, u only), norms changed after create_data."""
+    model, nu = h12.model, h12.nu
+    rng = np.random.default_rng(11)
+    costs = h12_sum(h12, state)  # state (x), control (u), CoM / frames (q only)
+    A, B = rng.normal(size=(4, state.ndx)), rng.normal(size=(4, nu))  # noqa: N806
+
+    class Mixed(Residual):
+        uses_u = True
+
+        def calc(self, rdata, x, u, pin_data) -> None:
+            rdata.r[:] = A @ state.diff(np.r_[h12.q_home, np.zeros(h12.nv)], x) * 0.1 + B @ (u - h12.u_home)
+
+        def calc_diff(self, rdata, x, u, pin_data) -> None:
+            rdata.Rx[:] = 0.1 * A @ state.Jdiff(np.r_[h12.q_home, np.zeros(h12.nv)], x)[1]
+            rdata.Ru[:] = B
+
+    costs.add(CostTerm("mixed_l2", Mixed(4, state.ndx, nu), Norm(K.L2, 0.3), 0.7))
+    costs.add(CostTerm("mixed_l22", Mixed(4, state.ndx, nu), Norm(K.L22, 0.2, 3.0), 0.4))
+    costs.add(CostTerm("control_l2", ControlResidual(nu, h12.u_home, ndx=state.ndx), Norm(K.L2, 0.5), 0.2))
+    costs.add(CostTerm("state_l22", StateResidual(state, np.r_[h12.q_home, np.zeros(h12.nv)], nu), Norm(K.L22, 0.5, 1.5), 0.3))
+    cdata = costs.create_data()
+    x, u = sample(h12, 12)
+    compare(costs, cdata, model, x, u)
+    # norms replaced after the data was made (rank-one parts without a row of their own, and back)
+    costs["foot"].norm = Norm(K.L2, 0.05)
+    costs["control"].norm = Norm(K.L22, 0.3, 4.0)
+    costs["mixed_l2"].norm = Norm(K.QUADRATIC)
+    costs["power"].norm = Norm(K.RECTIFY, 0.2)
+    compare(costs, cdata, model, x, u)
+    costs["mixed_l2"].norm = Norm(K.SMOOTH_ABS2, 0.2, 4.0)
+    costs["mixed_l22"].norm = Norm(K.COSH, 0.3)
+    compare(costs, cdata, model, *sample(h12, 13))
+
+
+def test_rdata_jacobians_are_views_of_the_stacked_rows(h12, state) -> None:
+    """A residual whose data replaces rdata.Rx (or a data type that is not bound) is copied: same numbers."""
+    model, nu = h12.model, h12.nu
+
+    class Rebinding(CoMPositionResidual):
+        def calc_diff(self, rdata, x, u, pin_data) -> None:
+            rdata.Rx = np.zeros((3, state.ndx))
+            rdata.Rx[:, : model.nv] = pin_data.Jcom
+
+    costs = CostSum(state, nu)
+    costs.add(CostTerm("com", Rebinding(model, np.array([0.0, 0.0, 1.0]), nu), Norm(K.SMOOTH_ABS, 0.1), 2.0))
+    costs.add(CostTerm("state", StateResidual(state, np.r_[h12.q_home, np.zeros(h12.nv)], nu), Norm(K.QUADRATIC), 0.1))
+    cdata = costs.create_data()
+    x, u = sample(h12, 14)
+    compare(costs, cdata, model, x, u)
+    compare(costs, cdata, model, *sample(h12, 15))
+
+
+def test_norm_hessian_of_the_term_data(h12, state) -> None:
+    """td.g and td.H hold the norm's gradient and (dense) Hessian at the last calc_diff."""
+    model = h12.model
+    costs = h12_sum(h12, state)
+    cdata = costs.create_data()
+    x, u = sample(h12, 16)
+    data = kinematics(model, x)
+    costs.calc(cdata, x, u, data)
+    costs.calc_diff(cdata, x, u, data)
+    for term in costs:
+        td = cdata.terms[term.name]
+        _, g, H = term.norm.evaluate(td.rdata.r)
+        assert np.allclose(td.g, g, rtol=1e-12, atol=1e-14)
+        assert np.allclose(td.H, H, rtol=1e-12, atol=1e-12 * np.abs(H).max())

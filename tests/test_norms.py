@@ -243,3 +243,54 @@ def test_radial_norms_do_not_overflow(kind) -> None:
     assert value == pytest.approx(expected, rel=1e-9)
     assert np.all(np.isfinite(g)) and np.all(np.isfinite(H))
     assert np.linalg.norm(g) == pytest.approx(1.0 if kind == K.L22 else np.sqrt(2.0), rel=1e-6)
+
+
+@pytest.mark.parametrize(("norm", "smooth"), NORMS, ids=[repr(n) for n, _ in NORMS])
+def test_scalar_and_vector_paths_agree(norm: Norm, smooth: bool, monkeypatch) -> None:
+    """Short residuals are evaluated with Python floats, long ones with numpy: the same numbers."""
+    from wbc_avoid.costs import norms
+
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 5, 8, 13):
+        for scale in (1e-4, 0.3, 40.0):
+            r = rng.normal(scale=scale, size=n)
+            if not smooth:
+                r = np.sign(r) * (np.abs(r) + 0.05)
+            r[0] = 0.0 if smooth else r[0]
+            out = []
+            for limit in (10**6, 0):  # everything scalar, everything vector
+                monkeypatch.setattr(norms, "_SCALAR_MAX", limit)
+                g, hd, u = np.zeros(n), np.zeros(n), np.zeros(n)
+                beta = norm.derivatives_into(r, g, hd, u)
+                out.append((norm.value(r), g, hd, beta * np.outer(u, u), *norm.evaluate(r)))
+            for a, b in zip(*out, strict=True):
+                assert np.allclose(a, b, rtol=1e-13, atol=1e-300), (n, scale)
+
+
+@pytest.mark.parametrize(("norm", "smooth"), NORMS, ids=[repr(n) for n, _ in NORMS])
+def test_structured_hessian(norm: Norm, smooth: bool) -> None:
+    """derivatives_into: H = diag(hd) + beta u uᵀ, nonzero beta only for the rank-one norms."""
+    rng = np.random.default_rng(8)
+    for n in (1, 3, 9, 21):
+        r = rng.normal(size=n)
+        _, g, H = norm.evaluate(r)
+        g2, hd, u = np.full(n, np.nan), np.full(n, np.nan), np.zeros(n)
+        beta = norm.derivatives_into(r, g2, hd, u)
+        assert np.array_equal(g, g2)
+        assert np.allclose(np.diag(hd) + beta * np.outer(u, u), H, rtol=1e-14, atol=1e-14 * np.abs(H).max())
+        assert (beta != 0.0) <= norm.rank_one
+    assert Norm(K.L2, 0.1).rank_one and Norm(K.L22, 0.1, 4.0).rank_one and not Norm(K.COSH, 0.1).rank_one
+
+
+def test_gradient_at_zero_for_concave_radial_norms() -> None:
+    """q < 1: the gradient at r = 0 is the subgradient 0 (not nan); the floored Hessian stays finite."""
+    for norm in (Norm(K.SMOOTH_ABS2, 0.2, 0.5), Norm(K.L22, 0.2, 0.5)):
+        for n in (2, 12):
+            r = np.zeros(n)
+            r[1] = 0.3
+            value, g, H = norm.evaluate(r)
+            assert np.isfinite(value) and np.all(np.isfinite(g)) and np.all(np.isfinite(H))
+            if norm.kind == K.SMOOTH_ABS2:
+                assert g[0] == 0.0 and g[1] > 0.0
+            value, g, H = norm.evaluate(np.zeros(n))
+            assert value == 0.0 and not g.any() and np.all(np.isfinite(H))

@@ -19,6 +19,7 @@ before must be recreated with :meth:`CostSum.create_data`.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Iterator, Mapping
 from types import MappingProxyType
 
@@ -27,10 +28,11 @@ import pinocchio as pin
 
 from ..errors import InvalidInputError
 from . import CostConfigError
-from .norms import Norm, NormKind
+from .norms import _DERIVS, _VALUE, Norm, NormKind
 from .residuals import (
     CoMPositionResidual,
     ControlResidual,
+    FramePlacementData,
     FramePlacementResidual,
     FrameTranslationResidual,
     Residual,
@@ -97,24 +99,90 @@ class CostTerm:
 
 
 class CostTermData:
-    """Buffers of one term: residual data, norm gradient ``g`` (nr), Hessian ``H`` (nr x nr), products."""
+    """Buffers of one term: residual data, norm gradient ``g`` (nr) and Hessian, value and cost.
 
-    __slots__ = ("residual", "rdata", "g", "H", "HRx", "HRu", "value", "cost")
+    The norm's Hessian is kept structured, ``H = diag(hd) + beta u uᵀ`` (``beta`` is 0 but for
+    L2 / L22); :attr:`H` assembles the dense nr x nr matrix on access. ``g`` and ``hd`` are
+    written by :meth:`CostSum.calc_diff` for active terms (quadratic norm: ``g = r``, ``hd = 1``).
+    """
 
-    def __init__(self, term: CostTerm) -> None:
+    __slots__ = ("residual", "rdata", "g", "hd", "u", "beta", "_H", "value", "cost")
+
+    def __init__(self, term: CostTerm, g: np.ndarray | None = None, hd: np.ndarray | None = None) -> None:
         res = term.residual
         self.residual = res  # identifies the model this data belongs to
         self.rdata: ResidualData = res.create_data()
-        self.g = np.zeros(res.nr)
-        self.H = np.zeros((res.nr, res.nr))
-        self.HRx = np.zeros((res.nr, res.ndx))
-        self.HRu = np.zeros((res.nr, res.nu))
+        self.g = np.zeros(res.nr) if g is None else g
+        self.hd = np.zeros(res.nr) if hd is None else hd
+        self.u = np.zeros(res.nr)
+        self.beta = 0.0
+        self._H = np.zeros((res.nr, res.nr))
         self.value = 0.0  # norm value (unweighted)
         self.cost = 0.0  # weight * value; 0 when inactive
 
+    @property
+    def H(self) -> np.ndarray:  # noqa: N802
+        """Dense norm Hessian ``diag(hd) + beta u uᵀ`` of the last ``calc_diff`` (the same array at every access)."""
+        H = self._H  # noqa: N806
+        if self.beta != 0.0:
+            np.multiply.outer(self.u, self.u, out=H)
+            H *= self.beta
+        else:
+            H.fill(0.0)
+        H.flat[:: H.shape[0] + 1] += self.hd
+        return H
+
+
+class _Slot:
+    """Where one term's rows live in the stacked Gauss–Newton buffers of a :class:`CostSumData`."""
+
+    __slots__ = (
+        "name", "td", "rd", "nr", "kind", "rows", "g", "hd", "x", "xu", "rank", "rank_x", "rank_u", "weight", "unit_hd",
+    )  # fmt: skip
+
+
+# row groups of the stacked buffers
+_GROUP_XQ, _GROUP_XF, _GROUP_XU, _GROUP_U, _GROUP_NONE = range(5)
+_SPLIT_Q = False
+
+
+def _velocity_free(res: Residual) -> bool:
+    """True when the velocity columns (the last ndx/2) of ``res``'s ``Rx`` are known to stay zero.
+
+    From the residual's ``uses_v`` when it declares it; else from the known calc_diff of the
+    library's kinematic residuals, or the features of a symbolic residual (``Rx = (dg/dphi) Phi``).
+    """
+    uses_v = getattr(res, "uses_v", None)
+    if uses_v is not None:
+        return not uses_v
+    if _STRUCTURE.get(type(res).calc_diff) is _Q_ONLY:
+        return True
+    sym = sys.modules.get(__package__ + ".symbolic")
+    if sym is not None and isinstance(res, sym.SymbolicResidual):
+        return not any(f.uses_v for f in res.features)
+    return False
+
+
+def _bindable() -> tuple[type, ...]:
+    """Residual data types that only reach ``Rx``/``Ru`` through the attributes (no alias kept)."""
+    types = [ResidualData, FramePlacementData]
+    sym = sys.modules.get(__package__ + ".symbolic")
+    if sym is not None:
+        types.append(sym.SymbolicResidualData)
+    return tuple(types)
+
 
 class CostSumData:
-    """Total cost and derivatives plus per-term data and values (by name)."""
+    """Total cost and derivatives plus per-term data and values (by name).
+
+    The Gauss–Newton products of all terms are done at once on stacked buffers: the rows of
+    every term's ``Rx`` (and ``Ru``) and, per row, the weight, the norm gradient and the norm
+    Hessian's diagonal (one more row per rank-one Hessian part, L2 / L22). Rows are grouped by
+    structure: x-only residuals whose velocity columns are zero (only the nv x nv block of Lxx),
+    other x-only residuals, residuals of x and u, u-only residuals. Where it is safe (the library's
+    data types) a term's ``rdata.Rx`` / ``rdata.Ru`` are views of the stacked buffers, so residuals
+    write their Jacobians in place; else they are copied there.
+    """
 
     def __init__(self, ndx: int, nu: int, terms: Mapping[str, CostTerm]) -> None:
         self.cost = 0.0
@@ -123,28 +191,95 @@ class CostSumData:
         self.Lxx = np.zeros((ndx, ndx))
         self.Lxu = np.zeros((ndx, nu))
         self.Luu = np.zeros((nu, nu))
-        self.terms: dict[str, CostTermData] = {name: CostTermData(t) for name, t in terms.items()}
         self.values: dict[str, float] = dict.fromkeys(terms, 0.0)  # weighted cost of each term
-        # scratch products
+        nv = ndx // 2
+        self._nv = nv
+        # scratch (rank-one parts without a row of their own)
         self._x = np.zeros(ndx)
         self._u = np.zeros(nu)
-        self._xx = np.zeros((ndx, ndx))
-        self._xu = np.zeros((ndx, nu))
-        self._uu = np.zeros((nu, nu))
-        # Stacked configuration Jacobians sqrt(w) Rq and residuals sqrt(w) r of the quadratic
-        # terms with zero velocity columns (one product for all of them in calc_diff).
-        rows = sum(t.residual.nr for t in terms.values())
-        nvq = ndx // 2
-        self._S = np.zeros((rows, nvq))
-        self._sr = np.zeros(rows)
-        self._xq = np.zeros(nvq)
-        self._xxq = np.zeros((nvq, nvq))
+        self._vx = np.zeros(ndx)
+        self._vu = np.zeros(nu)
+
+        # ---- row layout: groups xq | xf | xu | u, a term's rows then its rank-one row
+        groups: list[list[tuple[str, CostTerm, int]]] = [[] for _ in range(5)]
+        for name, t in terms.items():
+            res = t.residual
+            if res.uses_x and res.uses_u:
+                grp = _GROUP_XU
+            elif res.uses_x:
+                grp = _GROUP_XQ if _SPLIT_Q and ndx % 2 == 0 and _velocity_free(res) else _GROUP_XF
+            elif res.uses_u:
+                grp = _GROUP_U
+            else:
+                grp = _GROUP_NONE
+            groups[grp].append((name, t, res.nr + (1 if t.norm.rank_one else 0)))
+        sizes = [sum(n for _, _, n in grp) for grp in groups]
+        nq, nf, nb, nuo = sizes[:4]
+        rows = nq + nf + nb + nuo
+        self._W = np.zeros(rows)  # weight of every row
+        self._G = np.zeros(rows)  # norm gradient (0 on rank-one rows)
+        self._Hd = np.zeros(rows)  # norm Hessian diagonal (beta on rank-one rows)
+        self._GW = np.zeros(rows)
+        self._C = np.zeros(rows)
+        self._Xq = np.zeros((nq, ndx))
+        self._Xf = np.zeros((nf + nb, ndx))
+        self._U = np.zeros((nb + nuo, nu))
+        self._Aq = np.zeros((nq, nv))
+        self._Af = np.zeros((nf + nb, ndx))
+        self._Au = np.zeros((nb + nuo, nu))
+        self._Tq = np.zeros((nv, nv))
+        self._tq = np.zeros(nv)
+        self._sizes = (nq, nf, nb, nuo)
+        self._q = slice(0, nq)
+        self._f = slice(nq, nq + nf + nb)
+        self._b = slice(nq + nf, nq + nf + nb)
+        self._uo = slice(nq + nf, rows)
+        self._Cq = self._C[self._q, None]
+        self._Cf = self._C[self._f, None]
+        self._Cu = self._C[self._uo, None]
+
+        bindable = _bindable()
+        self.terms: dict[str, CostTermData] = {}
+        self._slots: list[_Slot] = []
+        start = 0
+        for grp, members in enumerate(groups):
+            for name, t, n in members:
+                res, nr = t.residual, t.residual.nr
+                s = _Slot()
+                s.name, s.nr, s.kind, s.rows = name, nr, grp, slice(start, start + n)
+                s.g, s.hd = self._G[start : start + nr], self._Hd[start : start + nr]
+                td = CostTermData(t, s.g, s.hd)
+                rd = td.rdata
+                s.td, s.rd = td, rd
+                s.x = s.xu = s.rank_x = s.rank_u = None
+                bind = type(rd) in bindable
+                if grp in (_GROUP_XQ, _GROUP_XF, _GROUP_XU):
+                    buf, off = (self._Xq, start) if grp == _GROUP_XQ else (self._Xf, start - nq)
+                    s.x = buf[off : off + nr]
+                    s.rank_x = buf[off + nr] if n > nr else None
+                    if bind:
+                        s.x[...] = rd.Rx
+                        rd.Rx = s.x
+                if grp in (_GROUP_XU, _GROUP_U):
+                    off = start - nq - nf
+                    s.xu = self._U[off : off + nr]
+                    s.rank_u = self._U[off + nr] if n > nr else None
+                    if bind:
+                        s.xu[...] = rd.Ru
+                        rd.Ru = s.xu
+                s.rank = start + nr if n > nr else -1
+                s.weight = None  # weight written into the row weights (None: rows switched off)
+                s.unit_hd = False  # hd holds the quadratic norm's ones
+                self.terms[name] = td
+                self._slots.append(s)
+                start += n
+        self.terms = {name: self.terms[name] for name in terms}  # insertion order of the sum
         self._make_views()
 
     def _make_views(self) -> None:
-        ndx, nu = self.Lxx.shape[0], self.Luu.shape[0]
-        self._Lxx_vdiag = _diagonal(self.Lxx, ndx // 2, ndx)  # velocity diagonal (view)
-        self._Luu_diag = _diagonal(self.Luu, 0, nu)  # view
+        nv = self._nv
+        self._Lxx_qq = self.Lxx[:nv, :nv]
+        self._Lx_q = self.Lx[:nv]
 
     def _bind_buffers(self, **buffers: np.ndarray) -> None:
         """Use the given arrays (same shapes, any strides) as Lx, Lu, Lxx, Lxu, Luu (contents kept)."""
@@ -157,11 +292,20 @@ class CostSumData:
                 setattr(self, name, buf)
         self._make_views()
 
-
-def _diagonal(a: np.ndarray, start: int, stop: int) -> np.ndarray:
-    """Writable view of the diagonal entries a[i, i], start <= i < stop, of a 2-D array (any strides)."""
-    s0, s1 = a.strides
-    return np.lib.stride_tricks.as_strided(a[start:, start:], shape=(max(stop - start, 0),), strides=(s0 + s1,))
+    def _switch_off(self, s: _Slot) -> None:
+        """Zero a term's row weights, gradient and Hessian (its stale Jacobian rows then add exact zeros)."""
+        rows = s.rows
+        self._W[rows] = 0.0
+        self._G[rows] = 0.0
+        self._Hd[rows] = 0.0
+        s.weight = None
+        s.unit_hd = False
+        for view in (s.rank_x, s.rank_u):
+            if view is not None:
+                view.fill(0.0)
+        for view in (s.x, s.xu):  # 0 * inf would not vanish
+            if view is not None and not np.isfinite(view).all():
+                view.fill(0.0)
 
 
 class CostSum:
@@ -284,11 +428,7 @@ class CostSum:
             rd = td.rdata
             res.calc(rd, x, u, pin_data)
             norm = term.norm
-            if norm.kind is _QUADRATIC:
-                r = rd.r
-                td.value = value = 0.5 * float(r @ r)
-            else:
-                td.value = value = norm.value(rd.r)
+            td.value = value = _VALUE[norm.kind](rd.r, norm.p, norm.q)
             td.cost = c = term._weight * value
             values[name] = c
             total += c
@@ -298,106 +438,123 @@ class CostSum:
     def calc_diff(self, cdata: CostSumData, x: np.ndarray, u: np.ndarray | None = None, pin_data: pin.Data | None = None) -> None:
         """Gauss–Newton gradient and Hessian; ``calc`` has been called at the same (x, u).
 
-        Fast paths (same numbers, fewer operations) for the quadratic norm (g = r, H = I,
-        ``td.g``/``td.H``/``td.HRx``/``td.HRu`` are then not written) combined with the
-        known sparsity of the library's residuals: state residual on a multibody state
-        (Rx = blockdiag(Jq, I)), control residual (Ru = I), and the kinematic residuals
-        whose velocity columns are zero (only the nv x nv block of Lxx is touched).
+        Every active term writes its residual Jacobian rows, weight, norm gradient and norm
+        Hessian diagonal (plus a rank-one row for L2 / L22) into the data's stacked buffers;
+        the totals are then a few matrix products over all terms at once (see
+        :class:`CostSumData`): ``Lxx = Xᵀ diag(w hd) X``, ``Lx = Xᵀ (w g)``, and the same
+        with the ``Ru`` rows, the x-only residuals with zero velocity columns touching only
+        the configuration block.
         """
         self._check(x, u)
-        Lx, Lu, Lxx, Lxu, Luu = cdata.Lx, cdata.Lu, cdata.Lxx, cdata.Lxu, cdata.Luu
-        for buf in (Lx, Lu, Lxx, Lxu, Luu):
-            buf.fill(0.0)
         with_u = u is not None
-        tdatas = cdata.terms
-        S, sr, off = cdata._S, cdata._sr, 0  # noqa: N806
-        for name, term in self._terms.items():
-            td = tdatas.get(name)
-            res = term.residual
-            if td is None or td.residual is not res:
-                self._term_data(cdata, term)  # raises
-            if not term._active:
+        terms = self._terms
+        W, G, Hd = cdata._W, cdata._G, cdata._Hd  # noqa: N806
+        deferred = None
+        matched = 0
+        for s in cdata._slots:
+            term = terms.get(s.name)
+            if term is None or not term._active:
+                if s.weight is not None:
+                    cdata._switch_off(s)
+                matched += term is not None
                 continue
+            matched += 1
+            res, td, rd = term.residual, s.td, s.rd
+            if td.residual is not res:
+                self._term_data(cdata, term)  # raises
             if not with_u and res.uses_u:
                 self._needs_u(term, u)
-            rd, w = td.rdata, term._weight
             res.calc_diff(rd, x, u, pin_data)
-            if term.norm.kind is _QUADRATIC:
-                kind = _STRUCTURE.get(type(res).calc_diff)
-                if kind is _Q_ONLY or (kind is _STATE and res._multibody):
-                    # Lx_q += w Rqᵀ r_q and Lxx_qq += w Rqᵀ Rq, accumulated as Sᵀ sr and SᵀS below.
-                    nv = res.ndx // 2
-                    sw = math.sqrt(w)
-                    if kind is _STATE:  # Rx = blockdiag(Rq, I): the velocity part is diagonal
-                        nr = nv
-                        r = rd.r
-                        np.multiply(r[nv:], w, out=cdata._x[nv:])
-                        Lx[nv:] += cdata._x[nv:]
-                        cdata._Lxx_vdiag += w
-                        np.multiply(rd.Rx[:nv, :nv], sw, out=S[off : off + nr])
-                        np.multiply(r[:nv], sw, out=sr[off : off + nr])
-                    else:
-                        nr = res.nr
-                        np.multiply(rd.Rx[:, :nv], sw, out=S[off : off + nr])
-                        np.multiply(rd.r, sw, out=sr[off : off + nr])
-                    off += nr
-                    continue
-                if kind is _CONTROL:
-                    if with_u:
-                        np.multiply(rd.r, w, out=cdata._u)
-                        Lu += cdata._u
-                        cdata._Luu_diag += w
-                    continue
-                # quadratic, dense Jacobians: H = I
-                if res.uses_x:
-                    np.dot(rd.r, rd.Rx, out=cdata._x)
-                    cdata._x *= w
-                    Lx += cdata._x
-                    np.matmul(rd.Rx.T, rd.Rx, out=cdata._xx)
-                    cdata._xx *= w
-                    Lxx += cdata._xx
-                if res.uses_u and with_u:
-                    np.dot(rd.r, rd.Ru, out=cdata._u)
-                    cdata._u *= w
-                    Lu += cdata._u
-                    np.matmul(rd.Ru.T, rd.Ru, out=cdata._uu)
-                    cdata._uu *= w
-                    Luu += cdata._uu
-                    if res.uses_x:
-                        np.matmul(rd.Rx.T, rd.Ru, out=cdata._xu)
-                        cdata._xu *= w
-                        Lxu += cdata._xu
+            if s.x is not None and rd.Rx is not s.x:
+                np.copyto(s.x, rd.Rx)
+            if s.xu is not None and rd.Ru is not s.xu:
+                np.copyto(s.xu, rd.Ru)
+            w = term._weight
+            if s.weight != w:
+                W[s.rows] = w
+                s.weight = w
+            norm = term.norm
+            if norm.kind is _QUADRATIC:
+                np.copyto(s.g, rd.r)
+                if not s.unit_hd:
+                    s.hd.fill(1.0)
+                    s.unit_hd = True
+                    if s.rank >= 0:
+                        Hd[s.rank] = 0.0
+                td.beta = 0.0
                 continue
-            term.norm.evaluate_into(rd.r, td.g, td.H)
-            use_x, use_u = res.uses_x, res.uses_u and with_u
-            if use_x:
-                np.dot(rd.Rx.T, td.g, out=cdata._x)
-                cdata._x *= w
-                Lx += cdata._x
-                np.dot(td.H, rd.Rx, out=td.HRx)
-                np.dot(rd.Rx.T, td.HRx, out=cdata._xx)
-                cdata._xx *= w
-                Lxx += cdata._xx
-            if use_u:
-                np.dot(rd.Ru.T, td.g, out=cdata._u)
-                cdata._u *= w
-                Lu += cdata._u
-                np.dot(td.H, rd.Ru, out=td.HRu)
-                np.dot(rd.Ru.T, td.HRu, out=cdata._uu)
-                cdata._uu *= w
-                Luu += cdata._uu
-                if use_x:
-                    np.dot(rd.Rx.T, td.HRu, out=cdata._xu)
-                    cdata._xu *= w
-                    Lxu += cdata._xu
+            s.unit_hd = False
+            td.beta = beta = _DERIVS[norm.kind](rd.r, norm.p, norm.q, s.g, s.hd, td.u)
+            if s.rank >= 0:
+                if beta != 0.0:
+                    if s.rank_x is not None:
+                        np.dot(td.u, s.x, out=s.rank_x)
+                    if s.rank_u is not None:
+                        np.dot(td.u, s.xu, out=s.rank_u)
+                Hd[s.rank] = beta
+            elif beta != 0.0:  # the norm changed to a rank-one kind after the data was made
+                deferred = [] if deferred is None else deferred
+                deferred.append((s, w * beta))
+        if matched != len(terms):
+            for term in terms.values():
+                self._term_data(cdata, term)  # raises for the term the data predates
 
-        if off:
-            nv = S.shape[1]
-            Sm = S[:off]  # noqa: N806
-            np.matmul(sr[:off], Sm, out=cdata._xq)
-            Lx[:nv] += cdata._xq
-            np.matmul(Sm.T, Sm, out=cdata._xxq)
-            Lxx[:nv, :nv] += cdata._xxq
+        Lx, Lu, Lxx, Lxu, Luu = cdata.Lx, cdata.Lu, cdata.Lxx, cdata.Lxu, cdata.Luu
+        GW, C = cdata._GW, cdata._C  # noqa: N806
+        np.multiply(W, G, out=GW)
+        np.multiply(W, Hd, out=C)
+        nq, nf, nb, nuo = cdata._sizes
+        if nf + nb:
+            Xf, Af = cdata._Xf, cdata._Af  # noqa: N806
+            np.multiply(Xf, cdata._Cf, out=Af)
+            np.matmul(Xf.T, Af, out=Lxx)
+            np.matmul(GW[cdata._f], Xf, out=Lx)
+        else:
+            Lxx.fill(0.0)
+            Lx.fill(0.0)
+        if nq:
+            nv = cdata._nv
+            Xq, Aq = cdata._Xq[:, :nv], cdata._Aq  # noqa: N806
+            np.multiply(Xq, cdata._Cq, out=Aq)
+            if nf + nb:
+                np.matmul(Xq.T, Aq, out=cdata._Tq)
+                cdata._Lxx_qq += cdata._Tq
+                np.matmul(GW[cdata._q], Xq, out=cdata._tq)
+                cdata._Lx_q += cdata._tq
+            else:
+                np.matmul(Xq.T, Aq, out=cdata._Lxx_qq)
+                np.matmul(GW[cdata._q], Xq, out=cdata._Lx_q)
+        if with_u and nb + nuo:
+            U, Au = cdata._U, cdata._Au  # noqa: N806
+            np.multiply(U, cdata._Cu, out=Au)
+            np.matmul(U.T, Au, out=Luu)
+            np.matmul(GW[cdata._uo], U, out=Lu)
+            if nb:
+                np.matmul(cdata._Xf[nf:].T, Au[:nb], out=Lxu)
+            else:
+                Lxu.fill(0.0)
+        else:
+            Lu.fill(0.0)
+            Luu.fill(0.0)
+            Lxu.fill(0.0)
+        if deferred:
+            self._rank_one(cdata, deferred, with_u)
+
+    @staticmethod
+    def _rank_one(cdata: CostSumData, deferred, with_u: bool) -> None:
+        """Add ``c v vᵀ``, v = [Rx Ru]ᵀ u, for rank-one Hessian parts without a row of their own."""
+        vx, vu = cdata._vx, cdata._vu
+        for s, c in deferred:
+            u = s.td.u
+            has_x, has_u = s.x is not None, s.xu is not None and with_u
+            if has_x:
+                np.dot(u, s.x, out=vx)
+                cdata.Lxx += c * np.multiply.outer(vx, vx)
+            if has_u:
+                np.dot(u, s.xu, out=vu)
+                cdata.Luu += c * np.multiply.outer(vu, vu)
+                if has_x:
+                    cdata.Lxu += c * np.multiply.outer(vx, vu)
 
 
 # Sparsity of the library's residuals, keyed by their calc_diff implementation (a subclass

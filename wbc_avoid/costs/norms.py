@@ -148,9 +148,14 @@ class Norm:
             raise CostConfigError(f"norm NULL takes a residual of dimension 1, got {n}")
 
     # ----------------------------------------------------------- evaluation
+    @property
+    def rank_one(self) -> bool:
+        """The Hessian has a rank-one part (L2, L22): see :meth:`derivatives_into`."""
+        return self.kind in _RANK_ONE
+
     def value(self, r: np.ndarray) -> float:
         """Norm value at ``r`` (no derivatives)."""
-        return self._eval(np.asarray(r, dtype=float), None, None)
+        return _VALUE[self.kind](np.asarray(r, dtype=float), self.p, self.q)
 
     def evaluate(self, r: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """Value, gradient g (n) and Hessian H (n x n) at ``r``, in new arrays."""
@@ -164,139 +169,314 @@ class Norm:
         """Value at ``r``; writes the gradient into ``g`` (n) and the Hessian into ``H`` (n x n)."""
         return self._eval(r, g, H)
 
+    def derivatives_into(self, r: np.ndarray, g: np.ndarray, hd: np.ndarray, u: np.ndarray) -> float:
+        """Gradient and structured Hessian at ``r``: ``H = diag(hd) + beta u uᵀ``; returns ``beta``.
+
+        Writes the gradient into ``g`` (n) and the Hessian's diagonal part into ``hd`` (n).
+        ``beta`` is 0.0 for the diagonal norms (``u`` is then not written); for L2 and L22
+        (:attr:`rank_one`) ``u`` (n) receives the unit direction ``r / |r|`` (zero at r = 0).
+        Same numbers as :meth:`evaluate_into` (which assembles the dense H from these).
+        """
+        return _DERIVS[self.kind](r, self.p, self.q, g, hd, u)
+
     def _eval(self, r: np.ndarray, g: np.ndarray | None, H: np.ndarray | None) -> float:
-        k, p, q = self.kind, self.p, self.q
-        if k == NormKind.NULL:
-            self.check_dim(r.shape[0])
-            if g is not None:
-                g[0] = 1.0
-                H[0, 0] = 0.0
-            return float(r[0])
-        if k == NormKind.QUADRATIC:
-            if g is not None:
-                g[:] = r
-                _set_diag(H, 1.0)
-            return 0.5 * float(r @ r)
-        if k == NormKind.L22:
-            return _l22(r, p, q, g, H)
-        if k == NormKind.L2:
-            c = float(r @ r)
-            s = math.sqrt(c + p * p)
-            if g is not None:
-                np.divide(r, s, out=g)
-                np.multiply.outer(r, r, out=H)
-                H *= -1.0 / s**3
-                H.flat[:: r.shape[0] + 1] += 1.0 / s
-            return c / (s + p)
-        if k == NormKind.COSH:
-            x = np.clip(r / p, -COSH_ARG_MAX, COSH_ARG_MAX)
-            if g is not None:
-                np.multiply(p, np.sinh(x), out=g)
-                _set_diag(H, np.cosh(x))
-            return float(2.0 * p * p * np.sum(np.sinh(0.5 * x) ** 2))
-        if k == NormKind.POWER_LOSS:
-            return _power(r, p, g, H)
-        if k == NormKind.SMOOTH_ABS:
-            s = np.sqrt(r * r + p * p)
-            if g is not None:
-                np.divide(r, s, out=g)
-                _set_diag(H, p * p / s**3)
-            return float(np.sum(r * r / (s + p)))
-        if k == NormKind.SMOOTH_ABS2:
-            return _smooth_abs2(r, p, q, g, H)
-        if k == NormKind.RECTIFY:
-            return _rectify(r, p, g, H)
-        raise CostConfigError(f"norm {k!r} has no implementation")  # pragma: no cover
+        value = _VALUE[self.kind](r, self.p, self.q)
+        if g is not None:
+            n = r.shape[0]
+            hd, u = np.empty(n), np.empty(n)
+            beta = _DERIVS[self.kind](r, self.p, self.q, g, hd, u)
+            if beta != 0.0:
+                np.multiply.outer(u, u, out=H)
+                H *= beta
+            else:
+                H.fill(0.0)
+            H.flat[:: n + 1] += hd
+        return value
 
 
 # --------------------------------------------------------------------- helpers
-def _set_diag(H: np.ndarray, diag: float | np.ndarray) -> None:
-    H.fill(0.0)
-    H.flat[:: H.shape[0] + 1] = diag
+# Residuals with at most this many entries are evaluated with Python floats (math module):
+# a numpy call costs about a microsecond whatever the size, a scalar operation 50 ns.
+_SCALAR_MAX = 8
+_COSH_MAX = np.float64(COSH_ARG_MAX)  # numpy scalars: no conversion per call
+_HALF_COSH_MAX = np.float64(0.5 * COSH_ARG_MAX)
 
 
 def _root_sum(a, p: float, q: float):
-    """T = (a^q + p^q)^(1/q) for a >= 0 without overflow (scalar or array)."""
+    """T = (a^q + p^q)^(1/q) for a >= 0 without overflow (scalar or array), p > 0.
+
+    With m = max(a, p) and t = min(a, p) / m <= 1: T = m exp(log1p(t^q) / q).
+    """
     a = np.asarray(a, dtype=float)
-    big = a > p
-    with np.errstate(divide="ignore", over="ignore"):
-        small_form = p * np.exp(np.log1p((np.minimum(a, p) / p) ** q) / q)
-        big_form = a * np.exp(np.log1p((p / np.where(big, a, 1.0)) ** q) / q)
-    return np.where(big, big_form, small_form)
+    m = np.maximum(a, p)
+    t = np.minimum(a, p) / m
+    return m * np.exp(np.log1p(t**q) / q)
 
 
 def _radial_value(a, p: float, q: float):
-    """(a^q + p^q)^(1/q) - p, exact near 0 (expm1) and without overflow for a >> p."""
+    """(a^q + p^q)^(1/q) - p, exact near 0 (expm1) and without overflow for a >> p.
+
+    With m = max(a, p), t = min(a, p) / m and E = expm1(log1p(t^q) / q): m E + (m - p)
+    (= p E for a <= p, = a exp(...) - p for a > p).
+    """
     a = np.asarray(a, dtype=float)
-    big = a > p
-    with np.errstate(divide="ignore", over="ignore"):
-        small_form = p * np.expm1(np.log1p((np.minimum(a, p) / p) ** q) / q)
-        big_form = a * np.exp(np.log1p((p / np.where(big, a, 1.0)) ** q) / q) - p
-    return np.where(big, big_form, small_form)
+    m = np.maximum(a, p)
+    t = np.minimum(a, p) / m
+    return m * np.expm1(np.log1p(t**q) / q) + (m - p)
 
 
-def _l22(r: np.ndarray, p: float, q: float, g: np.ndarray | None, H: np.ndarray | None) -> float:
+def _root_sum_scalar(a: float, p: float, q: float) -> float:
+    if a > p:
+        return a * math.exp(math.log1p((p / a) ** q) / q)
+    return p * math.exp(math.log1p((a / p) ** q) / q)
+
+
+def _radial_value_scalar(a: float, p: float, q: float) -> float:
+    if a > p:
+        return a * math.expm1(math.log1p((p / a) ** q) / q) + (a - p)
+    return p * math.expm1(math.log1p((a / p) ** q) / q)
+
+
+# ---- values: f(r, p, q) -> float
+def _v_null(r, p, q):
+    if r.shape[0] != 1:
+        raise CostConfigError(f"norm NULL takes a residual of dimension 1, got {r.shape[0]}")
+    return float(r[0])
+
+
+def _v_quadratic(r, p, q):
+    return 0.5 * float(r @ r)
+
+
+def _v_l22(r, p, q):
+    s = math.hypot(*r.tolist()) if r.shape[0] <= _SCALAR_MAX else math.sqrt(float(r @ r))
+    return _radial_value_scalar(s, p, q)
+
+
+def _v_l2(r, p, q):
+    c = float(r @ r)
+    return c / (math.sqrt(c + p * p) + p)
+
+
+def _v_cosh(r, p, q):
+    if r.shape[0] <= _SCALAR_MAX:
+        total = 0.0
+        for ri in r.tolist():
+            x = min(max(ri / p, -COSH_ARG_MAX), COSH_ARG_MAX)
+            s = math.sinh(0.5 * x)
+            total += s * s
+        return 2.0 * p * p * total
+    x = np.divide(r, 2.0 * p)  # = clip(r / p) / 2 after the clip at COSH_ARG_MAX / 2
+    np.minimum(x, _HALF_COSH_MAX, out=x)
+    np.maximum(x, -_HALF_COSH_MAX, out=x)
+    np.sinh(x, out=x)
+    return 2.0 * p * p * float(x @ x)
+
+
+def _v_power(r, p, q):
+    return float(np.sum(np.abs(r) ** p))
+
+
+def _v_smooth_abs(r, p, q):
+    pp = p * p
+    if r.shape[0] <= _SCALAR_MAX:
+        total = 0.0
+        for ri in r.tolist():
+            rr = ri * ri
+            total += rr / (math.sqrt(rr + pp) + p)
+        return total
+    rr = r * r
+    s = np.sqrt(rr + pp)
+    s += p
+    return float(np.sum(rr / s))
+
+
+def _v_smooth_abs2(r, p, q):
+    if r.shape[0] <= _SCALAR_MAX:
+        total = 0.0
+        for ri in r.tolist():
+            total += _radial_value_scalar(abs(ri), p, q)
+        return total
+    return float(np.sum(_radial_value(np.abs(r), p, q)))
+
+
+def _v_rectify(r, p, q):
+    if p <= 0.0:
+        return float(np.sum(np.maximum(r, 0.0)))
+    x = r / p
+    e = np.exp(-np.abs(x))  # in (0, 1]: never overflows
+    return float(p * np.sum(np.maximum(x, 0.0) + np.log1p(e)))
+
+
+# ---- derivatives: f(r, p, q, g, hd, u) -> beta, H = diag(hd) + beta u u'
+def _d_null(r, p, q, g, hd, u):
+    g[0] = 1.0
+    hd[0] = 0.0
+    return 0.0
+
+
+def _d_quadratic(r, p, q, g, hd, u):
+    g[:] = r
+    hd.fill(1.0)
+    return 0.0
+
+
+def _d_l2(r, p, q, g, hd, u):
+    # H = I / s - r r' / s^3 = I / s - (1/s) w w', w = r / s = g.
+    s = math.sqrt(float(r @ r) + p * p)
+    np.divide(r, s, out=g)
+    hd.fill(1.0 / s)
+    u[:] = g
+    return -1.0 / s
+
+
+def _d_l22(r, p, q, g, hd, u):
     # Radial function phi(s) = (s^q + p^q)^(1/q) - p of s = |r|. With T = (s^q + p^q)^(1/q):
     # g = (s/T)^(q-1) u, H = a I + b u u', u = r/s,
     # a = (s/T)^(q-2) / T, b = ((q-2) (p/T)^q (s/T)^(q-2) - (s/T)^(2q-2)) / T.
     # Every ratio is <= 1, so nothing overflows for large |r|.
-    s = float(np.linalg.norm(r))
-    value = float(_radial_value(s, p, q))
-    if g is None:
-        return value
     n = r.shape[0]
-    u = r / s if s > 0.0 else np.zeros(n)
-    big_t = float(_root_sum(s, p, q))
-    np.multiply((s / big_t) ** (q - 1.0), u, out=g)
+    small = n <= _SCALAR_MAX
+    if small:
+        rl = r.tolist()
+        s = math.hypot(*rl)
+    else:
+        s = math.sqrt(float(r @ r))
     sh = max(s, SINGULAR_HESSIAN_FLOOR) if q < 2.0 else s
-    th = float(_root_sum(sh, p, q))
-    a = (sh / th) ** (q - 2.0) / th
-    b = ((q - 2.0) * (p / th) ** q * (sh / th) ** (q - 2.0) - (sh / th) ** (2.0 * q - 2.0)) / th
-    np.multiply.outer(u, u, out=H)
-    H *= b
-    H.flat[:: n + 1] += a
-    return value
+    th = _root_sum_scalar(sh, p, q)
+    ratio = sh / th
+    a = ratio ** (q - 2.0) / th
+    if s > 0.0:  # (at s = 0: u = 0 and the gradient is 0, the subgradient at the kink for q < 1)
+        gs = (s / _root_sum_scalar(s, p, q)) ** (q - 1.0)
+    if small:
+        for i, ri in enumerate(rl):
+            ui = ri / s if s > 0.0 else 0.0
+            u[i] = ui
+            g[i] = ui * gs if s > 0.0 else 0.0
+            hd[i] = a
+    else:
+        if s > 0.0:
+            np.divide(r, s, out=u)
+            np.multiply(u, gs, out=g)
+        else:
+            u.fill(0.0)
+            g.fill(0.0)
+        hd.fill(a)
+    return ((q - 2.0) * (p / th) ** q * ratio ** (q - 2.0) - ratio ** (2.0 * q - 2.0)) / th
 
 
-def _power(r: np.ndarray, p: float, g: np.ndarray | None, H: np.ndarray | None) -> float:
+def _d_cosh(r, p, q, g, hd, u):
+    n = r.shape[0]
+    if n <= _SCALAR_MAX:
+        for i, ri in enumerate(r.tolist()):
+            x = min(max(ri / p, -COSH_ARG_MAX), COSH_ARG_MAX)
+            g[i] = p * math.sinh(x)
+            hd[i] = math.cosh(x)
+        return 0.0
+    x = np.divide(r, p, out=hd)  # hd as scratch
+    np.minimum(x, _COSH_MAX, out=x)
+    np.maximum(x, -_COSH_MAX, out=x)
+    np.sinh(x, out=g)
+    g *= p
+    np.cosh(x, out=hd)
+    return 0.0
+
+
+def _d_power(r, p, q, g, hd, u):
     a = np.abs(r)
-    value = float(np.sum(a**p))
-    if g is None:
-        return value
     nz = a > 0.0
     g.fill(0.0)
     g[nz] = p * a[nz] ** (p - 1.0) * np.sign(r[nz])
     ah = np.maximum(a, SINGULAR_HESSIAN_FLOOR) if p < 2.0 else a
-    _set_diag(H, p * (p - 1.0) * ah ** (p - 2.0))
-    return value
+    np.multiply(p * (p - 1.0), ah ** (p - 2.0), out=hd)
+    return 0.0
 
 
-def _smooth_abs2(r: np.ndarray, p: float, q: float, g: np.ndarray | None, H: np.ndarray | None) -> float:
+def _d_smooth_abs(r, p, q, g, hd, u):
+    pp = p * p
+    if r.shape[0] <= _SCALAR_MAX:
+        for i, ri in enumerate(r.tolist()):
+            s = math.sqrt(ri * ri + pp)
+            g[i] = ri / s
+            hd[i] = pp / (s * s * s)
+        return 0.0
+    s = np.multiply(r, r, out=hd)
+    s += pp
+    np.sqrt(s, out=s)
+    np.divide(r, s, out=g)
+    s3 = s * s
+    s3 *= s
+    np.divide(pp, s3, out=hd)
+    return 0.0
+
+
+def _d_smooth_abs2(r, p, q, g, hd, u):
     # Per entry phi(a) = (a^q + p^q)^(1/q) - p, a = |r_i|, T = (a^q + p^q)^(1/q):
     # phi' = (a/T)^(q-1), phi'' = (q-1) (p/T)^q (a/T)^(q-2) / T (ratios <= 1: no overflow).
+    floor = q < 2.0
+    if r.shape[0] <= _SCALAR_MAX:
+        for i, ri in enumerate(r.tolist()):
+            a = abs(ri)
+            if a > 0.0:
+                gi = (a / _root_sum_scalar(a, p, q)) ** (q - 1.0)
+                g[i] = gi if ri > 0.0 else -gi
+            else:
+                g[i] = 0.0
+            ah = max(a, SINGULAR_HESSIAN_FLOOR) if floor else a
+            th = _root_sum_scalar(ah, p, q)
+            hd[i] = (q - 1.0) * (p / th) ** q * (ah / th) ** (q - 2.0) / th
+        return 0.0
     a = np.abs(r)
-    value = float(np.sum(_radial_value(a, p, q)))
-    if g is None:
-        return value
-    big_t = _root_sum(a, p, q)
-    np.multiply((a / big_t) ** (q - 1.0), np.sign(r), out=g)
-    ah = np.maximum(a, SINGULAR_HESSIAN_FLOOR) if q < 2.0 else a
+    if q < 1.0:
+        with np.errstate(divide="ignore"):
+            gm = (a / _root_sum(a, p, q)) ** (q - 1.0)
+        gm[a == 0.0] = 0.0
+    else:
+        gm = (a / _root_sum(a, p, q)) ** (q - 1.0)
+    np.copysign(gm, r, out=g)
+    if q >= 1.0:
+        g *= a > 0.0  # sign(0) = 0
+    ah = np.maximum(a, SINGULAR_HESSIAN_FLOOR) if floor else a
     th = _root_sum(ah, p, q)
-    _set_diag(H, (q - 1.0) * (p / th) ** q * (ah / th) ** (q - 2.0) / th)
-    return value
+    np.multiply((q - 1.0) * (p / th) ** q, (ah / th) ** (q - 2.0), out=hd)
+    hd /= th
+    return 0.0
 
 
-def _rectify(r: np.ndarray, p: float, g: np.ndarray | None, H: np.ndarray | None) -> float:
+def _d_rectify(r, p, q, g, hd, u):
     if p <= 0.0:
-        if g is not None:
-            np.greater(r, 0.0, out=g, casting="unsafe")
-            H.fill(0.0)
-        return float(np.sum(np.maximum(r, 0.0)))
+        np.greater(r, 0.0, out=g, casting="unsafe")
+        hd.fill(0.0)
+        return 0.0
     x = r / p
     e = np.exp(-np.abs(x))  # in (0, 1]: never overflows
-    value = float(p * np.sum(np.maximum(x, 0.0) + np.log1p(e)))
-    if g is not None:
-        # sigmoid(x) = 1/(1+e) for x >= 0, e/(1+e) for x < 0; sigmoid(x) sigmoid(-x) = e/(1+e)^2.
-        np.divide(np.where(x >= 0.0, 1.0, e), 1.0 + e, out=g)
-        _set_diag(H, e / (1.0 + e) ** 2 / p)
-    return value
+    # sigmoid(x) = 1/(1+e) for x >= 0, e/(1+e) for x < 0; sigmoid(x) sigmoid(-x) = e/(1+e)^2.
+    one_e = 1.0 + e
+    np.divide(np.where(x >= 0.0, 1.0, e), one_e, out=g)
+    np.divide(e, one_e * one_e * p, out=hd)
+    return 0.0
+
+
+_VALUE = {
+    NormKind.NULL: _v_null,
+    NormKind.QUADRATIC: _v_quadratic,
+    NormKind.L22: _v_l22,
+    NormKind.L2: _v_l2,
+    NormKind.COSH: _v_cosh,
+    NormKind.POWER_LOSS: _v_power,
+    NormKind.SMOOTH_ABS: _v_smooth_abs,
+    NormKind.SMOOTH_ABS2: _v_smooth_abs2,
+    NormKind.RECTIFY: _v_rectify,
+}
+_DERIVS = {
+    NormKind.NULL: _d_null,
+    NormKind.QUADRATIC: _d_quadratic,
+    NormKind.L22: _d_l22,
+    NormKind.L2: _d_l2,
+    NormKind.COSH: _d_cosh,
+    NormKind.POWER_LOSS: _d_power,
+    NormKind.SMOOTH_ABS: _d_smooth_abs,
+    NormKind.SMOOTH_ABS2: _d_smooth_abs2,
+    NormKind.RECTIFY: _d_rectify,
+}
+_RANK_ONE = frozenset((NormKind.L2, NormKind.L22))

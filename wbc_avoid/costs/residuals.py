@@ -58,10 +58,18 @@ class Residual(ABC):
         uses_x: r depends on x (else ``Rx`` is zero and never written).
         uses_u: r depends on u (else ``Ru`` is zero and never written); such a
             residual cannot be evaluated at a terminal knot (``u=None``).
+        uses_v: whether the velocity columns of ``Rx`` (the last ndx/2, multibody
+            state) can be nonzero. ``None`` (default): not declared, a
+            :class:`~wbc_avoid.costs.cost_sum.CostSum` then assumes they can, except
+            for the library's kinematic residuals and symbolic residuals whose
+            features do not use v. ``False`` lets the sum touch only the
+            configuration block of Lxx for this term; a subclass whose
+            ``calc_diff`` writes velocity columns must not declare ``False``.
     """
 
     uses_x: bool = True
     uses_u: bool = False
+    uses_v: bool | None = None
 
     def __init__(self, nr: int, ndx: int, nu: int) -> None:
         for name, size in (("nr", nr), ("ndx", ndx), ("nu", nu)):

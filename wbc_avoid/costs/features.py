@@ -8,6 +8,12 @@ stateless; they write into arrays the caller owns.
 
 Residuals built on features (:mod:`wbc_avoid.costs.symbolic`) get r_x by the
 chain rule ``Rx = (dr/dphi) Phi``.
+
+Features that depend on the control (``uses_u``, e.g. :class:`ContactForces`, the
+knot's contact forces) also give ``Phi_u = d phi / du`` (size x nu,
+:meth:`Feature.jacobian_u`); the residual then adds ``(dr/dphi) Phi_u`` to ``Ru``.
+They read what the knot computed at (x, u) (the knot's data, reached from the
+Pinocchio data, see :data:`wbc_avoid.dynamics.integrated.KNOT_ATTR`).
 """
 
 from __future__ import annotations
@@ -17,8 +23,12 @@ from abc import ABC, abstractmethod
 import numpy as np
 import pinocchio as pin
 
+from . import CostConfigError
+
 __all__ = [
+    "KNOT_ATTR",
     "CenterOfMass",
+    "ContactForces",
     "CenterOfMassVelocity",
     "Feature",
     "FeatureGroup",
@@ -42,9 +52,11 @@ class Feature(ABC):
         name: identifier used in symbolic expressions.
         size: length of phi.
         uses_v: the quantity depends on the velocity (else the last nv Jacobian columns are zero).
+        uses_u: the quantity depends on the control (then :meth:`jacobian_u` gives d phi / du).
     """
 
     uses_v: bool = False
+    uses_u: bool = False
 
     def __init__(self, name: str, size: int, model: pin.Model) -> None:
         self.name = name
@@ -60,6 +72,9 @@ class Feature(ABC):
     @abstractmethod
     def jacobian(self, pin_data: pin.Data, x: np.ndarray, out: np.ndarray) -> None:
         """Write d phi / d(dx) into ``out`` (size, 2 nv); columns it does not use are left untouched (zero)."""
+
+    def jacobian_u(self, pin_data: pin.Data, x: np.ndarray, out: np.ndarray) -> None:  # noqa: B027
+        """Write d phi / du into ``out`` (size, nu); a feature that does not use u leaves it untouched (zero)."""
 
 
 class FramePosition(Feature):
@@ -186,15 +201,90 @@ class JointVelocities(Feature):
         out[:, self.nv + 6 :] = np.eye(self.size)
 
 
+KNOT_ATTR = "_wbc_knot"
+"""Attribute of a knot's Pinocchio data holding the knot's data (same value as
+:data:`wbc_avoid.dynamics.integrated.KNOT_ATTR`; not imported to keep the costs
+independent of the dynamics package)."""
+
+
+class ContactForces(Feature):
+    """Contact wrenches of a knot at the given contact frames: 6 per frame, force [N] then torque [N m],
+    in the LOCAL contact frame, acting on the robot (what the knot's contact dynamics computed at (x, u)).
+
+    Read from the knot's data (``pin_data._wbc_knot``, see :mod:`wbc_avoid.dynamics.integrated`):
+    ``forces`` for the value, ``dforces_dx`` / ``dforces_du`` for the Jacobians. Only on the running
+    knots of an :class:`~wbc_avoid.dynamics.integrated.IntegratedActionModel` whose contacts include
+    ``frames``; a terminal knot (u None) has no forces and raises :class:`CostConfigError`.
+    """
+
+    uses_v = True  # forces depend on the velocity (Coriolis, PD damping)
+    uses_u = True
+
+    def __init__(self, name: str, model: pin.Model, frames) -> None:
+        if isinstance(frames, str | int | np.integer):
+            frames = (frames,)
+        ids = []
+        for f in frames:
+            if isinstance(f, str):
+                if not model.existFrame(f):
+                    raise CostConfigError(f"{name}: unknown frame {f!r}")
+                f = model.getFrameId(f)
+            if not 0 <= int(f) < model.nframes:
+                raise CostConfigError(f"{name}: frame id {f} out of range")
+            ids.append(int(f))
+        if not ids or len(set(ids)) != len(ids):
+            raise CostConfigError(f"{name}: give one or more distinct contact frames, got {frames!r}")
+        super().__init__(name, 6 * len(ids), model)
+        self.frame_ids = tuple(ids)
+        self._rows: dict[tuple[int, ...], slice | np.ndarray] = {}  # knot contact frames -> rows of its forces
+
+    def _knot(self, pin_data: pin.Data):
+        """(knot data, rows of this feature in the knot's forces)."""
+        knot = getattr(pin_data, KNOT_ATTR, None)
+        if knot is None:
+            raise CostConfigError(
+                f"{self.name}: contact forces are read from a knot of an IntegratedActionModel; this Pinocchio data belongs to no knot"
+            )
+        if not knot.has_forces:
+            raise CostConfigError(
+                f"{self.name}: the knot has no contact forces (terminal knot, u is None); "
+                "contact-force costs can only be used on running knots"
+            )
+        rows = self._rows.get(knot.contact_frames)
+        if rows is None:
+            contacts = knot.contact_frames
+            missing = [f for f in self.frame_ids if f not in contacts]
+            if missing:
+                names = [self.model.frames[f].name for f in missing]
+                raise CostConfigError(f"{self.name}: frames {names} are not contacts of this knot")
+            idx = np.concatenate([np.arange(6 * contacts.index(f), 6 * contacts.index(f) + 6) for f in self.frame_ids])
+            contiguous = np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size))
+            rows = self._rows[knot.contact_frames] = slice(int(idx[0]), int(idx[0]) + idx.size) if contiguous else idx
+        return knot, rows
+
+    def value(self, pin_data, x, out):
+        knot, rows = self._knot(pin_data)
+        out[:] = knot.forces[rows]
+
+    def jacobian(self, pin_data, x, out):
+        knot, rows = self._knot(pin_data)
+        out[:] = knot.dforces_dx[rows]
+
+    def jacobian_u(self, pin_data, x, out):
+        knot, rows = self._knot(pin_data)
+        out[:] = knot.dforces_du[rows]
+
+
 class FeatureGroupData:
     """Stacked values and Jacobians of a :class:`FeatureGroup` at one point, stored on the Pinocchio data."""
 
-    __slots__ = ("x", "phi", "Phi", "has_value", "has_jacobian", "active")
+    __slots__ = ("x", "phi", "Phi", "Phi_u", "has_value", "has_jacobian", "active")
 
     def __init__(self, group: FeatureGroup, nx: int) -> None:
-        self.x = b""  # bytes of the state the buffers hold (b"": none)
+        self.x = b""  # bytes of the state (and, for a group using u, the control) the buffers hold (b"": none)
         self.phi = np.zeros(group.nphi)
         self.Phi = np.zeros((group.nphi, 2 * group.nv))
+        self.Phi_u: np.ndarray | None = None  # d phi / du (nphi x nu) of a group using u, allocated at first use
         self.has_value = False
         self.has_jacobian = False
         self.active: list[np.ndarray | None] = [None] * len(group.features)  # rows a gated feature wrote (None: all)
@@ -209,6 +299,8 @@ class FeatureGroup:
     buffers, and they are valid for the state x they were computed at (a new x
     recomputes them; the kinematics contract makes the Pinocchio data a function
     of x). Frame-velocity features share one ``computeForwardKinematicsDerivatives``.
+    A group with a feature that uses u (``uses_u``) keys its buffers by (x, u) and
+    also stacks ``Phi_u`` (nphi x nu; zero rows for the features that do not use u).
     """
 
     _ATTR = "_wbc_feature_groups"
@@ -230,6 +322,7 @@ class FeatureGroup:
             offset += f.size
         self.nphi = offset
         self.index = {id(f): k for k, f in enumerate(self.features)}
+        self.uses_u = any(f.uses_u for f in self.features)
 
     def __contains__(self, feature: Feature) -> bool:
         return id(feature) in self.index
@@ -238,8 +331,8 @@ class FeatureGroup:
         """Rows of a feature in the stacked phi."""
         return self.slices[id(feature)]
 
-    def data(self, pin_data: pin.Data, x: np.ndarray) -> FeatureGroupData:
-        """This group's buffers on ``pin_data``, invalidated when x changed."""
+    def data(self, pin_data: pin.Data, x: np.ndarray, u: np.ndarray | None = None) -> FeatureGroupData:
+        """This group's buffers on ``pin_data``, invalidated when x (or, for a group using u, u) changed."""
         store = getattr(pin_data, self._ATTR, None)
         if store is None:
             store = {}
@@ -248,13 +341,15 @@ class FeatureGroup:
         if gd is None:
             gd = store[self] = FeatureGroupData(self, x.shape[0])
         key = np.ascontiguousarray(x, dtype=float).tobytes()  # exact equality, ~10x cheaper than array_equal
+        if self.uses_u:
+            key += b"u" if u is None else b"u" + np.ascontiguousarray(u, dtype=float).tobytes()
         if gd.x != key:
             gd.x = key
             gd.has_value = gd.has_jacobian = False
         return gd
 
-    def values(self, pin_data: pin.Data, x: np.ndarray) -> FeatureGroupData:
-        gd = self.data(pin_data, x)
+    def values(self, pin_data: pin.Data, x: np.ndarray, u: np.ndarray | None = None) -> FeatureGroupData:
+        gd = self.data(pin_data, x, u)
         if not gd.has_value:
             phi = gd.phi
             for f, s in zip(self.features, self._slices, strict=True):
@@ -262,9 +357,16 @@ class FeatureGroup:
             gd.has_value = True
         return gd
 
-    def jacobians(self, pin_data: pin.Data, x: np.ndarray) -> FeatureGroupData:
-        gd = self.data(pin_data, x)
+    def jacobians(self, pin_data: pin.Data, x: np.ndarray, u: np.ndarray | None = None) -> FeatureGroupData:
+        """Stacked Phi (and, for a group using u and a given u, Phi_u) at (x, u)."""
+        gd = self.data(pin_data, x, u)
         if not gd.has_jacobian:
+            if self.uses_u and u is not None:
+                if gd.Phi_u is None or gd.Phi_u.shape[1] != u.shape[0]:
+                    gd.Phi_u = np.zeros((self.nphi, u.shape[0]))
+                for f, s in zip(self.features, self._slices, strict=True):
+                    if f.uses_u:
+                        f.jacobian_u(pin_data, x, gd.Phi_u[s])
             Phi = gd.Phi  # noqa: N806
             fkd = False
             for k, (f, s) in enumerate(zip(self.features, self._slices, strict=True)):

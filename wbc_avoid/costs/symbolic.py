@@ -4,7 +4,9 @@
 Pinocchio computes at a knot, p the residual's parameters (goals, the obstacle
 position predicted at that knot, ...). CasADi gives the exact ``dg/dphi`` and
 ``dg/du``; the chain rule with the features' analytical Jacobians gives
-``Rx = (dg/dphi) Phi`` and ``Ru = dg/du``.
+``Rx = (dg/dphi) Phi`` and ``Ru = dg/du``. Features that depend on the
+control (``Feature.uses_u``, e.g. the knot's contact forces) add their part,
+``Ru = dg/du + (dg/dphi) Phi_u``; such a residual uses u (``uses_u``).
 
 Evaluation goes through CasADi's buffer interface (no Python-side conversion,
 ~0.3 us per call for small functions). With ``compile=True`` the function is
@@ -76,19 +78,26 @@ def compile_function(function: ca.Function, folder: Path | None = None) -> ca.Fu
 
 
 class SymbolicResidualData(ResidualData):
-    """Residual buffers plus the features phi (nphi), their Jacobian Phi (nphi x ndx), dg/dphi, dg/du and the CasADi buffer."""
+    """Residual buffers plus the features phi (nphi), their Jacobian Phi (nphi x ndx), dg/dphi, dg/du and the CasADi buffer.
 
-    __slots__ = ("phi", "Phi", "p", "u", "_Jt", "_Jut", "_buffer", "_eval", "J", "Ju")
+    ``Phi_u`` (rows of the features using u, nu columns) is d phi / du of those rows.
+    """
+
+    __slots__ = ("phi", "Phi", "Phi_u", "p", "u", "_Jt", "_Jut", "_Jtu", "_buffer", "_eval", "J", "Ju")
 
     def __init__(self, residual: SymbolicResidual) -> None:
         super().__init__(residual.nr, residual.ndx, residual.nu)
         self.phi = np.zeros(residual.nphi)
         self.Phi = np.zeros((residual.nphi, residual.ndx))
+        nur = residual._u_rows.size
+        self.Phi_u = np.zeros((nur, residual.nu))
+        self._Jtu = np.zeros((nur, residual.nr))  # rows of _Jt of the features using u
         self.p = residual.params.copy()
-        self.u = np.zeros(residual.nu if residual.uses_u else 0)
+        expr_u = residual._expr_u
+        self.u = np.zeros(residual.nu if expr_u else 0)
         # CasADi writes dense matrices column-major: a C-ordered (ncols, nrows) array, transposed.
         self._Jt = np.zeros((residual.nphi, residual.nr))
-        self._Jut = np.zeros((residual.nu if residual.uses_u else 0, residual.nr))
+        self._Jut = np.zeros((residual.nu if expr_u else 0, residual.nr))
         self.J = self._Jt.T
         self.Ju = self._Jut.T
         self._buffer, self._eval = residual.function.buffer()
@@ -111,7 +120,8 @@ class SymbolicResidual(Residual):
             control symbol (None unless ``uses_u``).
         params: parameter name -> default value (arrays of fixed size).
         ndx, nu: tangent and control sizes of the knot.
-        uses_u: r depends on the control.
+        uses_u: the expression depends on the control (its ``u`` argument). The
+            residual also uses u (``self.uses_u``) when a feature does.
         compile: C-compile the function (cached on disk).
         group: a :class:`~wbc_avoid.costs.features.FeatureGroup` holding every
             feature of this residual, shared with the other residuals of the
@@ -139,7 +149,8 @@ class SymbolicResidual(Residual):
         self.features = tuple(features)
         if len({f.name for f in self.features}) != len(self.features):
             raise CostConfigError(f"{name}: feature names must be unique")
-        self.uses_u = bool(uses_u)
+        self._expr_u = bool(uses_u)  # g takes u
+        self.uses_u = self._expr_u or any(f.uses_u for f in self.features)
         self.uses_x = bool(self.features)
         params = dict(params or {})
         self._param_slices: dict[str, slice] = {}
@@ -156,6 +167,17 @@ class SymbolicResidual(Residual):
         for f in self.features:
             self._feature_slices.append(slice(offset, offset + f.size))
             offset += f.size
+        # Features using u: their rows of phi, and where their Phi_u goes in the data's compact Phi_u.
+        self._u_features = [(f, s) for f, s in zip(self.features, self._feature_slices, strict=True) if f.uses_u]
+        self._u_rows = (
+            np.concatenate([np.arange(s.start, s.stop) for _, s in self._u_features]) if self._u_features else np.zeros(0, dtype=int)
+        )
+        self._u_all_rows = self._u_rows.size == self.nphi  # Ru = J Phi_u without a row gather
+        self._u_slices = []
+        offset = 0
+        for f, _ in self._u_features:
+            self._u_slices.append(slice(offset, offset + f.size))
+            offset += f.size
 
         self.group = group
         if group is not None:
@@ -165,23 +187,24 @@ class SymbolicResidual(Residual):
             rows = [np.arange(group.rows(f).start, group.rows(f).stop) for f in self.features]
             self._group_rows = np.concatenate(rows) if rows else np.zeros(0, dtype=int)
             self._group_feature = [group.index[id(f)] for f in self.features]
+            self._group_u_rows = self._group_rows[self._u_rows]
 
         key = None
         if cache_key is not None:
             sizes = tuple((f.name, f.size) for f in self.features)
             params_key = tuple((k, s.stop - s.start) for k, s in self._param_slices.items())
-            key = (cache_key, name, sizes, params_key, int(ndx), int(nu), self.uses_u, bool(compile))
+            key = (cache_key, name, sizes, params_key, int(ndx), int(nu), self._expr_u, bool(compile))
         cached = _FUNCTIONS.get(key) if key is not None else None
         if cached is None:
             phi = ca.SX.sym("phi", self.nphi)
             p = ca.SX.sym("p", self.params.size)
-            u = ca.SX.sym("u", nu if self.uses_u else 0)
+            u = ca.SX.sym("u", nu if self._expr_u else 0)
             phi_blocks = {f.name: phi[s] for f, s in zip(self.features, self._feature_slices, strict=True)}
             p_blocks = {k: p[s] for k, s in self._param_slices.items()}
-            r = ca.vec(ca.SX(expression(phi_blocks, p_blocks, u if self.uses_u else None)))
+            r = ca.vec(ca.SX(expression(phi_blocks, p_blocks, u if self._expr_u else None)))
             nr = r.numel()
             jac_phi = ca.densify(ca.jacobian(r, phi))
-            jac_u = ca.densify(ca.jacobian(r, u)) if self.uses_u else ca.SX(nr, 0)
+            jac_u = ca.densify(ca.jacobian(r, u)) if self._expr_u else ca.SX(nr, 0)
             function = ca.Function(name, [phi, p, u], [r, jac_phi, jac_u])
             function = compile_function(function) if compile else function
             cached = (function, nr)
@@ -209,28 +232,43 @@ class SymbolicResidual(Residual):
 
     def calc(self, rdata: SymbolicResidualData, x: np.ndarray, u: np.ndarray | None, pin_data: pin.Data | None) -> None:
         if self.group is not None:
-            np.take(self.group.values(pin_data, x).phi, self._group_rows, out=rdata.phi)
+            np.take(self.group.values(pin_data, x, u).phi, self._group_rows, out=rdata.phi)
         else:
             for f, s in zip(self.features, self._feature_slices, strict=True):
                 f.value(pin_data, x, rdata.phi[s])
         rdata.p[:] = self.params
-        if self.uses_u:
+        if self._expr_u:
             rdata.u[:] = u
         rdata._eval()
 
-    def _jacobians(self, rdata: SymbolicResidualData, x: np.ndarray, pin_data: pin.Data | None):
-        """Fill ``rdata.Phi``; returns the group data (None without a group)."""
+    def _jacobians(self, rdata: SymbolicResidualData, x: np.ndarray, pin_data: pin.Data | None, u: np.ndarray | None = None):
+        """Fill ``rdata.Phi`` (and, given u, ``rdata.Phi_u`` of the features using u); returns the group data (None without a group)."""
+        with_u = u is not None and self._u_features
         if self.group is not None:
-            gd = self.group.jacobians(pin_data, x)
+            gd = self.group.jacobians(pin_data, x, u)
             np.take(gd.Phi, self._group_rows, axis=0, out=rdata.Phi)
+            if with_u:
+                np.take(gd.Phi_u, self._group_u_rows, axis=0, out=rdata.Phi_u)
             return gd
         for f, s in zip(self.features, self._feature_slices, strict=True):
             f.jacobian(pin_data, x, rdata.Phi[s])
+        if with_u:
+            for (f, _), s in zip(self._u_features, self._u_slices, strict=True):
+                f.jacobian_u(pin_data, x, rdata.Phi_u[s])
         return None
 
     def calc_diff(self, rdata: SymbolicResidualData, x: np.ndarray, u: np.ndarray | None, pin_data: pin.Data | None) -> None:
-        self._jacobians(rdata, x, pin_data)
+        self._jacobians(rdata, x, pin_data, u)
         if self.features:
             np.dot(rdata.J, rdata.Phi, out=rdata.Rx)
-        if self.uses_u:
+        if u is not None and self._u_features:
+            # Ru = dg/du + (dg/dphi)[:, u rows] Phi_u
+            if self._u_all_rows:
+                np.matmul(rdata._Jt.T, rdata.Phi_u, out=rdata.Ru)
+            else:
+                np.take(rdata._Jt, self._u_rows, axis=0, out=rdata._Jtu)
+                np.matmul(rdata._Jtu.T, rdata.Phi_u, out=rdata.Ru)
+            if self._expr_u:
+                rdata.Ru += rdata.Ju
+        elif self._expr_u:
             rdata.Ru[:] = rdata.Ju

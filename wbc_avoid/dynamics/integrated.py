@@ -47,6 +47,13 @@ a Pinocchio data of the robot model it owns (``data.pin_data``), before
 ``costs.calc_diff`` :func:`wbc_avoid.kinematics.update_kinematics_derivatives`.
 The contact forces of the knot and their derivatives are in ``data.forces``,
 ``data.dforces_dx``, ``data.dforces_du`` (for contact-force costs).
+
+Force hook: the knot's data is reachable from the Pinocchio data the costs receive,
+``getattr(pin_data, KNOT_ATTR)`` (set once at data creation), so a cost can read
+``forces`` (after the dynamics, before ``costs.calc``) and ``dforces_dx``/``dforces_du``
+(filled before ``costs.calc_diff``, in the per-knot and in the batched path);
+``data.has_forces`` is False at a terminal knot (``u`` None: no dynamics, no forces).
+See :class:`wbc_avoid.costs.features.ContactForces`.
 """
 
 from __future__ import annotations
@@ -63,7 +70,10 @@ from ..state import StateMultibody
 from .actuation import PDActuation, TorqueActuation
 from .contact import ContactDynamics
 
-__all__ = ["IntegratedActionModel", "IntegratedActionData"]
+__all__ = ["KNOT_ATTR", "IntegratedActionModel", "IntegratedActionData"]
+
+KNOT_ATTR = "_wbc_knot"
+"""Attribute of a knot's ``pin_data`` holding its :class:`IntegratedActionData` (the force hook)."""
 
 
 def _diagonal(a: np.ndarray, start: int, stop: int) -> np.ndarray:
@@ -104,6 +114,10 @@ class IntegratedActionData(ActionData):
         forces: contact forces (6 per contact, LOCAL frame) at the knot.
         da_dx (nv, ndx), da_du (nv, nu): derivatives of ``a``.
         dforces_dx (nc, ndx), dforces_du (nc, nu): derivatives of ``forces``.
+        contact_frames: frame ids of the contacts, in the order of ``forces``.
+        has_forces: the last ``calc`` had a control (False at a terminal knot: no forces).
+
+    ``getattr(pin_data, KNOT_ATTR)`` is this data (the force hook of the costs).
     """
 
     def __init__(self, model: IntegratedActionModel) -> None:
@@ -119,6 +133,10 @@ class IntegratedActionData(ActionData):
         # calc_diff) complete it exactly as on a separate data; neither disturbs what the
         # dynamics derivatives read from the dynamics' calc.
         self.pin_data = self.dynamics.pin_data
+        # Force hook (see the module docstring): costs reach the knot's forces from pin_data.
+        self.contact_frames = tuple(model.dynamics.frame_ids)
+        self.has_forces = False
+        setattr(self.pin_data, KNOT_ATTR, self)
         self.costs = None if model.costs is None else model.costs.create_data()
         # Share the cost data's derivative buffers when they fit (no copy per calc_diff).
         self._shared_cost_buffers = self.costs is not None and all(
@@ -249,6 +267,7 @@ class IntegratedActionModel(ActionModel):
         state = self.state
         nq = state.nq
         q, v = x[:nq], x[nq:]
+        data.has_forces = u is not None
         if u is None:
             data.xnext[:] = x
         else:
@@ -443,7 +462,7 @@ class _KnotBatch:
         nq, nb, nv = self.nq, self.nb, self.nv
         jq, jv, dts = self._jq, self._jv, self._dts
         arg0, arg1 = pin.ARG0, pin.ARG1
-        for k, (m, d, kterms) in enumerate(zip(self.models, self.datas, cb.knot_terms, strict=True)):
+        for k, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
             x, u = xs[k], us[k]
             q, v = x[:nq], x[nq:]
             ad = d.actuation
@@ -453,13 +472,17 @@ class _KnotBatch:
             jq[k] = pin.dIntegrate(model, q, d._dt_vnext, arg0)[:nb, :nb]
             jv[k] = pin.dIntegrate(model, q, d._dt_vnext, arg1)[:nb, :nb]
             dts[k] = m.dt
-            pd = d.pin_data
-            update_kinematics_derivatives(model, pd, q)
-            for res, rd in kterms:
-                res.calc_diff(rd, x, u, pd)
         self._chain(self.GA, self._views_a)
         if self.nc:
             self._chain(self.GF, self._views_f)
+        # The costs after the chain rules: contact-force costs read the knots' da_dx/dforces_dx
+        # (views of GA/GF), complete only now.
+        for k, (m, d, kterms) in enumerate(zip(self.models, self.datas, cb.knot_terms, strict=True)):
+            x, u = xs[k], us[k]
+            pd = d.pin_data
+            update_kinematics_derivatives(m.state.model, pd, x[:nq])
+            for res, rd in kterms:
+                res.calc_diff(rd, x, u, pd)
         # Velocity rows: dv+/d(x, u) = [0 I 0] + dt da/d(x, u).
         F = self.F  # noqa: N806
         fv = F[:, 1 + nv :, 1:]

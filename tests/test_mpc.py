@@ -70,6 +70,10 @@ def test_bad_input(h12):
         AvoidMPC(h12, sensing_range=-0.25)
     with pytest.raises(InvalidInputError, match="horizon"):
         AvoidMPC(h12, horizon=0.0)
+    with pytest.raises(InvalidInputError, match="feedback_gain"):
+        AvoidMPC(h12, horizon=0.045, feedback_gain=2.0)
+    with pytest.raises(InvalidInputError, match="contact_weight"):
+        AvoidMPC(h12, horizon=0.045, contact_weight=-1.0)
 
 
 def test_never_emits_nan(h12, mpc):
@@ -90,7 +94,7 @@ def test_effort_term(h12):
     from wbc_avoid.mpc import _effort_residual
     from wbc_avoid.state import StateMultibody
 
-    mpc = AvoidMPC(h12, horizon=0.045, effort_weight=10.0)
+    mpc = AvoidMPC(h12, horizon=0.045, effort_weight=10.0, contact_weight=0.0)
     assert "effort" in mpc.running[0].costs and "effort" not in mpc.terminal.costs
     model = mpc.running[0]
     res = _effort_residual(h12, model, 2 * h12.nv, h12.nu)

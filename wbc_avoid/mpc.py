@@ -7,8 +7,8 @@ and the avoidance terms of the configured sensor set. The controls are the 21
 joint position targets of the PD actuators.
 
 Between replans (``replan_rate``, default 50 Hz) the controller applies the
-last plan's feed-forward plus feedback, ``u = u_ff[k] + K[k] (x ⊖ x_plan[k])``
-with k the knot at the elapsed time. Replans warm-start from the previous
+last plan's feed-forward plus (optionally, ``feedback_gain``) feedback,
+``u = u_ff[k] + g K[k] (x ⊖ x_plan[k])`` with k the knot at the elapsed time. Replans warm-start from the previous
 solution shifted by the elapsed knots. The obstacle reaches the costs only
 through an :class:`ObstacleModel` (default: ballistic prediction from the
 observed position and velocity, as the reference planner simulates the obstacle
@@ -29,6 +29,7 @@ import numpy as np
 
 from .costs import CostSum, CostTerm, Norm, NormKind
 from .costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle
+from .costs.contact_costs import contact_terms
 from .costs.features import JointPositions, JointVelocities
 from .costs.standing import standing_terms
 from .costs.symbolic import SymbolicResidual
@@ -114,9 +115,16 @@ class AvoidMPC:
         obstacle_model: predictor of the obstacle (default ballistic).
         smooth: smooth variants of the avoidance terms.
         effort_weight: weight of an actuator-effort term ``(Kp (u - q_j) - Kd v_j) / tau_max``
-            (quadratic; 0 = off, the paper's cost). Not in the paper: it keeps the targets
+            (quadratic). Not in the paper (0 gives the paper's cost): it keeps the targets
             near what the PD loop can track.
+        contact_weight: weight of the contact wrench cone of both feet (rectify norm). Not in
+            the paper (0 gives the paper's cost): it keeps the planned foot wrenches inside what
+            the floor can deliver (no pulling, friction, centre of pressure in the sole).
         warmup_iter: solver iterations of the first plan of an episode (cold start).
+        feedback_gain: scale of the Riccati feedback applied between replans,
+            ``u = u_ff + feedback_gain K (x ⊖ x_plan)``. Default 0: in closed loop with MuJoCo the
+            full feedback (1.0) made the targets jitter (action magnitude ~0.3 per step) and the
+            robot fall or get hit, while feed-forward only dodged (see the issue-5 notes).
     """
 
     def __init__(
@@ -133,8 +141,10 @@ class AvoidMPC:
         bounded: bool = True,
         obstacle_model: ObstacleModel | None = None,
         smooth: bool = False,
-        effort_weight: float = 0.0,
+        effort_weight: float = 10.0,
+        contact_weight: float = 100.0,
         warmup_iter: int = 10,
+        feedback_gain: float = 0.0,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -158,7 +168,13 @@ class AvoidMPC:
         if effort_weight < 0 or not np.isfinite(effort_weight):
             raise InvalidInputError(f"effort_weight must be >= 0, got {effort_weight}")
         self.effort_weight = float(effort_weight)
+        if contact_weight < 0 or not np.isfinite(contact_weight):
+            raise InvalidInputError(f"contact_weight must be >= 0, got {contact_weight}")
+        self.contact_weight = float(contact_weight)
         self.warmup_iter = int(warmup_iter)
+        if not (np.isfinite(feedback_gain) and 0.0 <= feedback_gain <= 1.0):
+            raise InvalidInputError(f"feedback_gain must be in [0, 1], got {feedback_gain}")
+        self.feedback_gain = float(feedback_gain)
 
         knots = [self._knot(terminal=False) for _ in range(self.T)] + [self._knot(terminal=True)]
         self.running = [model for model, _ in knots[:-1]]
@@ -191,6 +207,9 @@ class AvoidMPC:
             costs.add(term)
         if self.effort_weight > 0 and not terminal:
             costs.add(CostTerm("effort", _effort_residual(self.robot, model, ndx, nu), Norm(NormKind.QUADRATIC), self.effort_weight))
+        if self.contact_weight > 0 and not terminal:
+            for term in contact_terms(self.robot, ndx, nu, weight=self.contact_weight):
+                costs.add(term)
         avoid = avoidance_terms(self.robot, self.config, ndx, nu)
         for term in avoid:
             costs.add(term)
@@ -275,7 +294,7 @@ class AvoidMPC:
             return self.u_home.copy()
         xs, us, K, lb, ub = self._plan
         k = min(int((t - self._plan_time) / self.dt + 1e-9), self.T - 1)
-        u = us[k] + K[k] @ self.state.diff(xs[k], x)
+        u = us[k] + self.feedback_gain * (K[k] @ self.state.diff(xs[k], x)) if self.feedback_gain else us[k].copy()
         if not np.all(np.isfinite(u)):
             self.stats_.failures += 1
             return self.u_home.copy()

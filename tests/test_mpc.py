@@ -15,8 +15,8 @@ from wbc_avoid.sim import EpisodeConfig, Observation, run_episode
 
 @pytest.fixture(scope="module")
 def mpc(h12):
-    # A 0.3 s horizon keeps the closed-loop tests fast; benchmarks/run_mpc.py uses the paper's 1 s.
-    return AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3)
+    # The paper's 1 s horizon: with 0.3 s the feed-forward-only MPC does not keep the robot standing.
+    return AvoidMPC(h12, sensors="cps", sensing_range=0.25)
 
 
 def miss_trajectory(robot) -> Trajectory:

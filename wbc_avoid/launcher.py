@@ -20,9 +20,15 @@ import numpy as np
 from .errors import InvalidInputError
 from .robot import Robot
 
-__all__ = ["GRAVITY", "LauncherConfig", "Trajectory", "load_trajectories", "sample_trajectories", "save_trajectories"]
+__all__ = ["GRAVITY", "ballistic", "LauncherConfig", "Trajectory", "load_trajectories", "sample_trajectories", "save_trajectories"]
 
 GRAVITY = np.array([0.0, 0.0, -9.81])  # [m/s^2]
+
+
+def ballistic(position: np.ndarray, velocity: np.ndarray, tau: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Free flight under gravity: position [m] and velocity [m/s] after tau [s] (scalar or (n, 1) array)."""
+    p0, v0 = np.asarray(position, dtype=float), np.asarray(velocity, dtype=float)
+    return p0 + v0 * tau + 0.5 * GRAVITY * tau * tau, v0 + GRAVITY * tau
 
 
 @dataclass(frozen=True)
@@ -52,9 +58,7 @@ class Trajectory:
 
     def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Free-flight position and velocity at time t [s] (before any contact)."""
-        tau = t - self.launch_time
-        p0, v0 = np.asarray(self.position), np.asarray(self.velocity)
-        return p0 + v0 * tau + 0.5 * GRAVITY * tau * tau, v0 + GRAVITY * tau
+        return ballistic(self.position, self.velocity, t - self.launch_time)
 
 
 def _robot_centre_and_sites(robot: Robot) -> tuple[np.ndarray, dict[str, np.ndarray]]:

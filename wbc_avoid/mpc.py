@@ -35,7 +35,7 @@ from .costs.standing import standing_terms
 from .costs.symbolic import SymbolicResidual
 from .dynamics import IntegratedActionModel
 from .errors import InvalidInputError, SolverError
-from .launcher import GRAVITY
+from .launcher import ballistic
 from .robot import Robot
 from .sim import Observation
 from .solvers import ShootingProblem, SolverBoxFDDP, SolverFDDP
@@ -53,8 +53,7 @@ class BallisticObstacle:
     """Free flight under gravity from the observed position and velocity (no bounce)."""
 
     def predict(self, observation: Observation, times: np.ndarray) -> np.ndarray:
-        t = np.asarray(times, dtype=float)[:, None]
-        return observation.obstacle_position + observation.obstacle_velocity * t + 0.5 * GRAVITY * t * t
+        return ballistic(observation.obstacle_position, observation.obstacle_velocity, np.asarray(times, dtype=float)[:, None])[0]
 
 
 @dataclass

@@ -350,7 +350,7 @@ def load_robot(
         mj_joint_dof=_frozen(dadr),
         mj_actuators=_frozen(actuators),
     )
-    robot.foot_frame_ids  # noqa: B018  (raises UnknownNameError on a bad foot frame)
+    robot.frame_ids(robot.foot_frames)  # validate: raises UnknownNameError on a bad foot frame
     q_home = robot.q_from_mujoco(qpos_home)
     u_home = q_home[7:] if ctrl_home is None or not len(actuators) else np.asarray(ctrl_home)[actuators]
     object.__setattr__(robot, "q_home", _frozen(q_home))

@@ -601,26 +601,37 @@ class CostSumBatch:
             self._residuals.append(tuple(t.residual for t in terms))
             self.knot_terms.append([(t.residual, cd.terms[t.name].rdata) for t in terms])
         nv = self.nv
-        # Stacked sqrt(w)-free configuration Jacobians / residuals of the q-only and state terms,
-        # and lists of the per-knot views they are gathered from (one np.stack per term).
+        # The residual datas of every knot write straight into stacked arrays: ``rd.r`` and
+        # ``rd.Rx`` become views of R_j (T, nr) and RX_j (T, nr, ndx) per term j (contents kept;
+        # a per-knot CostSum.calc_diff then copies them into its own rows, as for any unbound data).
+        # The sqrt(w)-scaled configuration Jacobians / residuals of the q-only and state terms go
+        # into S / sr, one multiply per term.
         rows = sum(self._rows[j] for j, kd in enumerate(self._kinds) if kd in (_Q_ONLY, _STATE))
         self._S = np.zeros((T, rows, nv))
         self._sr = np.zeros((T, rows))
-        self._sw = np.zeros((T, rows))
+        self._sqw = np.zeros((T, 1))
         self._xq = np.zeros((T, 1, nv))
-        self._gather = []  # (term index, kind, row offset, nr, Rx views, r views, r velocity views)
+        self._gather = []  # (term index, kind, row offset, nr, R_j, RX_j)
         off = 0
         for j, kd in enumerate(self._kinds):
             rds = [kt[j][1] for kt in self.knot_terms]
+            nr = self._rows[j]
+            R = np.zeros((T, nr))  # noqa: N806
+            RX = np.zeros((T, nr, ndx)) if kd is not _CONTROL else None  # noqa: N806
+            for k, rd in enumerate(rds):
+                R[k] = rd.r
+                rd.r = R[k]
+                if RX is not None:
+                    RX[k] = rd.Rx
+                    rd.Rx = RX[k]
             if kd is _STATE:
-                self._gather.append((j, kd, off, nv, [rd.Rx[:nv, :nv] for rd in rds], [rd.r[:nv] for rd in rds], [rd.r[nv:] for rd in rds]))
+                self._gather.append((j, kd, off, nv, R, RX))
                 off += nv
             elif kd is _Q_ONLY:
-                nr = self._rows[j]
-                self._gather.append((j, kd, off, nr, [rd.Rx[:, :nv] for rd in rds], [rd.r for rd in rds], None))
+                self._gather.append((j, kd, off, nr, R, RX))
                 off += nr
             else:  # control
-                self._gather.append((j, kd, 0, 0, None, [rd.r for rd in rds], None))
+                self._gather.append((j, kd, 0, 0, R, None))
         self._rv = np.zeros((T, nv))
         self._ru = np.zeros((T, nu))
         self._iv = np.arange(1 + nv, 1 + ndx)
@@ -674,35 +685,31 @@ class CostSumBatch:
 
     def finish(self) -> None:
         """Lx, Lu, Lxx, Lxu, Luu of every knot into L (after the residuals' calc_diff at each knot)."""
-        L, W, S, sr, sw = self.L, self.W, self._S, self._sr, self._sw  # noqa: N806
+        L, W, S, sr = self.L, self.W, self._S, self._sr  # noqa: N806
         nv, ndx = self.nv, self.ndx
         L[:, 0, 1:] = 0.0
         L[:, 1:, 1:] = 0.0
         Lx = L[:, 0, 1 : 1 + ndx]  # noqa: N806
         Lu = L[:, 0, 1 + ndx :]  # noqa: N806
-        rv, ru = self._rv, self._ru
+        rv, ru, sqw = self._rv, self._ru, self._sqw
         nrows = 0
-        for j, kind, off, nr, rx_views, r_views, rv_views in self._gather:
+        for j, kind, off, nr, R, RX in self._gather:  # noqa: N806
             w = W[:, j : j + 1]
             if kind is _CONTROL:
-                np.stack(r_views, out=ru)
-                ru *= w
+                np.multiply(R, w, out=ru)
                 Lu += ru
                 L[:, self._iu, self._iu] += w
                 continue
-            np.stack(rx_views, out=S[:, off : off + nr])
-            np.stack(r_views, out=sr[:, off : off + nr])
-            sw[:, off : off + nr] = np.sqrt(w)
+            np.sqrt(w, out=sqw)
+            np.multiply(RX[:, :nr, :nv], sqw[:, :, None], out=S[:, off : off + nr])
+            np.multiply(R[:, :nr], sqw, out=sr[:, off : off + nr])
             nrows = off + nr
             if kind is _STATE:
-                np.stack(rv_views, out=rv)
-                rv *= w
+                np.multiply(R[:, nv:], w, out=rv)
                 Lx[:, nv:] += rv
                 L[:, self._iv, self._iv] += w
         if nrows:
-            Sm, srm, swm = S[:, :nrows], sr[:, :nrows], sw[:, :nrows]  # noqa: N806
-            Sm *= swm[:, :, None]
-            srm *= swm
+            Sm, srm = S[:, :nrows], sr[:, :nrows]  # noqa: N806
             np.matmul(srm[:, None, :], Sm, out=self._xq)
             Lx[:, :nv] += self._xq[:, 0]
             np.matmul(Sm.transpose(0, 2, 1), Sm, out=L[:, 1 : 1 + nv, 1 : 1 + nv])

@@ -407,17 +407,10 @@ class _KnotBatch:
             self.GF[k, :, :ndx], self.GF[k, :, ndx:] = d.dforces_dx, d.dforces_du
             d.da_dx, d.da_du = self.GA[k, :, :ndx], self.GA[k, :, ndx:]
             d.dforces_dx, d.dforces_du = self.GF[k, :, :ndx], self.GF[k, :, ndx:]
-        dds = [d.dynamics for d in datas]
-        self._views_a = ([dd.da_dq for dd in dds], [dd.da_dv for dd in dds], [dd.da_dtau[:, 6:] for dd in dds])
-        self._views_f = ([dd.dlam_dq for dd in dds], [dd.dlam_dv for dd in dds], [dd.dlam_dtau[:, 6:] for dd in dds])
         self._pd = any(type(m.actuation) is not TorqueActuation for m in models)
-        ads = [d.actuation for d in datas]
-        self._views_act = ([ad.dtau_dqj for ad in ads], [ad.dtau_dvj for ad in ads], [ad.dtau_du for ad in ads])
         self._act = np.zeros((3, T, 1, nu))
         self._tmp = np.zeros((T, max(nv, nc), nu))
         nb = self.nb
-        self._jq: list = [None] * T
-        self._jv: list = [None] * T
         self._JQ = np.zeros((T, nb, nb))
         self._JV = np.zeros((T, nb, nb))
         self._dts = np.zeros((T, 1, 1))
@@ -460,21 +453,39 @@ class _KnotBatch:
         if not cb.prepare():
             return False
         nq, nb, nv = self.nq, self.nb, self.nv
-        jq, jv, dts = self._jq, self._jv, self._dts
+        jq, jv, dts = self._JQ, self._JV, self._dts
         arg0, arg1 = pin.ARG0, pin.ARG1
+        GA, GF, act = self.GA, self.GF, self._act  # noqa: N806
+        ndx = 2 * nv
+        nc, pd = self.nc, self._pd
         for k, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
             x, u = xs[k], us[k]
             q, v = x[:nq], x[nq:]
-            ad = d.actuation
-            m.dynamics.calc_diff(d.dynamics, q, v, ad.tau)
-            m.actuation.calc_diff(ad, q, v, u, m.implicit_dt)
+            ad, dd = d.actuation, d.dynamics
+            m.dynamics.calc_diff(dd, q, v, ad.tau)
+            # Copy Pinocchio's derivative buffers into the stacked arrays while they are hot.
+            ga = GA[k]
+            ga[:, :nv] = dd.da_dq
+            ga[:, nv:ndx] = dd.da_dv
+            ga[:, ndx:] = dd.da_dtau[:, 6:]
+            if nc:
+                gf = GF[k]
+                gf[:, :nv] = dd.dlam_dq
+                gf[:, nv:ndx] = dd.dlam_dv
+                gf[:, ndx:] = dd.dlam_dtau[:, 6:]
+            if pd:
+                m.actuation.calc_diff(ad, q, v, u, m.implicit_dt)
+                act[0, k, 0] = ad.dtau_dqj
+                act[1, k, 0] = ad.dtau_dvj
+                act[2, k, 0] = ad.dtau_du
             model = m.state.model
             jq[k] = pin.dIntegrate(model, q, d._dt_vnext, arg0)[:nb, :nb]
             jv[k] = pin.dIntegrate(model, q, d._dt_vnext, arg1)[:nb, :nb]
             dts[k] = m.dt
-        self._chain(self.GA, self._views_a)
-        if self.nc:
-            self._chain(self.GF, self._views_f)
+        if pd:
+            self._chain(GA)
+            if nc:
+                self._chain(GF)
         # The costs after the chain rules: contact-force costs read the knots' da_dx/dforces_dx
         # (views of GA/GF), complete only now.
         for k, (m, d, kterms) in enumerate(zip(self.models, self.datas, cb.knot_terms, strict=True)):
@@ -490,33 +501,25 @@ class _KnotBatch:
         fv += self._Ev
         # Configuration rows: dq+/d(x, u) = [Jq 0 0] + dt Jv dv+/d(x, u) (Jq, Jv identity past nb).
         JV = self._JV  # noqa: N806
-        np.stack(jv, out=JV)
         JV *= dts
         np.matmul(JV, fv[:, :nb], out=F[:, 1 : 1 + nb, 1:])
         fq = F[:, 1 + nb : 1 + nv, 1:]
         np.multiply(fv[:, nb:], dts, out=fq)
         fq += self._Eq
-        np.stack(jq, out=self._JQ)
         F[:, 1 : 1 + nb, 1 : 1 + nb] += self._JQ
         cb.finish()
         return True
 
-    def _chain(self, G, views) -> None:  # noqa: N803
-        """G = [d_dq, d_dv, d_dtau_j] stacked, then the diagonal actuation chain rule (as ``_chain``)."""
+    def _chain(self, G) -> None:  # noqa: N803
+        """The diagonal PD actuation chain rule on G = [d_dq, d_dv, d_dtau_j] (as ``_chain`` per knot)."""
         nv, nu = self.nv, self.nu
         ndx = 2 * nv
-        np.stack(views[0], out=G[:, :, :nv])
-        np.stack(views[1], out=G[:, :, nv:ndx])
-        np.stack(views[2], out=G[:, :, ndx:])
-        if self._pd:
-            act = self._act
-            for i in range(3):
-                np.stack(self._views_act[i], out=act[i, :, 0])
-            dtau = G[:, :, ndx:]
-            tmp = self._tmp[:, : G.shape[1]]
-            na = nv - nu
-            np.multiply(dtau, act[0], out=tmp)
-            G[:, :, na:nv] += tmp
-            np.multiply(dtau, act[1], out=tmp)
-            G[:, :, nv + na : ndx] += tmp
-            dtau *= act[2]
+        act = self._act
+        dtau = G[:, :, ndx:]
+        tmp = self._tmp[:, : G.shape[1]]
+        na = nv - nu
+        np.multiply(dtau, act[0], out=tmp)
+        G[:, :, na:nv] += tmp
+        np.multiply(dtau, act[1], out=tmp)
+        G[:, :, nv + na : ndx] += tmp
+        dtau *= act[2]

@@ -400,3 +400,152 @@ def test_batched_problem_falls_back_when_the_costs_change(h12):
     problem._diff_valid = False
     problem.calc_diff()
     np.testing.assert_allclose(L, problem.L, rtol=0, atol=1e-12 * np.abs(L).max())
+
+
+def _calc_snapshot(problem):
+    """Everything ``calc`` leaves observable: totals, next states, gaps, per-knot and per-term costs."""
+    snap = {"cost": problem.cost, "costs": problem.costs.copy(), "xnexts": problem.xnexts.copy(), "fs": problem.fs.copy()}
+    datas = [*problem.running_datas, problem.terminal_data]
+    snap["knots"] = [
+        (d.cost, d.costs.cost, dict(d.costs.values), {n: (td.value, td.cost) for n, td in d.costs.terms.items()}, d.forces.copy())
+        for d in datas
+    ]
+    snap["oMf"] = [np.array([f.homogeneous for f in d.pin_data.oMf]) for d in datas]
+    snap["com"] = [(d.pin_data.com[0].copy(), d.pin_data.vcom[0].copy()) for d in datas]
+    return snap
+
+
+def _assert_same_calc(a, b, rtol=1e-14):
+    np.testing.assert_allclose(a["costs"], b["costs"], rtol=rtol, atol=0)
+    np.testing.assert_allclose(a["cost"], b["cost"], rtol=rtol, atol=0)
+    np.testing.assert_array_equal(a["xnexts"], b["xnexts"])
+    np.testing.assert_array_equal(a["fs"], b["fs"])
+    for ka, kb in zip(a["knots"], b["knots"], strict=True):
+        np.testing.assert_allclose(ka[:2], kb[:2], rtol=rtol, atol=0)
+        assert ka[2].keys() == kb[2].keys()
+        for n in ka[2]:
+            np.testing.assert_allclose(ka[2][n], kb[2][n], rtol=rtol, atol=0, err_msg=n)
+            np.testing.assert_allclose(ka[3][n], kb[3][n], rtol=rtol, atol=0, err_msg=n)
+        np.testing.assert_array_equal(ka[4], kb[4])
+    for oa, ob in zip(a["oMf"], b["oMf"], strict=True):
+        np.testing.assert_array_equal(oa, ob)
+    for ca, cb in zip(a["com"], b["com"], strict=True):
+        np.testing.assert_array_equal(ca[0], cb[0])
+        np.testing.assert_array_equal(ca[1], cb[1])
+
+
+def _calc_both(problem, xs, us):
+    problem.use_batch = True
+    problem.calc(xs, us)
+    batched = _calc_snapshot(problem)
+    problem.use_batch = False
+    problem.calc(xs, us)
+    per_knot = _calc_snapshot(problem)
+    problem.use_batch = True
+    return batched, per_knot
+
+
+@pytest.mark.parametrize("actuation", ["torque", "pd"])
+def test_batched_problem_calc_matches_the_per_knot_path(h12, actuation):
+    problem, xs, us = _batch_problem(h12, actuation)
+    assert problem._batch is not None
+    batched, per_knot = _calc_both(problem, xs, us)
+    _assert_same_calc(batched, per_knot)
+    # the knot's own calc gives the same numbers
+    m, d = problem.running_models[3], problem.running_datas[3]
+    m.calc(d, xs[3], us[3])
+    assert d.cost == pytest.approx(batched["costs"][3], rel=1e-14)
+    np.testing.assert_array_equal(d.xnext, batched["xnexts"][3])
+
+
+def test_calc_dynamics_then_calc_costs_is_calc(h12):
+    am = IntegratedActionModel.from_robot(h12, dt=0.015, actuation="pd")
+    problem, xs, us = _batch_problem(h12, "pd", T=2)
+    am = problem.running_models[0]
+    d1, d2 = am.create_data(), am.create_data()
+    am.calc(d1, xs[0], us[0])
+    am.calc(d2, xs[1], us[1])  # another point first: calc_dynamics must leave nothing stale
+    am.calc_dynamics(d2, xs[0], us[0])
+    np.testing.assert_array_equal(d2.xnext, d1.xnext)
+    assert am.calc_costs(d2, xs[0], us[0]) == d1.cost == d2.cost
+    # the costs see the full kinematics at x: constraintDynamics alone leaves data.v elsewhere
+    model, nq = h12.model, h12.model.nq
+    ref = model.createData()
+    pin.forwardKinematics(model, ref, xs[0][:nq], xs[0][nq:])
+    pin.centerOfMass(model, ref, xs[0][:nq], xs[0][nq:], False)
+    for a, b in zip(d2.pin_data.v, ref.v, strict=True):
+        np.testing.assert_allclose(a.vector, b.vector, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(d2.pin_data.vcom[0], ref.vcom[0], rtol=0, atol=1e-12)
+    tm, td = problem.terminal_model, problem.terminal_model.create_data()
+    tm.calc_dynamics(td, xs[1], None)  # terminal: no dynamics, the costs run the full kinematics
+    np.testing.assert_array_equal(td.xnext, xs[1])
+    ref = tm.create_data()
+    tm.calc(ref, xs[1], None)
+    assert tm.calc_costs(td, xs[1], None) == ref.cost
+
+
+def test_batched_calc_honours_term_edits(h12):
+    from wbc_avoid.costs import Norm, NormKind
+
+    problem, xs, us = _batch_problem(h12, "torque", T=4)
+    cb = problem._batch.cost_batch
+    _assert_same_calc(*_calc_both(problem, xs, us))
+    assert cb.prepare()
+    costs1 = problem.running_models[1].costs
+    costs1.set_weight("torso", 77.0)  # reweight: batched, with the new weight
+    b, k = _calc_both(problem, xs, us)
+    assert cb.prepare()
+    _assert_same_calc(b, k)
+    assert b["knots"][1][2]["torso"] == pytest.approx(77.0 * b["knots"][1][3]["torso"][0], rel=1e-15)
+    costs1["com"].weight = 3.0  # the setter too
+    b, k = _calc_both(problem, xs, us)
+    _assert_same_calc(b, k)
+    assert b["knots"][1][2]["com"] == pytest.approx(3.0 * b["knots"][1][3]["com"][0], rel=1e-15)
+    costs1.set_active("com", False)  # switched off: per-knot path, the term counts 0
+    b, k = _calc_both(problem, xs, us)
+    assert not cb.prepare()
+    _assert_same_calc(b, k)
+    assert b["knots"][1][2]["com"] == 0.0
+    costs1.set_active("com", True)
+    assert cb.prepare()
+    norm = problem.running_models[2].costs["state"].norm
+    norm_kind = norm.kind
+    norm.kind = NormKind.L2  # a norm changed in place (shared by every term of the problem)
+    norm.p = 1.0
+    try:
+        b, k = _calc_both(problem, xs, us)
+        assert not cb.prepare()
+        _assert_same_calc(b, k)
+    finally:
+        norm.kind = norm_kind
+    assert cb.prepare()
+    problem.running_models[0].costs["control"].norm = Norm(NormKind.L2, p=0.5)  # a new norm object
+    b, k = _calc_both(problem, xs, us)
+    assert not cb.prepare()
+    _assert_same_calc(b, k)
+    problem.running_models[0].costs["control"].norm = Norm(NormKind.QUADRATIC)
+    assert cb.prepare()
+    _assert_same_calc(*_calc_both(problem, xs, us))
+    removed = problem.running_models[3].costs.remove("torso")  # removed: per-knot path
+    b, k = _calc_both(problem, xs, us)
+    assert not cb.prepare()
+    _assert_same_calc(b, k)
+    problem.running_models[3].costs.add(removed)
+    assert cb.prepare()
+    _assert_same_calc(*_calc_both(problem, xs, us))
+
+
+def test_solver_with_and_without_the_batch(h12):
+    from wbc_avoid.solvers import SolverFDDP
+
+    problem, xs, us = _batch_problem(h12, "torque", T=6)
+    x0 = np.r_[h12.q_home, np.zeros(h12.nv)]
+    init_xs, init_us = np.tile(x0, (7, 1)), np.zeros((6, h12.nu))
+    sols = []
+    for use_batch in (True, False):
+        problem.use_batch = use_batch
+        sols.append(SolverFDDP(problem, th_stop=1e-9, stop_criterion="expected").solve(init_xs, init_us, max_iter=8))
+    a, b = sols
+    assert a.iterations == b.iterations
+    assert a.cost == pytest.approx(b.cost, rel=1e-12)
+    np.testing.assert_allclose(a.xs, b.xs, rtol=0, atol=1e-9)

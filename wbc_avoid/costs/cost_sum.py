@@ -42,6 +42,14 @@ from .residuals import (
 
 __all__ = ["CostSum", "CostSumData", "CostTerm", "CostTermData"]
 
+_edits = [0]
+"""Count of structural edits of any :class:`CostTerm` / :class:`CostSum` (name, residual, norm,
+weight, active, add, remove): a :class:`CostSumBatch` re-checks its plan only when it moved."""
+
+
+def _edited() -> None:
+    _edits[0] += 1
+
 
 class CostTerm:
     """One named term ``weight * norm(residual)``.
@@ -54,7 +62,7 @@ class CostTerm:
         active: whether the term counts.
     """
 
-    __slots__ = ("name", "residual", "norm", "_weight", "_active")
+    __slots__ = ("_name", "_residual", "_norm", "_weight", "_active")
 
     def __init__(self, name: str, residual: Residual, norm: Norm, weight: float, active: bool = True) -> None:
         if not isinstance(name, str) or not name:
@@ -71,6 +79,36 @@ class CostTerm:
         self.active = active
 
     @property
+    def name(self) -> str:
+        """Name of the term."""
+        return self._name
+
+    @name.setter
+    def name(self, value: str) -> None:
+        self._name = value
+        _edited()
+
+    @property
+    def residual(self) -> Residual:
+        """Residual model of the term."""
+        return self._residual
+
+    @residual.setter
+    def residual(self, value: Residual) -> None:
+        self._residual = value
+        _edited()
+
+    @property
+    def norm(self) -> Norm:
+        """Norm applied to the residual (its kind can also be changed in place)."""
+        return self._norm
+
+    @norm.setter
+    def norm(self, value: Norm) -> None:
+        self._norm = value
+        _edited()
+
+    @property
     def weight(self) -> float:
         """Weight of the term (≥ 0)."""
         return self._weight
@@ -84,6 +122,7 @@ class CostTerm:
         if not math.isfinite(value) or value < 0.0:
             raise CostConfigError(f"cost term {self.name!r}: weight must be finite and >= 0, got {value}")
         self._weight = value
+        _edited()
 
     @property
     def active(self) -> bool:
@@ -93,6 +132,7 @@ class CostTerm:
     @active.setter
     def active(self, value: bool) -> None:
         self._active = bool(value)
+        _edited()
 
     def __repr__(self) -> str:
         return f"CostTerm({self.name!r}, {self.residual!r}, {self.norm!r}, weight={self._weight}, active={self._active})"
@@ -372,12 +412,15 @@ class CostSum:
         if self.terminal and res.uses_u:
             raise CostConfigError(f"cost term {term.name!r}: its residual uses u, which a terminal cost does not have")
         self._terms[term.name] = term
+        _edited()
         return term
 
     def remove(self, name: str) -> CostTerm:
         """Remove a term by name and return it. Existing data stays usable."""
         self._get(name)
-        return self._terms.pop(name)
+        term = self._terms.pop(name)
+        _edited()
+        return term
 
     def set_active(self, name: str, active: bool = True) -> None:
         """Switch a term on or off (no reallocation)."""
@@ -583,6 +626,11 @@ class CostSumBatch:
     batched numpy calls: the same numbers as :meth:`CostSum.calc_diff` knot by knot, up to the
     rounding of the summation order.
 
+    The costs themselves (the ``calc`` half): after each term's residual ``calc`` per knot (the
+    residual datas' ``r`` are views of stacked arrays), :meth:`finish_calc` computes the quadratic
+    norms and weights of all knots at once and fills every cost data's ``cost``, ``values`` and the
+    terms' ``value``/``cost``, as :meth:`CostSum.calc` does.
+
     ``L`` is the problem's (T, n, n) homogeneous cost array (``L[k, 0, 1:1+ndx]`` is Lx, ...);
     the knots' cost datas must have their buffers bound to its views.
     """
@@ -632,6 +680,13 @@ class CostSumBatch:
                 off += nr
             else:  # control
                 self._gather.append((j, kd, 0, 0, R, None))
+        self._Rs = [R for _, _, _, _, R, _ in self._gather]  # noqa: N806
+        self._tdatas = [tuple(cd.terms[name] for name in self._names) for cd in cdatas]
+        self._V = np.zeros((T, nt))  # unweighted norm values
+        self._Cv = np.zeros((T, nt))  # weighted
+        self._tot = np.zeros(T)
+        self._norms: tuple = ()
+        self._stamp, self._ok = -1, False
         self._rv = np.zeros((T, nv))
         self._ru = np.zeros((T, nu))
         self._iv = np.arange(1 + nv, 1 + ndx)
@@ -666,22 +721,63 @@ class CostSumBatch:
         return tuple(names), tuple(kinds), tuple(rows)
 
     def prepare(self) -> bool:
-        """True when every knot still has the planned terms, all active and quadratic (weights gathered)."""
+        """True when every knot still has the planned terms, all active and quadratic (weights gathered).
+
+        The full check runs only after an edit of some term or sum (see :func:`_edited`); else
+        only the kinds of the (distinct) norms are checked, which can change in place.
+        """
+        if self._stamp == _edits[0]:
+            if self._ok:
+                for norm in self._norms:
+                    if norm.kind is not _QUADRATIC:
+                        return False
+            return self._ok
+        self._ok = ok = self._check()
+        self._stamp = _edits[0]
+        return ok
+
+    def _check(self) -> bool:
         W, names = self.W, self._names  # noqa: N806
         nt = len(names)
+        norms = {}
         for k, c in enumerate(self.costs):
             terms = c._terms
             if len(terms) != nt:
                 return False
             res_k, tdatas = self._residuals[k], self.cdatas[k].terms
             for j, t in enumerate(terms.values()):
-                if t.residual is not res_k[j] or not t._active or t.norm.kind is not _QUADRATIC:
+                norm = t._norm
+                if t._residual is not res_k[j] or not t._active or norm.kind is not _QUADRATIC:
                     return False
-                td = tdatas.get(t.name)
-                if td is None or td.residual is not t.residual:
+                td = tdatas.get(t._name)
+                if td is None or td.residual is not t._residual or td is not self._tdatas[k][j]:
                     return False
                 W[k, j] = t._weight
+                norms[id(norm)] = norm
+        self._norms = tuple(norms.values())
         return True
+
+    def finish_calc(self) -> list[float]:
+        """Costs of every knot after the residuals' calc at each knot (``prepare`` was True): the
+        knots' totals (returned), their cost datas' ``cost`` and ``values`` and the terms'
+        ``value`` (unweighted 0.5 |r|²) and ``cost``, as :meth:`CostSum.calc` knot by knot."""
+        V, C, tot, W = self._V, self._Cv, self._tot, self.W  # noqa: N806
+        for j, R in enumerate(self._Rs):  # noqa: N806
+            np.einsum("ij,ij->i", R, R, out=V[:, j])
+        V *= 0.5
+        np.multiply(W, V, out=C)
+        tot[:] = C[:, 0]
+        for j in range(1, C.shape[1]):  # the per-knot order of the sum
+            tot += C[:, j]
+        vl, cl, tl = V.tolist(), C.tolist(), tot.tolist()
+        for k, cd in enumerate(self.cdatas):
+            cd.cost = tl[k]
+            values = cd.values
+            for name, td, v, c in zip(self._names, self._tdatas[k], vl[k], cl[k], strict=True):
+                td.value = v
+                td.cost = c
+                values[name] = c
+        return tl
 
     def finish(self) -> None:
         """Lx, Lu, Lxx, Lxu, Luu of every knot into L (after the residuals' calc_diff at each knot)."""

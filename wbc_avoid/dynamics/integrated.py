@@ -45,6 +45,13 @@ Costs
 ``costs.calc`` the knot calls :func:`wbc_avoid.kinematics.update_kinematics` on
 a Pinocchio data of the robot model it owns (``data.pin_data``), before
 ``costs.calc_diff`` :func:`wbc_avoid.kinematics.update_kinematics_derivatives`.
+(Pinocchio's ``constraintDynamics`` leaves the joint placements at q but not the
+local joint velocities ``data.v`` at v, so the full forward kinematics runs again.)
+
+``calc`` is :meth:`IntegratedActionModel.calc_dynamics` (the step) followed by
+:meth:`IntegratedActionModel.calc_costs`; a problem whose knots form a
+:class:`_KnotBatch` rolls out the dynamics first and evaluates the costs of all
+knots at once (same numbers, up to the rounding of the norms' dot products).
 The contact forces of the knot and their derivatives are in ``data.forces``,
 ``data.dforces_dx``, ``data.dforces_du`` (for contact-force costs).
 
@@ -264,29 +271,45 @@ class IntegratedActionModel(ActionModel):
 
     # ------------------------------------------------------------------- calc
     def calc(self, data: IntegratedActionData, x: np.ndarray, u: np.ndarray | None = None) -> None:
-        state = self.state
-        nq = state.nq
-        q, v = x[:nq], x[nq:]
+        """Step and costs at (x, u): :meth:`calc_dynamics` then :meth:`calc_costs`."""
+        self.calc_dynamics(data, x, u)
+        self.calc_costs(data, x, u)
+
+    def calc_dynamics(self, data: IntegratedActionData, x: np.ndarray, u: np.ndarray | None = None) -> None:
+        """The step only: ``data.xnext``, ``data.a`` [m/s², rad/s²] and ``data.forces`` [N, N m] at (x, u).
+
+        ``u`` None (terminal knot): ``xnext = x``, no dynamics. ``data.cost`` is not touched:
+        :meth:`calc_costs` at the same (x, u) completes :meth:`calc` (a problem evaluates the
+        costs of all its knots after the rollout, see :class:`_KnotBatch`).
+        """
+        nq = self.state.nq
         data.has_forces = u is not None
         if u is None:
             data.xnext[:] = x
+            return
+        q, v = x[:nq], x[nq:]
+        if self._unit_dtau_du:  # TorqueActuation: tau = [0, u] (its base rows stay zero)
+            tau = data.actuation.tau
+            tau[6:] = u
         else:
-            if self._unit_dtau_du:  # TorqueActuation: tau = [0, u] (its base rows stay zero)
-                tau = data.actuation.tau
-                tau[6:] = u
-            else:
-                tau = self.actuation.calc(data.actuation, q, v, u, self.implicit_dt)
-            a = self.dynamics.calc(data.dynamics, q, v, tau)
-            vnext = data._xnext_v
-            np.multiply(a, self.dt, out=vnext)
-            vnext += v
-            np.multiply(vnext, self.dt, out=data._dt_vnext)
-            data._xnext_q[:] = pin.integrate(state.model, q, data._dt_vnext)
+            tau = self.actuation.calc(data.actuation, q, v, u, self.implicit_dt)
+        a = self.dynamics.calc(data.dynamics, q, v, tau)
+        vnext, dt = data._xnext_v, self.dt
+        np.multiply(a, dt, out=vnext)
+        vnext += v
+        np.multiply(vnext, dt, out=data._dt_vnext)
+        data._xnext_q[:] = pin.integrate(self.state.model, q, data._dt_vnext)
+
+    def calc_costs(self, data: IntegratedActionData, x: np.ndarray, u: np.ndarray | None = None) -> float:
+        """Kinematics and costs at (x, u) into ``data.cost`` (returned), after :meth:`calc_dynamics`
+        at the same point on this data (the costs may read its contact forces)."""
         if self.costs is None:
             data.cost = 0.0
-        else:
-            update_kinematics(state.model, data.pin_data, q, v)
-            data.cost = float(self.costs.calc(data.costs, x, u, data.pin_data))
+            return 0.0
+        nq = self.state.nq
+        update_kinematics(self.state.model, data.pin_data, x[:nq], x[nq:])
+        data.cost = c = float(self.costs.calc(data.costs, x, u, data.pin_data))
+        return c
 
     def calc_diff(self, data: IntegratedActionData, x: np.ndarray, u: np.ndarray | None = None) -> None:
         state = self.state
@@ -377,7 +400,8 @@ class IntegratedActionModel(ActionModel):
 
 
 class _KnotBatch:
-    """``calc_diff`` of T running :class:`IntegratedActionModel` knots at once.
+    """``calc_diff`` of T running :class:`IntegratedActionModel` knots at once, and their costs
+    after the dynamics (:meth:`calc_costs`, the cost half of ``calc``).
 
     The Pinocchio work stays per knot (dynamics derivatives, ``dIntegrate``, the kinematics
     derivatives and the residual Jacobians of the costs); the chain rules, the assembly of
@@ -391,11 +415,13 @@ class _KnotBatch:
     free-flyer + 1-dof joints model, the same number of contacts, :class:`TorqueActuation` or
     :class:`PDActuation`, costs a :class:`~wbc_avoid.costs.cost_sum.CostSumBatch` accepts, and
     datas bound to the problem's stacked arrays. :meth:`calc_diff` returns False (the caller then
-    uses the per-knot path) when the costs' structure changed.
+    uses the per-knot path) when the costs' structure changed, or a knot's ``costs`` was replaced;
+    :meth:`calc_costs` returns None then.
     """
 
     def __init__(self, models, datas, F, L, cost_batch) -> None:  # noqa: N803
         self.models, self.datas, self.F, self.L, self.cost_batch = models, datas, F, L, cost_batch
+        self._costs = [m.costs for m in models]  # the cost objects the batch was built on
         m0 = models[0]
         T, nv, nu, nc = len(models), m0.state.nv, m0.nu, m0.nc
         ndx = 2 * nv
@@ -447,10 +473,36 @@ class _KnotBatch:
             return None
         return cls(list(models), list(datas), F, L, cost_batch)
 
+    def _costs_current(self) -> bool:
+        """The knots still hold the cost objects the batch was built on."""
+        return all(m.costs is c for m, c in zip(self.models, self._costs, strict=True))
+
+    def calc_costs(self, xs: np.ndarray, us: np.ndarray) -> list[float] | None:
+        """Kinematics and costs of every knot at (xs[k], us[k]), after
+        :meth:`IntegratedActionModel.calc_dynamics` there: fills each data's ``cost`` and its cost
+        data's ``cost``, ``values`` and per-term ``value``/``cost`` (as
+        :meth:`IntegratedActionModel.calc_costs` knot by knot, up to the rounding of the norms'
+        dot products). Returns the knots' costs, or None (not done: use the per-knot path).
+        Only the knots' norms and weights are batched; kinematics and residuals stay per knot."""
+        cb = self.cost_batch
+        if not cb.prepare() or not self._costs_current():
+            return None
+        nq = self.nq
+        for k, (m, d, kterms) in enumerate(zip(self.models, self.datas, cb.knot_terms, strict=True)):
+            x, u = xs[k], us[k]
+            pd = d.pin_data
+            update_kinematics(m.state.model, pd, x[:nq], x[nq:])
+            for res, rd in kterms:
+                res.calc(rd, x, u, pd)
+        costs = cb.finish_calc()
+        for d, c in zip(self.datas, costs, strict=True):
+            d.cost = c
+        return costs
+
     def calc_diff(self, xs: np.ndarray, us: np.ndarray) -> bool:
         """Derivatives of every knot at (xs[k], us[k]) (``calc`` ran there); False: not done (use the per-knot path)."""
         cb = self.cost_batch
-        if not cb.prepare():
+        if not cb.prepare() or not self._costs_current():
             return False
         nq, nb, nv = self.nq, self.nb, self.nv
         jq, jv, dts = self._JQ, self._JV, self._dts

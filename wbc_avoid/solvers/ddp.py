@@ -495,6 +495,8 @@ class SolverFDDP:
         difference, integrate, subtract, add, matmul = pin.difference, pin.integrate, np.subtract, np.add, np.matmul
         cost = 0.0
         views = self._rollout_views()
+        # With a problem batch the rollout runs only the dynamics; the costs of all knots follow at once.
+        batched = p._batch is not None and p.use_batch
         for t, (m, d, (sq, sv, xq, xv, xn, xnq, xnv, fq, fv)) in enumerate(zip(p.running_models, p.running_datas, views, strict=True)):
             dza_q[:] = difference(model, sq, xq)
             subtract(xv, sv, out=dza_v)
@@ -503,8 +505,11 @@ class SolverFDDP:
             u += us[t]
             if box and bounded[t]:
                 np.clip(u, lb[t], ub[t], out=u)
-            m.calc(d, xt[t], u)
-            cost += d.cost
+            if batched:
+                m.calc_dynamics(d, xt[t], u)
+            else:
+                m.calc(d, xt[t], u)
+                cost += d.cost
             xnext = d.xnext
             if contract:
                 nq = xnq.shape[0]
@@ -512,6 +517,8 @@ class SolverFDDP:
                 add(xnext[nq:], fv, out=xnv)
             else:
                 xn[:] = xnext
+        if batched:
+            cost = p._calc_running_costs(xt, ut)
         p.terminal_model.calc(p.terminal_data, xt[T], None)
         cost += p.terminal_data.cost
         if not (np.isfinite(cost) and np.all(np.isfinite(xt)) and np.all(np.isfinite(ut))):

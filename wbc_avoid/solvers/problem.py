@@ -32,6 +32,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import pinocchio as pin
 
 from ..errors import InvalidInputError
 from ..state import StateMultibody, StateVector
@@ -180,28 +181,48 @@ class ShootingProblem:
         """
         self._set_trajectory(xs, us)
         xs, us = self.xs, self.us
-        for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True)):
-            m.calc(d, xs[k], us[k])
+        if self._batch is not None and self.use_batch:
+            for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True)):
+                m.calc_dynamics(d, xs[k], us[k])
+            self._calc_running_costs(xs, us)
+        else:
+            for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True)):
+                m.calc(d, xs[k], us[k])
         self.terminal_model.calc(self.terminal_data, xs[self.T], None)
         return self._gather()
+
+    def _calc_running_costs(self, xs: np.ndarray, us: np.ndarray) -> float:
+        """Costs of the running knots at (xs[k], us[k]) after their ``calc_dynamics`` there (the
+        problem has a batch): batched, else knot by knot. Returns their sum, in knot order."""
+        costs = self._batch.calc_costs(xs, us)
+        if costs is None:
+            costs = [m.calc_costs(d, xs[k], us[k]) for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True))]
+        total = 0.0
+        for c in costs:
+            total += c
+        return total
 
     def _gather(self) -> float:
         """Collect costs, next states and gaps from the datas (after calc at xs, us)."""
         T, xs = self.T, self.xs
-        for k, d in enumerate(self.running_datas):
-            self.costs[k] = d.cost
-            self.xnexts[k] = d.xnext
+        datas = self.running_datas
+        self.costs[:T] = [d.cost for d in datas]
         self.costs[T] = self.terminal_data.cost
+        xn = self.xnexts
+        for k, d in enumerate(datas):
+            xn[k] = d.xnext
         if self._vector_state:
             np.subtract(self._x0, xs[0], out=self.fs[0])
             np.subtract(self.xnexts, xs[1:], out=self.fs[1:])
         else:
             st = self.state
-            if type(st) is StateMultibody:  # diff writes into the rows of fs
-                fs, xn = self.fs, self.xnexts
+            if type(st) is StateMultibody:  # StateMultibody.diff, the velocity rows at once
+                fs, model, nq, nv, difference = self.fs, st.model, st.nq, st.nv, pin.difference
                 st.diff(xs[0], self._x0, out=fs[0])
+                fq, xq, xnq = fs[1:, :nv], xs[1:, :nq], xn[:, :nq]
                 for k in range(T):
-                    st.diff(xs[k + 1], xn[k], out=fs[k + 1])
+                    fq[k] = difference(model, xq[k], xnq[k])
+                np.subtract(xn[:, nq:], xs[1:, nq:], out=fs[1:, nv:])
             else:
                 self.fs[0] = st.diff(xs[0], self._x0)
                 for k in range(T):

@@ -133,3 +133,78 @@ def test_bad_parameters(h12):
         res.set_param("ref", np.zeros(2))
     with pytest.raises(CostConfigError, match="unique"):
         SymbolicResidual("dup", all_features(h12)[:1] * 2, lambda phi, p, u: phi["p"], None, 54, 21)
+
+
+# ------------------------------------------------------------------ fused FeatureGroup path
+def _library(h12, fuse):
+    from wbc_avoid.costs import symbolic
+    from wbc_avoid.costs.avoidance import AvoidanceConfig, avoidance_terms
+    from wbc_avoid.costs.standing import standing_terms
+
+    old = symbolic.FUSE_GROUPS
+    symbolic.FUSE_GROUPS = fuse
+    try:
+        ndx, nu = 2 * h12.nv, h12.nu
+        return standing_terms(h12, ndx, nu) + avoidance_terms(h12, AvoidanceConfig(sensors="cps"), ndx, nu)
+    finally:
+        symbolic.FUSE_GROUPS = old
+
+
+def test_fused_group_path_equals_per_residual_path(h12):
+    """Standing + CPS terms, obstacle in range: fused r, Rx (and the lazily filled J, Phi) = per-residual ones."""
+    from wbc_avoid.costs.avoidance import set_obstacle
+
+    fused, plain = _library(h12, True), _library(h12, False)
+    assert any(t.residual._fusable for t in fused) and not any(t.residual._fusable for t in plain)
+    rng = np.random.default_rng(5)
+    u = np.array(h12.u_home)
+    site = int(h12.cps_frame_ids[len(h12.cps_frame_ids) // 2])
+    for _ in range(3):
+        q = h12.q_home.copy()
+        q[7:] += rng.uniform(-0.1, 0.1, h12.nu)
+        v = rng.normal(scale=0.3, size=h12.nv)
+        x = np.r_[q, v]
+        pds = [kinematics_at(h12, q, v) for _ in range(2)]
+        p_obs = pds[0].oMf[site].translation + np.array([0.22, 0.03, 0.0]) + rng.normal(scale=0.01, size=3)
+        for terms in (fused, plain):
+            set_obstacle(terms, p_obs)
+        datas = [[t.residual.create_data() for t in terms] for terms in (fused, plain)]
+        for terms, ds, pd in zip((fused, plain), datas, pds, strict=True):
+            for t, d in zip(terms, ds, strict=True):
+                t.residual.calc(d, x, u, pd)
+            for t, d in zip(terms, ds, strict=True):
+                t.residual.calc_diff(d, x, u, pd)
+        active = 0
+        for t, a, b in zip(fused, *datas, strict=True):
+            scale = max(1.0, np.abs(b.Rx).max())
+            np.testing.assert_allclose(a.r, b.r, rtol=0, atol=1e-12, err_msg=t.name)
+            np.testing.assert_allclose(a.Rx, b.Rx, rtol=0, atol=1e-12 * scale, err_msg=t.name)
+            np.testing.assert_allclose(a.J, b.J, rtol=0, atol=1e-12 * max(1.0, np.abs(b.J).max(initial=0.0)), err_msg=t.name)
+            np.testing.assert_array_equal(a.Phi, b.Phi)
+            active += t.name.startswith("cps") and np.abs(b.r).max() > 0
+        assert active == 2  # the obstacle is in range
+
+
+def test_fused_group_follows_parameters_and_obstacle_at_the_same_point(h12):
+    """set_param / set_obstacle between two evaluations at the same x recompute the fused results."""
+    from wbc_avoid.costs.avoidance import set_obstacle
+
+    terms = _library(h12, True)
+    by = {t.name: t for t in terms}
+    q, v = h12.q_home.copy(), np.zeros(h12.nv)
+    x, pd, u = np.r_[q, v], kinematics_at(h12, q, v), np.array(h12.u_home)
+    height = by["height"].residual
+    d = height.create_data()
+    height.calc(d, x, u, pd)
+    r0 = d.r.copy()
+    height.set_param("h_goal", height.get_param("h_goal") + 0.1)
+    height.calc(d, x, u, pd)
+    np.testing.assert_allclose(d.r, r0 - 0.1, atol=1e-12)
+    prox = by["cps_proximity"].residual
+    dp = prox.create_data()
+    prox.calc(dp, x, u, pd)
+    assert np.all(dp.r == 0.0)  # obstacle far away
+    site = int(h12.cps_frame_ids[0])
+    set_obstacle(terms, pd.oMf[site].translation + np.array([0.2, 0.0, 0.0]))
+    prox.calc(dp, x, u, pd)
+    assert np.abs(dp.r).max() > 0.0

@@ -199,8 +199,10 @@ class ObstacleResidual(SymbolicResidual):
     Its features must not depend on the velocity (true of the skin features and the CoM).
     """
 
-    def __init__(self, name, features, expression, params, ndx, nu, *, compile: bool = False, group=None, cache_key=None) -> None:
-        super().__init__(name, features, expression, params, ndx, nu, compile=compile, group=group, cache_key=cache_key)
+    def __init__(
+        self, name, features, expression, params, ndx, nu, *, compile: bool = False, group=None, cache_key=None, fuse: bool | None = None
+    ) -> None:
+        super().__init__(name, features, expression, params, ndx, nu, compile=compile, group=group, cache_key=cache_key, fuse=fuse)
         if any(f.uses_v for f in self.features):
             raise CostConfigError(f"{name}: ObstacleResidual features must not depend on the velocity")
         self._nv = self.features[0].nv
@@ -212,6 +214,8 @@ class ObstacleResidual(SymbolicResidual):
                 f.set_obstacle(p_obs)
         if "p_obs" in self._param_slices:
             self.set_param("p_obs", p_obs)
+        if self.group is not None:
+            self.group.invalidate()  # the features' values changed
 
     def calc_diff(self, rdata, x, u, pin_data) -> None:
         """As :meth:`SymbolicResidual.calc_diff`, multiplying only the Jacobian rows the features wrote.
@@ -219,8 +223,12 @@ class ObstacleResidual(SymbolicResidual):
         Skin features leave the rows of sensors far from the obstacle zero
         (:meth:`ObstacleFeature.active_rows`), and none of these features
         depends on v: ``Rx[:, :nv] = J[:, rows] Phi[rows, :nv]`` is the same
-        product as ``J Phi`` at a fraction of the cost.
+        product as ``J Phi`` at a fraction of the cost. The fused path does the same
+        product for all members of the group at once.
         """
+        if self._fusable:
+            self._calc_diff_fused(rdata, x, u, pin_data)
+            return
         rows = []
         gd = self._jacobians(rdata, x, pin_data)
         for k, (f, s) in enumerate(zip(self.features, self._feature_slices, strict=True)):
@@ -232,7 +240,7 @@ class ObstacleResidual(SymbolicResidual):
         idx = np.concatenate(rows)
         nv = self._nv
         # row gathers of the C-ordered J^T and Phi (a column gather of the transposed view is slower)
-        np.matmul(rdata._Jt[idx].T, rdata.Phi[idx, :nv], out=rdata.Rx[:, :nv])
+        np.matmul(rdata._Jt[idx].T, rdata._Phi[idx, :nv], out=rdata.Rx[:, :nv])
 
 
 def set_obstacle(terms: Iterable[CostTerm], p_obs: np.ndarray) -> None:

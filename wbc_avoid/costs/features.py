@@ -178,12 +178,13 @@ class JointPositions(Feature):
 
     def __init__(self, name: str, model: pin.Model) -> None:
         super().__init__(name, model.nq - 7, model)
+        self._eye = np.eye(self.size)
 
     def value(self, pin_data, x, out):
         out[:] = x[7 : self.nq]
 
     def jacobian(self, pin_data, x, out):
-        out[:, 6 : self.nv] = np.eye(self.size)
+        out[:, 6 : self.nv] = self._eye
 
 
 class JointVelocities(Feature):
@@ -193,12 +194,13 @@ class JointVelocities(Feature):
 
     def __init__(self, name: str, model: pin.Model) -> None:
         super().__init__(name, model.nv - 6, model)
+        self._eye = np.eye(self.size)
 
     def value(self, pin_data, x, out):
         out[:] = x[self.nq + 6 :]
 
     def jacobian(self, pin_data, x, out):
-        out[:, self.nv + 6 :] = np.eye(self.size)
+        out[:, self.nv + 6 :] = self._eye
 
 
 KNOT_ATTR = "_wbc_knot"
@@ -278,16 +280,22 @@ class ContactForces(Feature):
 class FeatureGroupData:
     """Stacked values and Jacobians of a :class:`FeatureGroup` at one point, stored on the Pinocchio data."""
 
-    __slots__ = ("x", "phi", "Phi", "Phi_u", "has_value", "has_jacobian", "active")
+    __slots__ = ("x", "stamp", "phi", "Phi", "Phi_u", "has_value", "has_jacobian", "active", "fused", "fused_r", "fused_rx")
 
     def __init__(self, group: FeatureGroup, nx: int) -> None:
         self.x = b""  # bytes of the state (and, for a group using u, the control) the buffers hold (b"": none)
+        self.stamp = -1  # the group's stamp the buffers were computed at (see FeatureGroup.invalidate)
         self.phi = np.zeros(group.nphi)
         self.Phi = np.zeros((group.nphi, 2 * group.nv))
         self.Phi_u: np.ndarray | None = None  # d phi / du (nphi x nu) of a group using u, allocated at first use
         self.has_value = False
         self.has_jacobian = False
         self.active: list[np.ndarray | None] = [None] * len(group.features)  # rows a gated feature wrote (None: all)
+        # Fused evaluation of the group's symbolic residuals (wbc_avoid.costs.symbolic): its buffers
+        # (None until first used) and whether they hold r / Rx at this point.
+        self.fused = None
+        self.fused_r = False
+        self.fused_rx = False
 
 
 class FeatureGroup:
@@ -323,6 +331,14 @@ class FeatureGroup:
         self.nphi = offset
         self.index = {id(f): k for k, f in enumerate(self.features)}
         self.uses_u = any(f.uses_u for f in self.features)
+        self.uses_v = any(f.uses_v for f in self.features)
+        self.members: list = []  # symbolic residuals over this group (they register themselves)
+        self.fused = None  # their fused evaluator (wbc_avoid.costs.symbolic), built at first use
+        self.stamp = 0
+
+    def invalidate(self) -> None:
+        """Mark every buffer of this group stale (a feature's model parameter, e.g. the obstacle, or a residual parameter changed)."""
+        self.stamp += 1
 
     def __contains__(self, feature: Feature) -> bool:
         return id(feature) in self.index
@@ -343,9 +359,10 @@ class FeatureGroup:
         key = np.ascontiguousarray(x, dtype=float).tobytes()  # exact equality, ~10x cheaper than array_equal
         if self.uses_u:
             key += b"u" if u is None else b"u" + np.ascontiguousarray(u, dtype=float).tobytes()
-        if gd.x != key:
+        if gd.x != key or gd.stamp != self.stamp:
             gd.x = key
-            gd.has_value = gd.has_jacobian = False
+            gd.stamp = self.stamp
+            gd.has_value = gd.has_jacobian = gd.fused_r = gd.fused_rx = False
         return gd
 
     def values(self, pin_data: pin.Data, x: np.ndarray, u: np.ndarray | None = None) -> FeatureGroupData:

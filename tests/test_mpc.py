@@ -9,7 +9,7 @@ import pytest
 from wbc_avoid import InvalidInputError
 from wbc_avoid.evaluation import action_magnitude
 from wbc_avoid.launcher import GRAVITY, Trajectory
-from wbc_avoid.mpc import AvoidMPC, BallisticObstacle
+from wbc_avoid.mpc import AvoidMPC, BallisticObstacle, knot_durations, skin_reach
 from wbc_avoid.sim import EpisodeConfig, Observation, run_episode
 
 
@@ -71,9 +71,13 @@ def test_bad_input(h12):
     with pytest.raises(InvalidInputError, match="horizon"):
         AvoidMPC(h12, horizon=0.0)
     with pytest.raises(InvalidInputError, match="feedback_gain"):
-        AvoidMPC(h12, horizon=0.045, feedback_gain=2.0)
+        AvoidMPC(h12, horizon=0.045, n_knots=None, feedback_gain=2.0)
     with pytest.raises(InvalidInputError, match="contact_weight"):
-        AvoidMPC(h12, horizon=0.045, contact_weight=-1.0)
+        AvoidMPC(h12, horizon=0.045, n_knots=None, contact_weight=-1.0)
+    with pytest.raises(InvalidInputError, match="exceed the horizon"):
+        AvoidMPC(h12, horizon=0.1, n_knots=16)
+    with pytest.raises(InvalidInputError, match="avoidance_margin"):
+        AvoidMPC(h12, horizon=0.045, n_knots=None, avoidance_margin=-1.0)
 
 
 def test_never_emits_nan(h12, mpc):
@@ -94,7 +98,7 @@ def test_effort_term(h12):
     from wbc_avoid.mpc import _effort_residual
     from wbc_avoid.state import StateMultibody
 
-    mpc = AvoidMPC(h12, horizon=0.045, effort_weight=10.0, contact_weight=0.0)
+    mpc = AvoidMPC(h12, horizon=0.045, n_knots=None, effort_weight=10.0, contact_weight=0.0)
     assert "effort" in mpc.running[0].costs and "effort" not in mpc.terminal.costs
     model = mpc.running[0]
     res = _effort_residual(h12, model, 2 * h12.nv, h12.nu)
@@ -119,4 +123,75 @@ def test_effort_term(h12):
     np.testing.assert_allclose(data.Rx, fd_x, atol=1e-6)
     np.testing.assert_allclose(data.Ru, fd_u, atol=1e-6)
     with pytest.raises(InvalidInputError, match="effort_weight"):
-        AvoidMPC(h12, horizon=0.045, effort_weight=-1.0)
+        AvoidMPC(h12, horizon=0.045, n_knots=None, effort_weight=-1.0)
+
+
+def test_knot_durations():
+    d = knot_durations(1.0, 0.015, 16)
+    assert d.shape == (16,) and d.sum() == pytest.approx(1.0, abs=1e-12)
+    assert d[0] == pytest.approx(0.015, rel=1e-9)
+    ratios = d[1:] / d[:-1]
+    np.testing.assert_allclose(ratios, ratios[0], rtol=1e-9)  # geometric
+    assert ratios[0] > 1.0
+    np.testing.assert_allclose(knot_durations(1.0, 0.015), np.full(66, 0.015))  # the paper's 66 knots
+    np.testing.assert_allclose(knot_durations(0.3, 0.1, 3), [0.1, 0.1, 0.1])
+    for bad in (0, -2, 2.5):
+        with pytest.raises(InvalidInputError, match="n_knots"):
+            knot_durations(1.0, 0.015, bad)
+
+
+def test_skin_reach_bounds_random_configurations(h12):
+    """The reach bound holds at random configurations (every skin site within it of the base origin)."""
+    reach = skin_reach(h12)
+    rng = np.random.default_rng(7)
+    data = h12.model.createData()
+    frames = [int(f) for f in list(h12.cps_frame_ids) + list(h12.tof_frame_ids)]
+    worst = 0.0
+    for _ in range(50):
+        q = pin.randomConfiguration(h12.model)
+        q[:3] = rng.normal(size=3)
+        pin.framesForwardKinematics(h12.model, data, q)
+        worst = max(worst, max(np.linalg.norm(data.oMf[f].translation - q[:3]) for f in frames))
+    assert worst <= reach
+    assert reach < 1.5  # a tight bound: the H12's arm reach from the pelvis is about 1 m
+
+
+def test_warm_start_resamples_the_plan(h12):
+    mpc = AvoidMPC(h12, horizon=0.15, n_knots=None, dt=0.015)
+    rng = np.random.default_rng(3)
+    T = mpc.T
+    xs = np.tile(np.r_[h12.q_home, np.zeros(h12.nv)], (T + 1, 1))
+    xs[:, mpc.robot.nq :] = rng.normal(size=(T + 1, h12.nv))
+    us = rng.normal(size=(T, h12.nu))
+    mpc._plan = (xs, us, np.zeros((T, h12.nu, 2 * h12.nv)), None, None)
+    x0, u0 = mpc._warm_start(0.0)
+    np.testing.assert_allclose(x0, xs, atol=1e-12)
+    np.testing.assert_allclose(u0, us)
+    x1, u1 = mpc._warm_start(2 * 0.015)  # two knots later: the shift, the tail held
+    np.testing.assert_allclose(u1[:-2], us[2:])
+    np.testing.assert_allclose(u1[-2:], np.tile(us[-1], (2, 1)))
+    np.testing.assert_allclose(x1[:-2], xs[2:], atol=1e-12)
+    xh, _ = mpc._warm_start(0.5 * 0.015)  # half a knot: the midpoint of the velocities
+    np.testing.assert_allclose(xh[0, h12.nq :], 0.5 * (xs[0, h12.nq :] + xs[1, h12.nq :]))
+
+
+def test_avoidance_selection_is_exact(h12):
+    """Switching the avoidance terms off where the obstacle cannot be in range changes no cost or derivative."""
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25)
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([1.8, 0.1, 1.2]), np.array([-5.0, 0.0, 1.0]))
+    mpc.reset(obs)
+    mpc.act(obs)  # plans: the selection is made for this obstacle
+    p = mpc.problem
+    on = [c.terms[names[0]].active for c, names in zip(mpc._costs, mpc._avoid_names, strict=True)]
+    assert 0 < sum(on) < len(on)  # some knots near, some far
+    p.calc()
+    p.calc_diff()
+    costs, L = p.costs.copy(), p.L.copy()
+    for c, names in zip(mpc._costs, mpc._avoid_names, strict=True):
+        for name in names:
+            c.set_active(name, True)
+    p._invalidate()
+    p.calc()
+    p.calc_diff()
+    np.testing.assert_allclose(p.costs, costs, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(p.L, L, rtol=0, atol=1e-9)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+import pinocchio as pin
 
 from .costs import CostSum, CostTerm, Norm, NormKind
 from .costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle
@@ -85,6 +86,61 @@ class MPCStats:
 SENSOR_SETS = ("cps", "tof", "cps+tof", "cps_unnormalized")
 
 
+def knot_durations(horizon: float, dt: float, n_knots: int | None = None) -> np.ndarray:
+    """Durations [s] of the knots of a horizon.
+
+    ``n_knots`` None: ``floor(horizon / dt)`` knots of ``dt`` (the paper's uniform grid: 66 knots
+    of 0.015 s for 1 s).
+    Otherwise ``n_knots`` knots whose durations start at ``dt`` and grow geometrically,
+    ``dt g^k``, with g >= 1 chosen so that they sum to ``horizon``: fine where the plan is
+    applied and where a dodge happens, coarse at the far end.
+    """
+    if n_knots is None:
+        T = int(np.floor(horizon / dt + 1e-9))  # noqa: N806
+        if T < 1:
+            raise InvalidInputError(f"horizon {horizon} s is shorter than one knot of {dt} s")
+        return np.full(T, float(dt))
+    n = int(n_knots)
+    if n != n_knots or n < 1:
+        raise InvalidInputError(f"n_knots must be a positive integer, got {n_knots!r}")
+    if n * dt > horizon * (1.0 + 1e-9):
+        raise InvalidInputError(f"{n} knots of at least dt = {dt} s exceed the horizon of {horizon} s")
+    if abs(n * dt - horizon) <= 1e-9 * horizon or n == 1:
+        return np.full(n, horizon / n)
+    k = np.arange(n)
+    lo, hi = 1.0, 2.0
+    while dt * np.sum(hi**k) < horizon:
+        hi *= 2.0
+    for _ in range(200):  # bisection on the growth factor (the sum is increasing in g)
+        mid = 0.5 * (lo + hi)
+        if dt * np.sum(mid**k) < horizon:
+            lo = mid
+        else:
+            hi = mid
+    d = dt * (0.5 * (lo + hi)) ** k
+    return d * (horizon / d.sum())  # exact total
+
+
+def skin_reach(robot: Robot) -> float:
+    """Upper bound [m] of the distance from the floating base origin to any skin site, in any configuration.
+
+    Sum of the lengths of the joint placements along each site's chain plus the site's offset:
+    the triangle inequality bounds every reachable position.
+    """
+    model = robot.model
+    frames = list(robot.cps_frame_ids) + list(robot.tof_frame_ids)
+    best = 0.0
+    for f in frames:
+        frame = model.frames[int(f)]
+        length = float(np.linalg.norm(frame.placement.translation))
+        j = frame.parentJoint
+        while j > 1:  # joint 1 is the free flyer: its placement is the base origin
+            length += float(np.linalg.norm(model.jointPlacements[j].translation))
+            j = int(model.parents[j])
+        best = max(best, length)
+    return best
+
+
 def _effort_residual(robot: Robot, model: IntegratedActionModel, ndx: int, nu: int) -> SymbolicResidual:
     """PD torque over the effort limit, (Kp (u - q_j) - Kd v_j) / tau_max, per actuated joint."""
     act = model.actuation
@@ -104,8 +160,11 @@ class AvoidMPC:
         robot: the robot (:func:`wbc_avoid.load_h12`).
         sensors: "cps", "tof", "cps+tof" or "cps_unnormalized".
         sensing_range: r_max [m] of the avoidance costs.
-        horizon: [s]; knots = round(horizon / dt).
-        dt: knot duration [s].
+        horizon: [s].
+        dt: duration of the first knot [s] (of every knot with ``n_knots=None``).
+        n_knots: number of knots; their durations start at ``dt`` and grow geometrically to
+            fill the horizon (:func:`knot_durations`). None: ``floor(horizon / dt)`` knots of
+            ``dt`` (the paper's grid; 66 knots for 1 s, ~5x the work per replan).
         replan_rate: [Hz]; between replans u_ff + K dx is applied.
         max_iter: solver iterations per replan.
         time_budget: wall-clock seconds per replan (None: no budget).
@@ -120,6 +179,12 @@ class AvoidMPC:
             the paper (0 gives the paper's cost): it keeps the planned foot wrenches inside what
             the floor can deliver (no pulling, friction, centre of pressure in the sole).
         warmup_iter: solver iterations of the first plan of an episode (cold start).
+        avoidance_margin: avoidance terms are evaluated only at the knots where the predicted
+            obstacle is within ``skin_reach + sensing_range + radius + avoidance_margin`` [m] of
+            the base position of the warm start; elsewhere every sensor is out of range, so the
+            terms are exactly zero and are switched off (no evaluation). The margin covers the
+            base motion of one replan. None: always evaluate.
+        reg_init: initial Levenberg–Marquardt regularisation of the solver at each replan.
         feedback_gain: scale of the Riccati feedback applied between replans,
             ``u = u_ff + feedback_gain K (x ⊖ x_plan)``. Default 0: in closed loop with MuJoCo the
             full feedback (1.0) made the targets jitter (action magnitude ~0.3 per step) and the
@@ -133,6 +198,7 @@ class AvoidMPC:
         sensing_range: float = 0.25,
         horizon: float = 1.0,
         dt: float = 0.015,
+        n_knots: int | None = 24,
         replan_rate: float = 50.0,
         max_iter: int = 1,
         time_budget: float | None = None,
@@ -142,8 +208,11 @@ class AvoidMPC:
         smooth: bool = False,
         effort_weight: float = 10.0,
         contact_weight: float = 100.0,
+        contact_smoothing: float = 0.01,
         warmup_iter: int = 10,
         feedback_gain: float = 0.0,
+        avoidance_margin: float | None = 0.3,
+        reg_init: float = 0.0,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -156,9 +225,12 @@ class AvoidMPC:
             raise InvalidInputError(f"max_iter must be >= 1, got {max_iter}")
         self.robot = robot
         self.sensors, self.sensing_range = sensors, float(sensing_range)
-        self.dt, self.T = float(dt), int(round(horizon / dt))
-        if self.T < 1:
-            raise InvalidInputError(f"horizon {horizon} s is shorter than one knot of {dt} s")
+        self.dt, self.horizon = float(dt), float(horizon)
+        self.knot_dts = knot_durations(self.horizon, self.dt, n_knots)
+        self.T = len(self.knot_dts)
+        if avoidance_margin is not None and not (np.isfinite(avoidance_margin) and avoidance_margin >= 0):
+            raise InvalidInputError(f"avoidance_margin must be >= 0 m or None, got {avoidance_margin}")
+        self.avoidance_margin = avoidance_margin
         self.replan_period = 1.0 / replan_rate
         self.max_iter, self.time_budget = int(max_iter), time_budget
         self.obstacle_model = obstacle_model or BallisticObstacle()
@@ -170,20 +242,26 @@ class AvoidMPC:
         if contact_weight < 0 or not np.isfinite(contact_weight):
             raise InvalidInputError(f"contact_weight must be >= 0, got {contact_weight}")
         self.contact_weight = float(contact_weight)
+        if not (np.isfinite(contact_smoothing) and contact_smoothing > 0):
+            raise InvalidInputError(f"contact_smoothing must be > 0, got {contact_smoothing}")
+        self.contact_smoothing = float(contact_smoothing)
         self.warmup_iter = int(warmup_iter)
         if not (np.isfinite(feedback_gain) and 0.0 <= feedback_gain <= 1.0):
             raise InvalidInputError(f"feedback_gain must be in [0, 1], got {feedback_gain}")
         self.feedback_gain = float(feedback_gain)
 
-        knots = [self._knot(terminal=False) for _ in range(self.T)] + [self._knot(terminal=True)]
+        knots = [self._knot(terminal=False, dt=h) for h in self.knot_dts] + [self._knot(terminal=True, dt=self.knot_dts[-1])]
         self.running = [model for model, _ in knots[:-1]]
         self.terminal = knots[-1][0]
         self.avoidance = [terms for _, terms in knots]  # per knot, for the obstacle prediction
         x0 = np.r_[robot.q_home, np.zeros(robot.nv)]
         self.problem = ShootingProblem(x0, self.running, self.terminal)
-        self.solver = (SolverBoxFDDP if bounded else SolverFDDP)(self.problem)
+        self.solver = (SolverBoxFDDP if bounded else SolverFDDP)(self.problem, reg_init=reg_init)
         self.state = self.terminal.state
-        self.knot_times = np.arange(self.T + 1) * self.dt
+        self.knot_times = np.r_[0.0, np.cumsum(self.knot_dts)]
+        self._avoid_names = [[t.name for t in terms] for terms in self.avoidance]
+        self._costs = [m.costs for m in self.running] + [self.terminal.costs]
+        self._reach = skin_reach(robot) + self.sensing_range + self.config_radius
         self.u_home = np.array(robot.u_home)
         act = self.running[0].actuation
         self._kp, self._kd, self._effort = np.array(act.kp), np.array(act.kd), np.array(robot.effort_limit)
@@ -196,8 +274,11 @@ class AvoidMPC:
         self._next_replan = 0.0
 
     # ------------------------------------------------------------------ building
-    def _knot(self, terminal: bool) -> tuple[IntegratedActionModel, list]:
-        model = IntegratedActionModel.from_robot(self.robot, dt=self.dt, actuation="pd")
+    config_radius = 0.15
+    """Obstacle radius [m] the avoidance terms assume (the paper's 30 cm sphere)."""
+
+    def _knot(self, terminal: bool, dt: float) -> tuple[IntegratedActionModel, list]:
+        model = IntegratedActionModel.from_robot(self.robot, dt=dt, actuation="pd")
         ndx, nu = model.state.ndx, model.nu
         costs = CostSum(model.state, nu, terminal=terminal)
         for term in standing_terms(self.robot, ndx, nu, weights=self.weights):
@@ -207,11 +288,18 @@ class AvoidMPC:
         if self.effort_weight > 0 and not terminal:
             costs.add(CostTerm("effort", _effort_residual(self.robot, model, ndx, nu), Norm(NormKind.QUADRATIC), self.effort_weight))
         if self.contact_weight > 0 and not terminal:
-            for term in contact_terms(self.robot, ndx, nu, weight=self.contact_weight):
+            for term in contact_terms(self.robot, ndx, nu, weight=self.contact_weight, p=self.contact_smoothing):
                 costs.add(term)
-        avoid = avoidance_terms(self.robot, self.config, ndx, nu)
+        avoid = avoidance_terms(self.robot, self.config, ndx, nu, obstacle_radius=self.config_radius)
         for term in avoid:
             costs.add(term)
+        if not terminal:
+            # Running costs are a Riemann sum over the horizon: a knot of duration dt_k counts
+            # dt_k / dt times a knot of dt (1 on the paper's uniform grid), so coarse far knots
+            # keep their share of the future.
+            scale = dt / self.dt
+            for name, term in costs.terms.items():
+                costs.set_weight(name, term.weight * scale)
         model.costs = costs
         return model, avoid
 
@@ -237,17 +325,51 @@ class AvoidMPC:
             self._next_replan += self.replan_period
         return self._control(observation.time, x)
 
+    def _warm_start(self, elapsed: float) -> tuple[np.ndarray, np.ndarray]:
+        """The last plan resampled at the new knot times (``elapsed`` [s] after it was made).
+
+        Controls: the plan's control in effect at each new knot time (zero-order hold, as the
+        model applies them); states: interpolated on the manifold between the plan's knots;
+        past the plan's horizon its last state and control are held.
+        """
+        xs_old, us_old = self._plan[0], self._plan[1]
+        times = self.knot_times
+        t_new = elapsed + times
+        j = np.clip(np.searchsorted(times, t_new, side="right") - 1, 0, self.T)
+        us = us_old[np.minimum(j[:-1], self.T - 1)]
+        xs = np.empty_like(xs_old)
+        model, nq = self.robot.model, self.robot.nq
+        for k, (jk, tk) in enumerate(zip(j, t_new, strict=True)):
+            if jk >= self.T:
+                xs[k] = xs_old[self.T]
+                continue
+            a = (tk - times[jk]) / (times[jk + 1] - times[jk])
+            x0, x1 = xs_old[jk], xs_old[jk + 1]
+            xs[k, :nq] = pin.interpolate(model, x0[:nq], x1[:nq], a)
+            xs[k, nq:] = (1.0 - a) * x0[nq:] + a * x1[nq:]
+        return xs, us
+
+    def _select_avoidance(self, obstacle: np.ndarray) -> None:
+        """Switch the avoidance terms on only at knots where the obstacle can be in range (see ``avoidance_margin``)."""
+        if self.avoidance_margin is None:
+            return
+        base = self.problem.xs[:, :3]
+        near = np.linalg.norm(obstacle - base, axis=1) <= self._reach + self.avoidance_margin
+        for costs, names, on in zip(self._costs, self._avoid_names, near, strict=True):
+            for name in names:
+                costs.set_active(name, bool(on))
+
     def _replan(self, observation: Observation, x: np.ndarray) -> None:
         if self._plan is not None:
-            shift = int(round((observation.time - self._plan_time) / self.dt))
-            if shift > 0:
-                self.problem.shift(min(shift, self.T))
+            # the resampled plan; set_x0 below invalidates the problem's evaluations
+            self.problem.xs[:], self.problem.us[:] = self._warm_start(observation.time - self._plan_time)
         self.problem.set_x0(x)
         if self.bounded:
             self._effort_bounds()
         obstacle = self.obstacle_model.predict(observation, self.knot_times)
         for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
             set_obstacle(terms, p_obs)
+        self._select_avoidance(obstacle)
         start = time.perf_counter()
         iterations = self.max_iter if self._plan is not None else max(self.max_iter, self.warmup_iter)
         try:
@@ -292,7 +414,7 @@ class AvoidMPC:
         if self._plan is None:
             return self.u_home.copy()
         xs, us, K, lb, ub = self._plan
-        k = min(int((t - self._plan_time) / self.dt + 1e-9), self.T - 1)
+        k = min(int(np.searchsorted(self.knot_times, t - self._plan_time + 1e-9, side="right")) - 1, self.T - 1)
         u = us[k] + self.feedback_gain * (K[k] @ self.state.diff(xs[k], x)) if self.feedback_gain else us[k].copy()
         if not np.all(np.isfinite(u)):
             self.stats_.failures += 1

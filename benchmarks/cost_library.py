@@ -5,7 +5,15 @@ avoidance term, the time of ``CostSum.calc`` + ``calc_diff`` over a 66-knot hori
 the time to build those 66 knots' cost terms, and (``--mpc``) the AvoidMPC build
 time and the time per replan with the obstacle approaching a torso site.
 
-    OPENBLAS_NUM_THREADS=1 python benchmarks/cost_library.py [--sensors cps] [--mpc]
+Then the MPC's per-knot library (standing + effort + contact wrench cone + avoidance, on
+IntegratedActionModel knots, obstacle in range at every other knot), calc + calc_diff over
+the horizon, for each evaluation path of the symbolic residuals, in one run:
+per-residual CasADi (interpreted / compiled C), fused per FeatureGroup (interpreted /
+compiled C) and the hand-written numpy terms (wbc_avoid.costs.numpy_terms: same features,
+groups and chain rule, numpy instead of CasADi for g and dg/dphi); the paths are checked
+equal first, ratios are against the default.
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/cost_library.py [--sensors cps] [--mpc] [--no-compiled]
 """
 
 from __future__ import annotations
@@ -20,9 +28,20 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 import wbc_avoid  # noqa: E402
-from wbc_avoid.costs import CostSum  # noqa: E402
+from wbc_avoid.costs import (  # noqa: E402
+    CostSum,
+    CostTerm,
+    Norm,
+    NormKind,
+    symbolic,  # noqa: E402
+)
 from wbc_avoid.costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle  # noqa: E402
+from wbc_avoid.costs.contact_costs import contact_terms  # noqa: E402
+from wbc_avoid.costs.features import JointPositions, JointVelocities  # noqa: E402
+from wbc_avoid.costs.numpy_terms import numpy_terms  # noqa: E402
 from wbc_avoid.costs.standing import standing_terms  # noqa: E402
+from wbc_avoid.costs.symbolic import SymbolicResidual  # noqa: E402
+from wbc_avoid.dynamics import IntegratedActionModel  # noqa: E402
 from wbc_avoid.kinematics import update_kinematics, update_kinematics_derivatives  # noqa: E402
 from wbc_avoid.state import StateMultibody  # noqa: E402
 
@@ -50,11 +69,126 @@ def scene(robot, rng):
     return np.r_[q, v], data, p_obs
 
 
+def effort_residual(robot, model, ndx, nu, compile=False):
+    """The MPC's effort term (wbc_avoid.mpc._effort_residual) with a compile switch."""
+    act = model.actuation
+    features = [JointPositions("qj", robot.model), JointVelocities("vj", robot.model)]
+
+    def expression(phi, p, u):
+        return (p["kp"] * (u - phi["qj"]) - p["kd"] * phi["vj"]) / p["tau_max"]
+
+    params = {"kp": act.kp, "kd": act.kd, "tau_max": robot.effort_limit}
+    return SymbolicResidual("effort", features, expression, params, ndx, nu, uses_u=True, compile=compile, cache_key=("effort", robot.name))
+
+
+def mpc_knots(robot, sensors: str, n: int, compile: bool, fuse: bool, seed: int = 3, numpy: bool = False):
+    """n running knots built as AvoidMPC._knot does, each with its two evaluation points, dynamics run once.
+
+    ``numpy``: every term with a hand-written numpy g (wbc_avoid.costs.numpy_terms) uses it instead of CasADi.
+    """
+    old = symbolic.FUSE_GROUPS
+    symbolic.FUSE_GROUPS = fuse
+    try:
+        rng = np.random.default_rng(seed)
+        cfg = AvoidanceConfig(sensors=sensors)
+        knots = []
+        for k in range(n):
+            am = IntegratedActionModel.from_robot(robot, dt=0.015, actuation="pd")
+            ndx, nu = am.state.ndx, am.nu
+            x, pd, p_obs = scene(robot, rng)
+            terms = list(standing_terms(robot, ndx, nu, compile=compile))
+            terms.append(CostTerm("effort", effort_residual(robot, am, ndx, nu, compile), Norm(NormKind.QUADRATIC), 10.0))
+            terms += contact_terms(robot, ndx, nu, weight=100.0, compile=compile)
+            avoid = avoidance_terms(robot, cfg, ndx, nu, compile=compile)
+            if k % 2 == 0:
+                set_obstacle(avoid, p_obs)  # in range of the torso sites at every other knot
+            terms += avoid
+            if numpy:
+                terms = numpy_terms(terms)  # same features, groups and obstacle; numpy g
+            cs = CostSum(am.state, nu)
+            for t in terms:
+                cs.add(t)
+            am.costs = cs
+            data = am.create_data()
+            x2 = x.copy()
+            x2[7 : robot.nq] += rng.uniform(-0.01, 0.01, robot.nu)
+            u = np.array(robot.u_home) + rng.normal(scale=0.02, size=nu)
+            am.calc(data, x, u)
+            am.calc_diff(data, x, u)  # the knot's contact forces and their derivatives
+            knots.append((am, data, (x, x2), u))
+        return knots
+    finally:
+        symbolic.FUSE_GROUPS = old
+
+
+def library_paths(robot, sensors: str, n: int, compiled: bool) -> None:
+    """Time the MPC library over n knots for every evaluation path (module docstring)."""
+    model, nq = robot.model, robot.nq
+    paths = [
+        ("CasADi interpreted, per residual", False, False, False),
+        ("CasADi fused per FeatureGroup (default)", False, True, False),
+        ("numpy hand-written g, grouped per FeatureGroup", False, True, True),
+    ]
+    if compiled:
+        paths += [("CasADi compiled C, per residual", True, False, False), ("CasADi compiled C, fused", True, True, False)]
+    built = {}
+    for label, comp, fuse, use_numpy in paths:
+        t0 = time.perf_counter()
+        built[label] = mpc_knots(robot, sensors, n, comp, fuse, numpy=use_numpy)
+        print(f"  build {label}: {time.perf_counter() - t0:.1f} s")
+
+    def sweep(knots, flip, costs=True):
+        for am, d, pts, u in knots:
+            xk = pts[flip]
+            pd = d.pin_data
+            update_kinematics(model, pd, xk[:nq], xk[nq:])
+            update_kinematics_derivatives(model, pd, xk[:nq])
+            if costs:
+                am.costs.calc(d.costs, xk, u, pd)
+                am.costs.calc_diff(d.costs, xk, u, pd)
+
+    # every path gives the same numbers (a first sweep at the other point: the build evaluated
+    # the knots inside IntegratedActionModel.calc, whose kinematics are not this loop's)
+    for knots in built.values():
+        sweep(knots, 1)
+    ref = built[paths[0][0]]
+    err = 0.0
+    for label, *_ in paths[1:]:
+        for flip in (0, 1):
+            sweep(ref, flip)
+            sweep(built[label], flip)
+            for (_, da, _, _), (_, db, _, _) in zip(ref, built[label], strict=True):
+                for name, ta in da.costs.terms.items():
+                    tb = db.costs.terms[name]
+                    scale = max(1.0, np.abs(ta.rdata.Rx).max())
+                    err = max(err, np.abs(ta.rdata.r - tb.rdata.r).max(), np.abs(ta.rdata.Rx - tb.rdata.Rx).max() / scale)
+    print(f"  max difference between paths (r, Rx relative): {err:.1e}")
+    flips = {label: [0] for label in built}
+
+    def run(label, costs=True):
+        f = flips[label]
+        f[0] ^= 1  # a new point at every pass: no cache is hit
+        sweep(built[label], f[0], costs)
+
+    times = {label: [] for label in built}
+    for _ in range(3):  # interleaved rounds: the machine's load drifts
+        for label in built:
+            kin = best(lambda label=label: run(label, False), n=3, reps=3)
+            times[label].append(best(lambda label=label: run(label), n=3, reps=3) - kin)
+    default = paths[1][0]
+    t_def = min(times[default])
+    for label in built:
+        t = min(times[label])
+        print(f"  {label}: {t / 1e3:.2f} ms  ({t / t_def:.2f} x default)")
+    print(f"  default: {default} (symbolic.FUSE_GROUPS = {symbolic.FUSE_GROUPS}, compile=False)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sensors", default="cps")
     ap.add_argument("--mpc", action="store_true")
     ap.add_argument("--knots", type=int, default=66)
+    ap.add_argument("--no-compiled", action="store_true", help="skip the compiled-C paths (they need a C compiler)")
     args = ap.parse_args()
     robot = wbc_avoid.load_h12()
     state = StateMultibody(robot.model)
@@ -186,6 +320,9 @@ def main() -> None:
     horizon()
     t_h = best(horizon, n=4, reps=5) - best(lambda: horizon(False), n=4, reps=5)
     print(f"full library over {args.knots} knots, calc + calc_diff (kinematics subtracted): {t_h / 1e3:.2f} ms")
+    lib = f"standing + effort + contact + {args.sensors} avoidance"
+    print(f"MPC library ({lib}) over {args.knots} knots, calc + calc_diff (kinematics subtracted):")
+    library_paths(robot, args.sensors, args.knots, not args.no_compiled)
 
     if args.mpc:
         from wbc_avoid.mpc import AvoidMPC

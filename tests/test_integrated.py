@@ -402,6 +402,28 @@ def test_batched_problem_falls_back_when_the_costs_change(h12):
     np.testing.assert_allclose(L, problem.L, rtol=0, atol=1e-12 * np.abs(L).max())
 
 
+def test_batch_clears_blocks_another_path_wrote(h12):
+    """The batch fills only its own blocks of L; after another writer (the per-knot path marks
+    itself) it clears all of L once, so no stale entry survives."""
+    problem, xs, us = _batch_problem(h12, "pd", T=4)
+    problem.calc(xs, us)
+    problem.calc_diff()
+    clean = problem.L.copy()
+    tol = 1e-12 * np.abs(clean).max()
+    problem.use_batch = False
+    problem._diff_valid = False
+    problem.calc_diff()  # the per-knot path marks the batch dirty
+    assert problem._batch.cost_batch._dirty
+    problem.L[:, 1:, 1:] = 7.0  # a stale dense pattern where the batch writes nothing
+    problem.use_batch = True
+    problem._diff_valid = False
+    problem.calc_diff()
+    np.testing.assert_allclose(problem.L, clean, rtol=0, atol=tol)
+    problem._diff_valid = False
+    problem.calc_diff()  # clean now: only the accumulated diagonals are reset
+    np.testing.assert_allclose(problem.L, clean, rtol=0, atol=tol)
+
+
 def _calc_snapshot(problem):
     """Everything ``calc`` leaves observable: totals, next states, gaps, per-knot and per-term costs."""
     snap = {"cost": problem.cost, "costs": problem.costs.copy(), "xnexts": problem.xnexts.copy(), "fs": problem.fs.copy()}

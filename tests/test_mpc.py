@@ -76,6 +76,10 @@ def test_bad_input(h12):
         AvoidMPC(h12, horizon=0.045, n_knots=None, contact_weight=-1.0)
     with pytest.raises(InvalidInputError, match="exceed the horizon"):
         AvoidMPC(h12, horizon=0.1, n_knots=16)
+    with pytest.raises(InvalidInputError, match="warm_start"):
+        AvoidMPC(h12, horizon=0.045, n_knots=None, warm_start="guess")
+    with pytest.raises(InvalidInputError, match="equal duration"):
+        AvoidMPC(h12, horizon=0.3, n_knots=8, warm_start="shift")
     with pytest.raises(InvalidInputError, match="avoidance_margin"):
         AvoidMPC(h12, horizon=0.045, n_knots=None, avoidance_margin=-1.0)
 

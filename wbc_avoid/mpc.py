@@ -162,9 +162,11 @@ class AvoidMPC:
         sensing_range: r_max [m] of the avoidance costs.
         horizon: [s].
         dt: duration of the first knot [s] (of every knot with ``n_knots=None``).
-        n_knots: number of knots; their durations start at ``dt`` and grow geometrically to
-            fill the horizon (:func:`knot_durations`). None: ``floor(horizon / dt)`` knots of
-            ``dt`` (the paper's grid; 66 knots for 1 s, ~5x the work per replan).
+        n_knots: None (default): ``floor(horizon / dt)`` knots of ``dt``, the paper's grid (66
+            knots for 1 s). An integer: that many knots whose durations start at ``dt`` and grow
+            geometrically to fill the horizon (:func:`knot_durations`); 24 knots cut the work
+            per replan ~2.7x and stand 3 s, but dodge worse (issue-5 notes), so it is not the
+            default.
         replan_rate: [Hz]; between replans u_ff + K dx is applied.
         max_iter: solver iterations per replan.
         time_budget: wall-clock seconds per replan (None: no budget).
@@ -185,6 +187,13 @@ class AvoidMPC:
             terms are exactly zero and are switched off (no evaluation). The margin covers the
             base motion of one replan. None: always evaluate.
         reg_init: initial Levenberg–Marquardt regularisation of the solver at each replan.
+        warm_start: how a replan starts from the last plan. "shift" (default on a uniform grid):
+            the plan shifted by ``round(elapsed / dt)`` knots, its tail held. "interpolate"
+            (default, and the only choice, on a geometric grid): controls and states resampled at
+            the new knot times (:meth:`_warm_start`); the interpolated states do not follow the
+            dynamics, so FDDP starts with gaps: on the paper's grid this made the robot fall after
+            dodges that the shifted plan held (trajectories 4 and 5 of the seed-0 set). Rolling the
+            resampled controls out from the observed state instead diverged (solver failures).
         feedback_gain: scale of the Riccati feedback applied between replans,
             ``u = u_ff + feedback_gain K (x ⊖ x_plan)``. Default 0: in closed loop with MuJoCo the
             full feedback (1.0) made the targets jitter (action magnitude ~0.3 per step) and the
@@ -198,7 +207,7 @@ class AvoidMPC:
         sensing_range: float = 0.25,
         horizon: float = 1.0,
         dt: float = 0.015,
-        n_knots: int | None = 24,
+        n_knots: int | None = None,
         replan_rate: float = 50.0,
         max_iter: int = 1,
         time_budget: float | None = None,
@@ -213,6 +222,7 @@ class AvoidMPC:
         feedback_gain: float = 0.0,
         avoidance_margin: float | None = 0.3,
         reg_init: float = 0.0,
+        warm_start: str | None = None,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -231,6 +241,13 @@ class AvoidMPC:
         if avoidance_margin is not None and not (np.isfinite(avoidance_margin) and avoidance_margin >= 0):
             raise InvalidInputError(f"avoidance_margin must be >= 0 m or None, got {avoidance_margin}")
         self.avoidance_margin = avoidance_margin
+        uniform = bool(np.all(self.knot_dts == self.knot_dts[0]))
+        warm_start = ("shift" if uniform else "interpolate") if warm_start is None else warm_start
+        if warm_start not in ("shift", "interpolate"):
+            raise InvalidInputError(f"warm_start must be 'shift' or 'interpolate', got {warm_start!r}")
+        if warm_start == "shift" and not uniform:
+            raise InvalidInputError("warm_start='shift' needs knots of equal duration (n_knots=None)")
+        self.warm_start = warm_start
         self.replan_period = 1.0 / replan_rate
         self.max_iter, self.time_budget = int(max_iter), time_budget
         self.obstacle_model = obstacle_model or BallisticObstacle()
@@ -360,10 +377,15 @@ class AvoidMPC:
                 costs.set_active(name, bool(on))
 
     def _replan(self, observation: Observation, x: np.ndarray) -> None:
-        if self._plan is not None:
-            # the resampled plan; set_x0 below invalidates the problem's evaluations
-            self.problem.xs[:], self.problem.us[:] = self._warm_start(observation.time - self._plan_time)
         self.problem.set_x0(x)
+        if self._plan is not None:
+            elapsed = observation.time - self._plan_time
+            if self.warm_start == "shift":
+                # the stored trajectory is the last solution: shift it by the elapsed knots
+                self.problem.shift(min(int(round(elapsed / self.dt)), self.T))
+            else:
+                self.problem.xs[:], self.problem.us[:] = self._warm_start(elapsed)
+                self.problem._invalidate()
         if self.bounded:
             self._effort_bounds()
         obstacle = self.obstacle_model.predict(observation, self.knot_times)

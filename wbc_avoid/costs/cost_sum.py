@@ -691,6 +691,9 @@ class CostSumBatch:
         self._ru = np.zeros((T, nu))
         self._iv = np.arange(1 + nv, 1 + ndx)
         self._iu = np.arange(1 + ndx, 1 + ndx + nu)
+        # L holds entries only this batch writes (zeros elsewhere) unless another path wrote it
+        # since the last finish (see mark_dirty); then finish clears all of it once.
+        self._dirty = True
 
     @classmethod
     def create(cls, costs, cdatas, L) -> CostSumBatch | None:  # noqa: N803
@@ -779,12 +782,21 @@ class CostSumBatch:
                 values[name] = c
         return tl
 
+    def mark_dirty(self) -> None:
+        """Tell the batch that something else (the per-knot path) writes the knots' L blocks now."""
+        self._dirty = True
+
     def finish(self) -> None:
         """Lx, Lu, Lxx, Lxu, Luu of every knot into L (after the residuals' calc_diff at each knot)."""
         L, W, S, sr = self.L, self.W, self._S, self._sr  # noqa: N806
         nv, ndx = self.nv, self.ndx
         L[:, 0, 1:] = 0.0
-        L[:, 1:, 1:] = 0.0
+        if self._dirty:  # another writer touched L: clear every block once
+            L[:, 1:, 1:] = 0.0
+            self._dirty = False
+        else:  # only the accumulated diagonals (every other entry below is assigned or stays 0)
+            L[:, self._iv, self._iv] = 0.0
+            L[:, self._iu, self._iu] = 0.0
         Lx = L[:, 0, 1 : 1 + ndx]  # noqa: N806
         Lu = L[:, 0, 1 + ndx :]  # noqa: N806
         rv, ru, sqw = self._rv, self._ru, self._sqw

@@ -441,10 +441,9 @@ class _KnotBatch:
         self._JV = np.zeros((T, nb, nb))
         self._dts = np.zeros((T, 1, 1))
         # Constant parts: dv+/dv = I (velocity rows) and dq+/dq = I past the free-flyer block.
-        self._Ev = np.zeros((nv, ndx + nu))
-        self._Ev[:, nv:ndx] = np.eye(nv)
-        self._Eq = np.zeros((nv - nb, ndx + nu))
-        self._Eq[:, nb:nv] = np.eye(nv - nb)
+        # as indices into F: the diagonals of the velocity-velocity block and of the joint block
+        self._dv = np.arange(nv)
+        self._dq = np.arange(nb, nv)
 
     @classmethod
     def create(cls, models, datas, F, L) -> _KnotBatch | None:  # noqa: N803
@@ -499,10 +498,15 @@ class _KnotBatch:
             d.cost = c
         return costs
 
+    def mark_dirty(self) -> None:
+        """The per-knot path is writing the stacked cost blocks (see :meth:`CostSumBatch.mark_dirty`)."""
+        self.cost_batch.mark_dirty()
+
     def calc_diff(self, xs: np.ndarray, us: np.ndarray) -> bool:
         """Derivatives of every knot at (xs[k], us[k]) (``calc`` ran there); False: not done (use the per-knot path)."""
         cb = self.cost_batch
         if not cb.prepare() or not self._costs_current():
+            cb.mark_dirty()  # the per-knot path writes L now
             return False
         nq, nb, nv = self.nq, self.nb, self.nv
         jq, jv, dts = self._JQ, self._JV, self._dts
@@ -550,14 +554,14 @@ class _KnotBatch:
         F = self.F  # noqa: N806
         fv = F[:, 1 + nv :, 1:]
         np.multiply(self.GA, dts, out=fv)
-        fv += self._Ev
+        F[:, 1 + nv + self._dv, 1 + nv + self._dv] += 1.0
         # Configuration rows: dq+/d(x, u) = [Jq 0 0] + dt Jv dv+/d(x, u) (Jq, Jv identity past nb).
         JV = self._JV  # noqa: N806
         JV *= dts
         np.matmul(JV, fv[:, :nb], out=F[:, 1 : 1 + nb, 1:])
         fq = F[:, 1 + nb : 1 + nv, 1:]
         np.multiply(fv[:, nb:], dts, out=fq)
-        fq += self._Eq
+        F[:, 1 + self._dq, 1 + self._dq] += 1.0
         F[:, 1 : 1 + nb, 1 : 1 + nb] += self._JQ
         cb.finish()
         return True

@@ -243,6 +243,8 @@ class ShootingProblem:
         xs, us = self.xs, self.us
         batch = self._batch if self.use_batch else None
         if batch is None or not batch.calc_diff(xs, us):
+            if self._batch is not None:
+                self._batch.mark_dirty()  # the knots below write the stacked L the batch also fills
             for k, (m, d, names) in enumerate(zip(self.running_models, self.running_datas, self._copy_fields, strict=True)):
                 m.calc_diff(d, xs[k], us[k])
                 for name in names:  # copy, never alias: a data may share its buffers internally

@@ -13,6 +13,8 @@ is fast enough for the default run (issue 5); ``--controller mpc`` evaluates it.
 from __future__ import annotations
 
 import argparse
+import functools
+import json
 import os
 import sys
 import time
@@ -43,6 +45,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default="hold",
         help="hold: the PD loop at home (default until AvoidMPC is fast enough, issue 5); mpc: AvoidMPC",
     )
+    p.add_argument(
+        "--mpc",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="AvoidMPC keyword (repeatable), VALUE as JSON, e.g. --mpc n_knots=24 --mpc max_iter=2; "
+        "recorded in OUT/options.json (a folder resumes only with the same options)",
+    )
     p.add_argument("--duration", type=float, default=3.0, help="episode length [s]")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -58,7 +68,33 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--workers must be >= 1, got {args.workers}")
     if args.trajectories is not None and args.seed is not None:
         p.error("give either --trajectories or --seed, not both")
+    args.options = {}
+    for item in args.mpc:
+        key, sep, value = item.partition("=")
+        if not sep or not key.isidentifier():
+            p.error(f"--mpc takes KEY=VALUE, got {item!r}")
+        try:
+            args.options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            p.error(f"--mpc {key}: VALUE must be JSON (a number, true/false, null or a quoted string), got {value!r}")
+    if args.options and args.controller != "mpc":
+        p.error("--mpc options need --controller mpc")
     return args
+
+
+def check_options(out: Path, options: dict) -> None:
+    """Record the controller options in OUT/options.json, or refuse to mix runs with other options."""
+    path = out / "options.json"
+    if path.is_file():
+        recorded = json.loads(path.read_text())
+        if recorded != options:
+            sys.exit(f"{out} holds results with options {recorded}, not {options}: choose another --out")
+        return
+    results = out / "results.csv"
+    if results.is_file() and results.stat().st_size > 0 and options:
+        sys.exit(f"{out} holds results without recorded options: choose another --out for {options}")
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(options, sort_keys=True) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -85,6 +121,12 @@ def main(argv: list[str] | None = None) -> int:
     for config in args.config:
         for rng in args.ranges:
             validate_cell(controller, config, rng)
+    factory = make_controller
+    if controller == "mpc":
+        # Fail on a bad option now, not in a worker.
+        make_controller(robot, controller, args.config[0], args.ranges[0], args.options)
+        factory = functools.partial(make_controller, options=args.options)
+    check_options(args.out, args.options)
     episode = EpisodeConfig(duration=args.duration)
     n = len(args.config) * len(args.ranges) * len(trajectories)
     grid = f"{len(args.config)} config(s) x {len(args.ranges)} range(s) x {len(trajectories)} trajectories"
@@ -92,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     rows = run_grid(
         args.out / "results.csv",
-        make_controller,
+        factory,
         controller,
         args.config,
         args.ranges,

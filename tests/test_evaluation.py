@@ -76,7 +76,8 @@ def test_bad_input_fails_before_simulating(h12, tmp_path):
     spec = importlib.util.spec_from_file_location("run_mpc", Path(__file__).resolve().parents[1] / "benchmarks" / "run_mpc.py")
     run_mpc = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(run_mpc)
-    for argv in (["--config", "sonar"], ["--range", "-0.1"], ["--limit", "0"]):
+    bad_argvs = (["--config", "sonar"], ["--range", "-0.1"], ["--limit", "0"], ["--mpc", "n_knots"], ["--mpc", "n_knots=abc"])
+    for argv in (*bad_argvs, ["--mpc", "max_iter=2"]):  # the last: options need --controller mpc
         with pytest.raises(SystemExit):
             run_mpc.parse_args(argv)
     bad = tmp_path / "bad.json"
@@ -84,3 +85,26 @@ def test_bad_input_fails_before_simulating(h12, tmp_path):
     with pytest.raises(InvalidInputError, match="malformed"):
         run_mpc.main(["--trajectories", str(bad), "--out", str(tmp_path / "o"), "--controller", "hold"])
     assert not (tmp_path / "o" / "results.csv").exists()
+
+
+def test_mpc_options(h12, tmp_path):
+    """AvoidMPC keywords pass through the grid; unknown or reserved ones fail before simulating;
+    a results folder resumes only with the options it was made with."""
+    mpc = make_controller(h12, "mpc", "cps", 0.25, {"n_knots": 8, "horizon": 0.3})
+    assert mpc.T == 8 and mpc.warm_start == "interpolate"
+    with pytest.raises(InvalidInputError, match="bad AvoidMPC option"):
+        make_controller(h12, "mpc", "cps", 0.25, {"n_knot": 8})
+    with pytest.raises(InvalidInputError, match="set by the grid cell"):
+        make_controller(h12, "mpc", "cps", 0.25, {"sensing_range": 0.5})
+    with pytest.raises(InvalidInputError, match="no options"):
+        make_controller(h12, "hold", "cps", 0.25, {"max_iter": 2})
+    spec = importlib.util.spec_from_file_location("run_mpc", Path(__file__).resolve().parents[1] / "benchmarks" / "run_mpc.py")
+    run_mpc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_mpc)
+    args = run_mpc.parse_args(["--controller", "mpc", "--mpc", "n_knots=24", "--mpc", "smooth=true", "--mpc", "time_budget=null"])
+    assert args.options == {"n_knots": 24, "smooth": True, "time_budget": None}
+    out = tmp_path / "o"
+    run_mpc.check_options(out, {"n_knots": 24})
+    run_mpc.check_options(out, {"n_knots": 24})  # same options: resumes
+    with pytest.raises(SystemExit, match="options"):
+        run_mpc.check_options(out, {"n_knots": 16})

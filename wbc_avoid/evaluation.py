@@ -247,15 +247,27 @@ def validate_cell(controller: str, config: str, sensing_range: float) -> None:
         raise InvalidInputError(f"sensing range must be a positive distance in m, got {sensing_range}")
 
 
-def make_controller(robot: Robot, controller: str, config: str, sensing_range: float) -> Controller:
-    """Controller of a grid cell: ``hold`` (PD loop at home) or ``mpc`` (AvoidMPC with the sensor set and range)."""
+def make_controller(robot: Robot, controller: str, config: str, sensing_range: float, options: dict | None = None) -> Controller:
+    """Controller of a grid cell: ``hold`` (PD loop at home) or ``mpc`` (AvoidMPC with the sensor set and range).
+
+    ``options`` are extra keyword arguments of :class:`~wbc_avoid.mpc.AvoidMPC` (``mpc`` only).
+    """
     from .sim import HoldHome
 
     validate_cell(controller, config, sensing_range)
+    options = dict(options or {})
     if controller == "hold":
+        if options:
+            raise InvalidInputError(f"controller 'hold' takes no options, got {sorted(options)}")
         return HoldHome(robot)
     if controller == "mpc":
         from .mpc import AvoidMPC
 
-        return AvoidMPC(robot, sensors=config, sensing_range=sensing_range)
+        for reserved in ("sensors", "sensing_range"):
+            if reserved in options:
+                raise InvalidInputError(f"option {reserved!r} is set by the grid cell (--config / --range), not by an option")
+        try:
+            return AvoidMPC(robot, sensors=config, sensing_range=sensing_range, **options)
+        except TypeError as exc:  # an unknown keyword
+            raise InvalidInputError(f"bad AvoidMPC option: {exc}") from exc
     raise AssertionError("unreachable: validate_cell checked the controller")

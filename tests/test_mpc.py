@@ -199,3 +199,19 @@ def test_avoidance_selection_is_exact(h12):
     p.calc_diff()
     np.testing.assert_allclose(p.costs, costs, rtol=0, atol=1e-12)
     np.testing.assert_allclose(p.L, L, rtol=0, atol=1e-9)
+
+
+def test_adaptive_line_search_starts_at_twice_the_last_step(h12):
+    mpc = AvoidMPC(h12, horizon=0.3, n_knots=None, adaptive_line_search=True, warmup_iter=2)
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3))
+    mpc.reset(obs)
+    mpc.act(obs)
+    assert mpc.solver.alphas[0] == 1.0  # first plan: the full schedule
+    last = mpc._last_step
+    assert 0.0 < last <= 1.0
+    obs.time = mpc.replan_period
+    mpc.act(obs)
+    assert mpc.solver.alphas[0] == pytest.approx(min(1.0, 2.0 * last))
+    assert all(a <= mpc.solver.alphas[0] for a in mpc.solver.alphas)
+    mpc.reset(obs)
+    assert mpc._last_step == 0.0

@@ -187,6 +187,9 @@ class AvoidMPC:
             terms are exactly zero and are switched off (no evaluation). The margin covers the
             base motion of one replan. None: always evaluate.
         reg_init: initial Levenberg–Marquardt regularisation of the solver at each replan.
+        adaptive_line_search: start each replan's line search at twice the step accepted by the
+            previous replan (capped at 1) instead of at 1: consecutive replans solve nearly the same
+            problem, so the trials above that step are mostly rejected work.
         warm_start: how a replan starts from the last plan. "shift" (default on a uniform grid):
             the plan shifted by ``round(elapsed / dt)`` knots, its tail held. "interpolate"
             (default, and the only choice, on a geometric grid): controls and states resampled at
@@ -223,6 +226,7 @@ class AvoidMPC:
         avoidance_margin: float | None = 0.3,
         reg_init: float = 0.0,
         warm_start: str | None = None,
+        adaptive_line_search: bool = False,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -248,6 +252,7 @@ class AvoidMPC:
         if warm_start == "shift" and not uniform:
             raise InvalidInputError("warm_start='shift' needs knots of equal duration (n_knots=None)")
         self.warm_start = warm_start
+        self.adaptive_line_search = bool(adaptive_line_search)
         self.replan_period = 1.0 / replan_rate
         self.max_iter, self.time_budget = int(max_iter), time_budget
         self.obstacle_model = obstacle_model or BallisticObstacle()
@@ -287,6 +292,8 @@ class AvoidMPC:
         self.bounded = bounded
         self.stats_ = MPCStats()
         self._plan: tuple[np.ndarray, ...] | None = None
+        self._alphas = self.solver.alphas  # the full line-search schedule
+        self._last_step = 0.0
         self._plan_time = 0.0
         self._next_replan = 0.0
 
@@ -325,6 +332,7 @@ class AvoidMPC:
         """Start an episode at the observed state: a first plan from a cold start (home targets)."""
         self.stats_ = MPCStats()
         self._plan = None
+        self._last_step = 0.0
         x = np.r_[observation.q, observation.v]
         self.problem.set_x0(x)
         self.problem.xs[:] = x
@@ -394,6 +402,9 @@ class AvoidMPC:
         self._select_avoidance(obstacle)
         start = time.perf_counter()
         iterations = self.max_iter if self._plan is not None else max(self.max_iter, self.warmup_iter)
+        if self.adaptive_line_search:
+            first = 1.0 if self._plan is None or self._last_step <= 0.0 else min(1.0, 2.0 * self._last_step)
+            self.solver.alphas = tuple(a for a in self._alphas if a <= first + 1e-12) or self._alphas[-1:]
         try:
             solution = self.solver.solve(max_iter=iterations, time_budget=self.time_budget)
             if not (np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))):
@@ -411,6 +422,8 @@ class AvoidMPC:
             self.stats_.max_solve_time = max(self.stats_.max_solve_time, elapsed)
         self.stats_.replans += 1
         self.stats_.iterations += solution.iterations
+        steps = [h.step for h in solution.history if h.step > 0.0]
+        self._last_step = steps[-1] if steps else 0.0
         self.stats_.costs.append(solution.cost)
         self._plan = (solution.xs.copy(), solution.us.copy(), solution.K.copy(), self.problem.u_lb.copy(), self.problem.u_ub.copy())
         self._plan_time = observation.time

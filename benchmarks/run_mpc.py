@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         trajectories = trajectories[: args.limit]
     controller = args.controller
     if controller == "hold":
-        print("Evaluating 'hold' (PD loop at home). AvoidMPC runs at ~0.02x real time so far: use --controller mpc for it.")
+        print("Evaluating 'hold' (PD loop at home). AvoidMPC runs at ~0.06x real time so far (issue 5): use --controller mpc for it.")
     # Validate every grid cell's controller before any simulation starts.
     for config in args.config:
         for rng in args.ranges:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import kinematics_at, random_state
+from conftest import kinematics_at, random_state, residual_fd
 
 from wbc_avoid.costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle
 from wbc_avoid.costs.contact_costs import ContactWrenchCone
@@ -12,7 +12,6 @@ from wbc_avoid.costs.features import JointPositions, JointVelocities
 from wbc_avoid.costs.numpy_terms import NumpyResidual, g_balance, numpy_g, numpy_residual, numpy_terms
 from wbc_avoid.costs.standing import home_torso_height, standing_terms
 from wbc_avoid.costs.symbolic import SymbolicResidual
-from wbc_avoid.state import StateMultibody
 
 TOL = 1e-12
 
@@ -167,23 +166,12 @@ def test_residuals_equal_symbolic(h12):
 
 def fd_error(robot, res, x, u, eps=1e-6) -> float:
     """max |Rx - FD| / max(1, |FD|) of a numpy residual along the state's tangent space (features recomputed)."""
-    state = StateMultibody(robot.model)
     nq = robot.nq
     pd = kinematics_at(robot, x[:nq], x[nq:])
     rd = res.create_data()
     res.calc(rd, x, u, pd)
     res.calc_diff(rd, x, u, pd)
-    fd = np.zeros_like(rd.Rx)
-    for i in range(state.ndx):
-        dx = np.zeros(state.ndx)
-        dx[i] = eps
-        vals = []
-        for s in (1.0, -1.0):
-            xx = state.integrate(x, s * dx)
-            d = res.create_data()
-            res.calc(d, xx, u, kinematics_at(robot, xx[:nq], xx[nq:]))
-            vals.append(d.r.copy())
-        fd[:, i] = (vals[0] - vals[1]) / (2 * eps)
+    fd = residual_fd(robot, res, x, u, eps)
     return float(np.abs(rd.Rx - fd).max() / max(1.0, np.abs(fd).max()))
 
 

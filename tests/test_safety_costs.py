@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
-from conftest import kinematics_at, mujoco_at, random_state
+from conftest import kinematics_at, mujoco_at, random_state, residual_fd
 
 from wbc_avoid import InvalidInputError
 from wbc_avoid.costs import CostConfigError, CostSum, CostTerm, Norm, NormKind
@@ -14,19 +14,7 @@ from wbc_avoid.state import StateMultibody
 
 
 def fd_rx(robot, residual, x, eps=1e-6):
-    state = StateMultibody(robot.model)
-    cols = []
-    for i in range(state.ndx):
-        dx = np.zeros(state.ndx)
-        dx[i] = eps
-        vals = []
-        for s in (1.0, -1.0):
-            xx = state.integrate(x, s * dx)
-            d = residual.create_data()
-            residual.calc(d, xx, None, kinematics_at(robot, xx[: robot.nq], xx[robot.nq :]))
-            vals.append(d.r.copy())
-        cols.append((vals[0] - vals[1]) / (2 * eps))
-    return np.stack(cols, axis=1)
+    return residual_fd(robot, residual, x, None, eps)
 
 
 def test_joint_limits(h12):

@@ -168,7 +168,8 @@ class AvoidMPC:
             per replan ~2.7x and stand 3 s, but dodge worse (issue-5 notes), so it is not the
             default.
         replan_rate: [Hz]; between replans u_ff + K dx is applied.
-        max_iter: solver iterations per replan.
+        max_iter: solver iterations per replan (2: with 1 the plans near the obstacle stay
+            under-converged; see ``contact_weight``).
         time_budget: wall-clock seconds per replan (None: no budget).
         weights: "paper" (Table V) or "code" (the reference task file).
         bounded: keep the position targets inside the joint ranges (box-FDDP).
@@ -179,7 +180,11 @@ class AvoidMPC:
             near what the PD loop can track.
         contact_weight: weight of the contact wrench cone of both feet (rectify norm). Not in
             the paper (0 gives the paper's cost): it keeps the planned foot wrenches inside what
-            the floor can deliver (no pulling, friction, centre of pressure in the sole).
+            the floor can deliver (no pulling, friction, centre of pressure in the sole). The
+            defaults (1000, ``contact_smoothing`` 0.05, ``max_iter`` 2) against session 1's (100,
+            0.01, 1), first 50 seed-0 trajectories: 48 % vs 24 % success (12 vs 29 hits); the
+            CoP limit must weigh more than a predicted hit, or the plan dodges by leaning past the
+            toes and falls.
         warmup_iter: solver iterations of the first plan of an episode (cold start).
         avoidance_margin: avoidance terms are evaluated only at the knots where the predicted
             obstacle is within ``skin_reach + sensing_range + radius + avoidance_margin`` [m] of
@@ -212,15 +217,15 @@ class AvoidMPC:
         dt: float = 0.015,
         n_knots: int | None = None,
         replan_rate: float = 50.0,
-        max_iter: int = 1,
+        max_iter: int = 2,
         time_budget: float | None = None,
         weights: str = "paper",
         bounded: bool = True,
         obstacle_model: ObstacleModel | None = None,
         smooth: bool = False,
         effort_weight: float = 10.0,
-        contact_weight: float = 100.0,
-        contact_smoothing: float = 0.01,
+        contact_weight: float = 1000.0,
+        contact_smoothing: float = 0.05,
         warmup_iter: int = 10,
         feedback_gain: float = 0.0,
         avoidance_margin: float | None = 0.3,

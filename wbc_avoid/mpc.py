@@ -182,9 +182,9 @@ class AvoidMPC:
             the paper (0 gives the paper's cost): it keeps the planned foot wrenches inside what
             the floor can deliver (no pulling, friction, centre of pressure in the sole). The
             defaults (1000, ``contact_smoothing`` 0.05, ``max_iter`` 2) against session 1's (100,
-            0.01, 1): 42 % vs 24 % success on the 100 seed-0 trajectories (28 vs 54 hits), 25 %
-            vs 12.5 % on the first 40 of seed 1; the CoP limit must weigh more than a predicted
-            hit, or the plan dodges by leaning past the toes and falls.
+            0.01, 1): 42 % vs 24 % success on the 100 seed-0 trajectories (28 vs 54 hits), 28 %
+            vs 17 % on the 100 of seed 1; the CoP limit must weigh more than a predicted hit, or
+            the plan dodges by leaning past the toes and falls.
         warmup_iter: solver iterations of the first plan of an episode (cold start).
         avoidance_margin: avoidance terms are evaluated only at the knots where the predicted
             obstacle is within ``skin_reach + sensing_range + radius + avoidance_margin`` [m] of

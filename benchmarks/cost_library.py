@@ -230,75 +230,50 @@ def main() -> None:
 
     t_kin = best(kin_only) / 2
     print(f"kinematics update alone (subtracted below): {t_kin:.1f} us")
+    def split(calc, diff) -> tuple[float, float]:
+        """Per-point time [us] of calc and of calc_diff after it (kinematics subtracted)."""
+
+        def calc_only():
+            for xx in points:
+                kin(xx)
+                calc(xx)
+
+        def calc_and_diff():
+            for xx in points:
+                kin(xx)
+                calc(xx)
+                diff(xx)
+
+        c = best(calc_only) / 2
+        return c - t_kin, best(calc_and_diff) / 2 - c
+
     sd = stand.create_data()
-
-    def s_calc():
-        for xx in points:
-            kin(xx)
-            stand.calc(sd, xx, u, pd)
-
-    def s_both():
-        for xx in points:
-            kin(xx)
-            stand.calc(sd, xx, u, pd)
-            stand.calc_diff(sd, xx, u, pd)
-
-    c = best(s_calc) / 2
-    print(f"standing sum: calc {c - t_kin:.1f} us, calc_diff {best(s_both) / 2 - c:.1f} us")
+    c, d = split(lambda xx: stand.calc(sd, xx, u, pd), lambda xx: stand.calc_diff(sd, xx, u, pd))
+    print(f"standing sum: calc {c:.1f} us, calc_diff {d:.1f} us")
     s_terms = [(t.residual, sd.terms[t.name].rdata) for t in stand]
 
-    def r_calc():
-        for xx in points:
-            kin(xx)
-            for res, rd in s_terms:
-                res.calc(rd, xx, u, pd)
+    def r_calc(xx):
+        for res, rd in s_terms:
+            res.calc(rd, xx, u, pd)
 
-    def r_both():
-        for xx in points:
-            kin(xx)
-            for res, rd in s_terms:
-                res.calc(rd, xx, u, pd)
-            for res, rd in s_terms:
-                res.calc_diff(rd, xx, u, pd)
+    def r_diff(xx):
+        for res, rd in s_terms:
+            res.calc_diff(rd, xx, u, pd)
 
-    c = best(r_calc) / 2
-    print(f"  standing residuals only (no norms, no sum): calc {c - t_kin:.1f} us, calc_diff {best(r_both) / 2 - c:.1f} us")
+    c, d = split(r_calc, r_diff)
+    print(f"  standing residuals only (no norms, no sum): calc {c:.1f} us, calc_diff {d:.1f} us")
     for term in avoid:
         res = term.residual
         rd = res.create_data()
         res.calc(rd, x, u, pd)
-
-        def one(res=res, rd=rd):
-            for xx in points:
-                kin(xx)
-                res.calc(rd, xx, u, pd)
-
-        def both(res=res, rd=rd):
-            for xx in points:
-                kin(xx)
-                res.calc(rd, xx, u, pd)
-                res.calc_diff(rd, xx, u, pd)
-
-        c = best(one) / 2
-        print(f"  {term.name} (alone): calc {c - t_kin:.1f} us, calc_diff {best(both) / 2 - c:.1f} us")
+        c, d = split(lambda xx, res=res, rd=rd: res.calc(rd, xx, u, pd), lambda xx, res=res, rd=rd: res.calc_diff(rd, xx, u, pd))
+        print(f"  {term.name} (alone): calc {c:.1f} us, calc_diff {d:.1f} us")
     ad = CostSum(state, nu)
     for t in avoid:
         ad.add(t)
     add = ad.create_data()
-
-    def a_calc():
-        for xx in points:
-            kin(xx)
-            ad.calc(add, xx, u, pd)
-
-    def a_both():
-        for xx in points:
-            kin(xx)
-            ad.calc(add, xx, u, pd)
-            ad.calc_diff(add, xx, u, pd)
-
-    c = best(a_calc) / 2
-    print(f"avoidance sum: calc {c - t_kin:.1f} us, calc_diff {best(a_both) / 2 - c:.1f} us")
+    c, d = split(lambda xx: ad.calc(add, xx, u, pd), lambda xx: ad.calc_diff(add, xx, u, pd))
+    print(f"avoidance sum: calc {c:.1f} us, calc_diff {d:.1f} us")
     # horizon: each knot its own kinematics data, x slightly different
     datas = []
     for _k, (_s, _a, full) in enumerate(knots):

@@ -56,27 +56,28 @@ def manifold_fd(robot: Robot, f, q: np.ndarray, eps: float = 1e-6) -> np.ndarray
     return np.stack(cols, axis=1)
 
 
-def residual_fd(robot: Robot, residual, x: np.ndarray, u: np.ndarray | None = None, eps: float = 1e-6) -> np.ndarray:
-    """Central finite differences of a residual's r along the tangent space of the state x: (nr, 2 nv).
-
-    Every evaluation gets fresh kinematics (``kinematics_at``) and a fresh residual data.
-    """
+def state_fd(robot: Robot, f, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Central finite differences of f(x) (array) along the tangent space of the state x: (f.size, 2 nv)."""
     from wbc_avoid.state import StateMultibody
 
     state = StateMultibody(robot.model)
-    nq = robot.nq
     cols = []
     for i in range(state.ndx):
         dx = np.zeros(state.ndx)
         dx[i] = eps
-        vals = []
-        for s in (1.0, -1.0):
-            xx = state.integrate(x, s * dx)
-            d = residual.create_data()
-            residual.calc(d, xx, u, kinematics_at(robot, xx[:nq], xx[nq:]))
-            vals.append(d.r.copy())
-        cols.append((vals[0] - vals[1]) / (2 * eps))
+        cols.append((np.asarray(f(state.integrate(x, dx))) - np.asarray(f(state.integrate(x, -dx)))).ravel() / (2 * eps))
     return np.stack(cols, axis=1)
+
+
+def residual_fd(robot: Robot, residual, x: np.ndarray, u: np.ndarray | None = None, eps: float = 1e-6) -> np.ndarray:
+    """:func:`state_fd` of a residual's r, each evaluation with fresh kinematics and a fresh data: (nr, 2 nv)."""
+
+    def r_at(xx):
+        d = residual.create_data()
+        residual.calc(d, xx, u, kinematics_at(robot, xx[: robot.nq], xx[robot.nq :]))
+        return d.r.copy()
+
+    return state_fd(robot, r_at, x, eps)
 
 
 def mujoco_at(robot: Robot, q: np.ndarray, p_obs: np.ndarray | None = None):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
-from conftest import kinematics_at, random_state
+from conftest import kinematics_at, random_state, state_fd
 
 from wbc_avoid.costs import CostConfigError
 from wbc_avoid.costs.features import (
@@ -37,20 +37,12 @@ def all_features(robot):
 
 
 def fd_features(robot, feature, x, eps=1e-6):
-    state = StateMultibody(robot.model)
-    nq = robot.nq
-    out = np.zeros((feature.size, state.ndx))
-    for i in range(state.ndx):
-        dx = np.zeros(state.ndx)
-        dx[i] = eps
-        vals = []
-        for s in (1.0, -1.0):
-            xx = state.integrate(x, s * dx)
-            buf = np.zeros(feature.size)
-            feature.value(kinematics_at(robot, xx[:nq], xx[nq:]), xx, buf)
-            vals.append(buf)
-        out[:, i] = (vals[0] - vals[1]) / (2 * eps)
-    return out
+    def value(xx):
+        buf = np.zeros(feature.size)
+        feature.value(kinematics_at(robot, xx[: robot.nq], xx[robot.nq :]), xx, buf)
+        return buf
+
+    return state_fd(robot, value, x, eps)
 
 
 def test_feature_jacobians_against_finite_differences(h12):

@@ -390,7 +390,7 @@ class AvoidMPC:
                 costs.set_active(name, bool(on))
 
     def _replan(self, observation: Observation, x: np.ndarray) -> None:
-        self.problem.set_x0(x)
+        self.problem.set_x0(x)  # invalidates the problem's evaluations: the warm start below writes xs/us in place
         if self._plan is not None:
             elapsed = observation.time - self._plan_time
             if self.warm_start == "shift":
@@ -398,7 +398,6 @@ class AvoidMPC:
                 self.problem.shift(min(int(round(elapsed / self.dt)), self.T))
             else:
                 self.problem.xs[:], self.problem.us[:] = self._warm_start(elapsed)
-                self.problem._invalidate()
         if self.bounded:
             self._effort_bounds()
         obstacle = self.obstacle_model.predict(observation, self.knot_times)

@@ -80,7 +80,16 @@ from . import CostConfigError
 from .cost_sum import CostTerm
 from .features import CenterOfMass, Feature, FeatureGroup
 from .norms import Norm, NormKind
-from .skin_features import FAR_AWAY, CPSDistances, ObstacleFeature, SiteAxes, SitePositions, SkinKinematics, ToFRanges
+from .skin_features import (
+    FAR_AWAY,
+    CPSDistances,
+    ObstacleFeature,
+    SiteAxes,
+    SitePositions,
+    SkinKinematics,
+    ToFRanges,
+    set_features_obstacle,
+)
 from .symbolic import SymbolicResidual
 
 __all__ = [
@@ -209,12 +218,10 @@ class ObstacleResidual(SymbolicResidual):
 
     def set_obstacle(self, p_obs: np.ndarray) -> None:
         """Set the obstacle centre [m] predicted at this knot on every obstacle feature (and ``p_obs``)."""
-        for f in self.features:
-            if isinstance(f, ObstacleFeature):
-                f.set_obstacle(p_obs)
+        set_features_obstacle(self.features, p_obs)
         if "p_obs" in self._param_slices:
-            self.set_param("p_obs", p_obs)
-        if self.group is not None:
+            self.set_param("p_obs", p_obs)  # invalidates the group
+        elif self.group is not None:
             self.group.invalidate()  # the features' values changed
 
     def calc_diff(self, rdata, x, u, pin_data) -> None:

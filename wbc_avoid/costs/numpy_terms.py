@@ -28,7 +28,7 @@ from .contact_costs import wrench_cone_matrix
 from .cost_sum import CostTerm
 from .features import Feature, FeatureGroup
 from .residuals import Residual, ResidualData
-from .skin_features import ObstacleFeature
+from .skin_features import set_features_obstacle
 from .standing import (
     CAPTURE_TIME,
     FOOT_DISTANCE_EPS,
@@ -424,12 +424,10 @@ class NumpyResidual(Residual):
 
     def set_obstacle(self, p_obs: np.ndarray) -> None:
         """Set the obstacle centre [m] on every obstacle feature (and ``p_obs``)."""
-        for f in self.features:
-            if isinstance(f, ObstacleFeature):
-                f.set_obstacle(p_obs)
+        set_features_obstacle(self.features, p_obs)
         if "p_obs" in self.p:
-            self.set_param("p_obs", p_obs)
-        if self._group is not None:
+            self.set_param("p_obs", p_obs)  # invalidates the group
+        elif self._group is not None:
             self._group.group.invalidate()
 
     def create_data(self) -> ResidualData:

@@ -149,6 +149,13 @@ def _cross_cols(cols: np.ndarray, r: np.ndarray) -> np.ndarray:
     return out
 
 
+def set_features_obstacle(features, p_obs: np.ndarray) -> None:
+    """Set the obstacle centre [m] on every :class:`ObstacleFeature` among ``features`` (others are skipped)."""
+    for f in features:
+        if isinstance(f, ObstacleFeature):
+            f.set_obstacle(p_obs)
+
+
 class ObstacleFeature(Feature):
     """A feature over skin sites that depends on the obstacle sphere; ``p_obs`` is settable per knot.
 

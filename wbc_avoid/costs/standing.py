@@ -219,6 +219,13 @@ def _check_sizes(robot, ndx: int, nu: int) -> None:
         raise CostConfigError(f"standing terms need ndx = 2 nv = {2 * robot.nv}, got {ndx}")
 
 
+def _standing_residual(robot, name, feature_names, expression, params, ndx, nu, compile, features, group) -> SymbolicResidual:
+    """A standing-term residual over the named features (shared ones from ``features``), in the library's cache."""
+    return SymbolicResidual(
+        name, _pick(robot, features, feature_names), expression, params, ndx, nu, compile=compile, group=group, cache_key=_KEY
+    )
+
+
 def height_residual(robot, ndx, nu, *, h_goal=None, compile=False, features=None, group=None) -> SymbolicResidual:
     """r = h − h_goal [m] (1); parameter ``h_goal`` (default: h at the home posture)."""
     _check_sizes(robot, ndx, nu)
@@ -227,48 +234,22 @@ def height_residual(robot, ndx, nu, *, h_goal=None, compile=False, features=None
     def expr(phi, p, u):
         return _torso_height(phi) - p["h_goal"]
 
-    return SymbolicResidual(
-        "standing_height",
-        _pick(robot, features, _HEIGHT_FEATURES),
-        expr,
-        {"h_goal": goal},
-        ndx,
-        nu,
-        compile=compile,
-        group=group,
-        cache_key=_KEY,
-    )
+    return _standing_residual(robot, "standing_height", _HEIGHT_FEATURES, expr, {"h_goal": goal}, ndx, nu, compile, features, group)
 
 
 def com_velocity_residual(robot, ndx, nu, *, compile=False, features=None, group=None) -> SymbolicResidual:
     """r = vcom_xy [m/s] (2): the whole-body CoM's horizontal velocity."""
     _check_sizes(robot, ndx, nu)
-    return SymbolicResidual(
-        "standing_com_velocity",
-        _pick(robot, features, ("vcom",)),
-        lambda phi, p, u: phi["vcom"][:2],
-        None,
-        ndx,
-        nu,
-        compile=compile,
-        group=group,
-        cache_key=_KEY,
+    return _standing_residual(
+        robot, "standing_com_velocity", ("vcom",), lambda phi, p, u: phi["vcom"][:2], None, ndx, nu, compile, features, group
     )
 
 
 def joint_velocity_residual(robot, ndx, nu, *, compile=False, features=None, group=None) -> SymbolicResidual:
     """r = v[6:] [rad/s] (21): the actuated joint velocities."""
     _check_sizes(robot, ndx, nu)
-    return SymbolicResidual(
-        "standing_joint_velocity",
-        _pick(robot, features, ("v_joints",)),
-        lambda phi, p, u: phi["v_joints"],
-        None,
-        ndx,
-        nu,
-        compile=compile,
-        group=group,
-        cache_key=_KEY,
+    return _standing_residual(
+        robot, "standing_joint_velocity", ("v_joints",), lambda phi, p, u: phi["v_joints"], None, ndx, nu, compile, features, group
     )
 
 
@@ -288,17 +269,7 @@ def balance_residual(robot, ndx, nu, *, compile=False, features=None, group=None
     """r = s(h) (cp − P(cp)) [m] (2): capture point minus its projection P on the shortened foot segment (xy)."""
     _check_sizes(robot, ndx, nu)
     names = ("com", "vcom", *_HEIGHT_FEATURES)
-    return SymbolicResidual(
-        "standing_balance",
-        _pick(robot, features, names),
-        lambda phi, p, u: _balance(phi),
-        None,
-        ndx,
-        nu,
-        compile=compile,
-        group=group,
-        cache_key=_KEY,
-    )
+    return _standing_residual(robot, "standing_balance", names, lambda phi, p, u: _balance(phi), None, ndx, nu, compile, features, group)
 
 
 def _upright(phi):
@@ -316,33 +287,24 @@ def upright_residual(robot, ndx, nu, *, compile=False, features=None, group=None
     """r (8) = [torso z-axis z − 1; 0.3 (pelvis z-axis z − 1); 0.1 s(h) (left sole z-axis − e_z); 0.1 s(h) (right − e_z)]."""
     _check_sizes(robot, ndx, nu)
     names = ("z_torso", "z_pelvis", "z_left", "z_right", *_HEIGHT_FEATURES)
-    return SymbolicResidual(
-        "standing_upright",
-        _pick(robot, features, names),
-        lambda phi, p, u: _upright(phi),
-        None,
-        ndx,
-        nu,
-        compile=compile,
-        group=group,
-        cache_key=_KEY,
-    )
+    return _standing_residual(robot, "standing_upright", names, lambda phi, p, u: _upright(phi), None, ndx, nu, compile, features, group)
 
 
 def posture_residual(robot, ndx, nu, *, q_ref=None, compile=False, features=None, group=None) -> SymbolicResidual:
     """r = q[7:] − q_ref [rad] (21); parameter ``q_ref`` (default ``q_home[7:]``)."""
     _check_sizes(robot, ndx, nu)
     ref = np.array(robot.q_home[7:] if q_ref is None else q_ref, dtype=float)
-    return SymbolicResidual(
+    return _standing_residual(
+        robot,
         "standing_posture",
-        _pick(robot, features, ("q_joints",)),
+        ("q_joints",),
         lambda phi, p, u: phi["q_joints"] - p["q_ref"],
         {"q_ref": ref},
         ndx,
         nu,
-        compile=compile,
-        group=group,
-        cache_key=_KEY,
+        compile,
+        features,
+        group,
     )
 
 
@@ -355,16 +317,8 @@ def foot_velocity_residual(robot, ndx, nu, *, compile=False, features=None, grou
     """r = s(h) (vcom_xy − ½ (v_left,xy + v_right,xy)) [m/s] (2), sole-frame world velocities."""
     _check_sizes(robot, ndx, nu)
     names = ("vcom", "v_left", "v_right", *_HEIGHT_FEATURES)
-    return SymbolicResidual(
-        "standing_foot_velocity",
-        _pick(robot, features, names),
-        lambda phi, p, u: _foot_velocity(phi),
-        None,
-        ndx,
-        nu,
-        compile=compile,
-        group=group,
-        cache_key=_KEY,
+    return _standing_residual(
+        robot, "standing_foot_velocity", names, lambda phi, p, u: _foot_velocity(phi), None, ndx, nu, compile, features, group
     )
 
 

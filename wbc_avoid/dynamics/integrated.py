@@ -441,9 +441,9 @@ class _KnotBatch:
         self._JV = np.zeros((T, nb, nb))
         self._dts = np.zeros((T, 1, 1))
         # Constant parts: dv+/dv = I (velocity rows) and dq+/dq = I past the free-flyer block.
-        # as indices into F: the diagonals of the velocity-velocity block and of the joint block
-        self._dv = np.arange(nv)
-        self._dq = np.arange(nb, nv)
+        # indices into F of the diagonals of the velocity-velocity block and of the joint block
+        self._dv = 1 + nv + np.arange(nv)
+        self._dq = 1 + np.arange(nb, nv)
 
     @classmethod
     def create(cls, models, datas, F, L) -> _KnotBatch | None:  # noqa: N803
@@ -506,8 +506,7 @@ class _KnotBatch:
         """Derivatives of every knot at (xs[k], us[k]) (``calc`` ran there); False: not done (use the per-knot path)."""
         cb = self.cost_batch
         if not cb.prepare() or not self._costs_current():
-            cb.mark_dirty()  # the per-knot path writes L now
-            return False
+            return False  # the problem's per-knot path then runs and marks the batch dirty
         nq, nb, nv = self.nq, self.nb, self.nv
         jq, jv, dts = self._JQ, self._JV, self._dts
         arg0, arg1 = pin.ARG0, pin.ARG1
@@ -554,14 +553,14 @@ class _KnotBatch:
         F = self.F  # noqa: N806
         fv = F[:, 1 + nv :, 1:]
         np.multiply(self.GA, dts, out=fv)
-        F[:, 1 + nv + self._dv, 1 + nv + self._dv] += 1.0
+        F[:, self._dv, self._dv] += 1.0
         # Configuration rows: dq+/d(x, u) = [Jq 0 0] + dt Jv dv+/d(x, u) (Jq, Jv identity past nb).
         JV = self._JV  # noqa: N806
         JV *= dts
         np.matmul(JV, fv[:, :nb], out=F[:, 1 : 1 + nb, 1:])
         fq = F[:, 1 + nb : 1 + nv, 1:]
         np.multiply(fv[:, nb:], dts, out=fq)
-        F[:, 1 + self._dq, 1 + self._dq] += 1.0
+        F[:, self._dq, self._dq] += 1.0
         F[:, 1 : 1 + nb, 1 : 1 + nb] += self._JQ
         cb.finish()
         return True

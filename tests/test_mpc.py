@@ -215,3 +215,51 @@ def test_adaptive_line_search_starts_at_twice_the_last_step(h12):
     assert all(a <= mpc.solver.alphas[0] for a in mpc.solver.alphas)
     mpc.reset(obs)
     assert mpc._last_step == 0.0
+
+
+def test_effort_limit_term(h12):
+    """The optional effort-limit term: ±tau/tau_max - (1 - margin), exact Jacobians, on running knots only."""
+    from conftest import kinematics_at, random_state, state_fd
+
+    from wbc_avoid.mpc import _effort_limit_residual
+
+    mpc = AvoidMPC(h12, horizon=0.045, effort_limit_weight=50.0, effort_limit_margin=0.2, contact_weight=0.0)
+    assert "effort_limit" in mpc.running[0].costs and "effort_limit" not in mpc.terminal.costs
+    assert mpc.running[0].costs.terms["effort_limit"].weight == 50.0
+    model = mpc.running[0]
+    res = _effort_limit_residual(h12, model, 2 * h12.nv, h12.nu, 0.2)
+    rng = np.random.default_rng(8)
+    q, v = random_state(h12, rng)
+    x, u = np.r_[q, v], q[7:] + 0.3 * rng.normal(size=h12.nu)
+
+    def r_at(xx, uu):
+        d = res.create_data()
+        res.calc(d, xx, uu, kinematics_at(h12, xx[: h12.nq], xx[h12.nq :]))
+        return d.r.copy()
+
+    data = res.create_data()
+    res.calc(data, x, u, kinematics_at(h12, q, v))
+    res.calc_diff(data, x, u, kinematics_at(h12, q, v))
+    act = model.actuation
+    tau = (act.kp * (u - q[7:]) - act.kd * v[6:]) / h12.effort_limit
+    np.testing.assert_allclose(data.r, np.r_[tau - 0.8, -tau - 0.8], atol=1e-12)
+    assert np.any(data.r > 0) and np.any(data.r < 0)  # the state is beyond some limits, inside others
+    np.testing.assert_allclose(data.Rx, state_fd(h12, lambda xx: r_at(xx, u), x), atol=1e-6)
+    fd_u = np.stack([(r_at(x, u + 1e-6 * e) - r_at(x, u - 1e-6 * e)) / 2e-6 for e in np.eye(h12.nu)], 1)
+    np.testing.assert_allclose(data.Ru, fd_u, atol=1e-6)
+    for bad in ({"effort_limit_weight": -1.0}, {"effort_limit_margin": 1.0}):
+        with pytest.raises(InvalidInputError, match=next(iter(bad))):
+            AvoidMPC(h12, horizon=0.045, **bad)
+
+
+def test_capture_point_option_selects_knots(h12):
+    """capture_weight adds the capture_point term at the knots starting at or after capture_after."""
+    mpc = AvoidMPC(h12, horizon=0.09, capture_weight=20.0, capture_after=0.045)
+    has = ["capture_point" in m.costs for m in mpc.running] + ["capture_point" in mpc.terminal.costs]
+    assert has == [False, False, False, True, True, True, True]
+    assert mpc.running[-1].costs.terms["capture_point"].weight == 20.0  # uniform grid: no dt scaling
+    assert mpc.terminal.costs.terms["capture_point"].weight == 20.0
+    assert not any("capture_point" in m.costs for m in AvoidMPC(h12, horizon=0.045).running)
+    for bad in ({"capture_weight": -1.0}, {"capture_after": 2.0}):
+        with pytest.raises(InvalidInputError, match=next(iter(bad))):
+            AvoidMPC(h12, horizon=0.045, **bad)

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 import pytest
-from conftest import kinematics_at, mujoco_at, random_state
+from conftest import kinematics_at, mujoco_at, random_state, residual_fd
 
 from wbc_avoid.costs import CostConfigError, CostSum, NormKind
 from wbc_avoid.costs.standing import (
@@ -400,3 +400,71 @@ def test_shared_feature_cache_follows_the_point_and_the_data(h12):
                 np.testing.assert_array_equal(rd.r, r)
                 np.testing.assert_allclose(rd.Rx, Rx, rtol=0, atol=1e-12)
                 np.testing.assert_array_equal(rd.Ru, Ru)
+
+
+# ------------------------------------------------------------ capture point (extra term)
+def mujoco_capture_rows(robot, q, v, margin):
+    """The capture_point rows from MuJoCo quantities (subtree CoM and velocity, sole sites)."""
+    m = robot.mj_model
+    d = mujoco_at(robot, q)
+    d.qvel[:] = robot.v_to_mujoco(q, v)
+    mujoco.mj_forward(m, d)
+    mujoco.mj_subtreeVel(m, d)
+    root = robot.mj_root_body
+    com, vcom = d.subtree_com[root], d.subtree_linvel[root]
+    left, right = (d.site_xpos[robot.mj_site_id(n)] for n in robot.foot_frames)
+    hc = max(com[2] - 0.5 * (left[2] + right[2]), 0.1)
+    xi = com[:2] + vcom[:2] * np.sqrt(hc / 9.81)
+    ey = (left[:2] - right[:2]) / np.linalg.norm(left[:2] - right[:2])
+    ex = np.array([ey[1], -ey[0]])
+    rel = xi - 0.5 * (left[:2] + right[:2])
+    a, b = rel @ ex, rel @ ey
+    ax, by = 0.115 - margin, 0.5 * np.linalg.norm(left[:2] - right[:2]) + 0.04 - margin
+    return np.array([a - ax, -ax - a, b - by, -by - b])
+
+
+@pytest.fixture(scope="module")
+def capture_terms(h12):
+    return {t.name: t for t in standing_terms(h12, 2 * h12.nv, h12.nu, capture_weight=250.0, capture_margin=0.02)}
+
+
+def test_capture_point_term_is_extra_and_validated(h12, capture_terms):
+    assert "capture_point" not in {t.name for t in standing_terms(h12, 2 * h12.nv, h12.nu)}
+    term = capture_terms["capture_point"]
+    assert list(capture_terms)[-1] == "capture_point" and term.weight == 250.0
+    assert term.norm.kind == NormKind.RECTIFY and term.residual.nr == 4 and not term.residual.uses_u
+    with pytest.raises(CostConfigError, match="capture_weight"):
+        standing_terms(h12, 2 * h12.nv, h12.nu, capture_weight=-1.0)
+    with pytest.raises(CostConfigError, match="margin"):
+        standing_terms(h12, 2 * h12.nv, h12.nu, capture_weight=1.0, capture_margin=0.05)
+
+
+def test_capture_point_values_match_mujoco_and_signs(h12, capture_terms):
+    term = {"capture_point": capture_terms["capture_point"]}
+    rest = residuals(h12, term, np.r_[h12.q_home, np.zeros(h12.nv)], h12.q_home[7:])["capture_point"]
+    assert np.all(rest < -0.05)  # at rest the capture point is well inside both soles
+    np.testing.assert_allclose(rest, mujoco_capture_rows(h12, h12.q_home, np.zeros(h12.nv), 0.02), atol=1e-9)
+    rng = np.random.default_rng(11)
+    for push, row in (
+        (np.array([0.6, 0.0, 0.0]), 0),
+        (np.array([-0.6, 0.0, 0.0]), 1),
+        (np.array([0.0, 0.8, 0.0]), 2),
+        (np.array([0.0, -0.8, 0.0]), 3),
+    ):
+        q, v = near_home(h12, rng, scale=0.01)
+        v[:3] = push  # base linear velocity (LOCAL, base near level): the whole body moves with it
+        r = residuals(h12, term, np.r_[q, v], h12.q_home[7:])["capture_point"]
+        np.testing.assert_allclose(r, mujoco_capture_rows(h12, q, v, 0.02), atol=1e-9)
+        assert r[row] > 0.0 and np.argmax(r) == row, (push, r)
+
+
+def test_capture_point_jacobian_matches_manifold_finite_differences(h12, capture_terms):
+    term = capture_terms["capture_point"]
+    rng = np.random.default_rng(5)
+    for q, v in fd_states(h12):
+        x, u = np.r_[q, v], h12.q_home[7:] + rng.normal(scale=0.2, size=h12.nu)
+        _, Rx, Ru = derivatives(h12, {"capture_point": term}, x, u)["capture_point"]
+        fd = residual_fd(h12, term.residual, x, u)
+        assert np.linalg.norm(Rx - fd) / max(np.linalg.norm(fd), 1.0) < 1e-6
+        assert np.linalg.norm(Rx[:, h12.nv :]) > 1e-3  # the velocity enters through the CoM velocity
+        assert not np.any(Ru)

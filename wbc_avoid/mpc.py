@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
+import casadi as ca
 import numpy as np
 import pinocchio as pin
 
@@ -141,16 +142,32 @@ def skin_reach(robot: Robot) -> float:
     return best
 
 
-def _effort_residual(robot: Robot, model: IntegratedActionModel, ndx: int, nu: int) -> SymbolicResidual:
-    """PD torque over the effort limit, (Kp (u - q_j) - Kd v_j) / tau_max, per actuated joint."""
+def _pd_torque_residual(robot: Robot, model: IntegratedActionModel, ndx: int, nu: int, name: str, rows, extra=None) -> SymbolicResidual:
+    """A residual ``rows(tau_n, p)`` of the normalised PD torque tau_n = (Kp (u - q_j) - Kd v_j) / tau_max."""
     act = model.actuation
     features = [JointPositions("qj", robot.model), JointVelocities("vj", robot.model)]
 
     def expression(phi, p, u):
-        return (p["kp"] * (u - phi["qj"]) - p["kd"] * phi["vj"]) / p["tau_max"]
+        return rows((p["kp"] * (u - phi["qj"]) - p["kd"] * phi["vj"]) / p["tau_max"], p)
 
-    params = {"kp": act.kp, "kd": act.kd, "tau_max": robot.effort_limit}
-    return SymbolicResidual("effort", features, expression, params, ndx, nu, uses_u=True, cache_key=("effort", robot.name))
+    params = {"kp": act.kp, "kd": act.kd, "tau_max": robot.effort_limit, **(extra or {})}
+    return SymbolicResidual(name, features, expression, params, ndx, nu, uses_u=True, cache_key=(name, robot.name))
+
+
+def _effort_residual(robot: Robot, model: IntegratedActionModel, ndx: int, nu: int) -> SymbolicResidual:
+    """PD torque over the effort limit, (Kp (u - q_j) - Kd v_j) / tau_max, per actuated joint."""
+    return _pd_torque_residual(robot, model, ndx, nu, "effort", lambda tau, p: tau)
+
+
+def _effort_limit_residual(robot: Robot, model: IntegratedActionModel, ndx: int, nu: int, margin: float) -> SymbolicResidual:
+    """PD torque beyond (1 - margin) of the effort limit, both signs (2 nu; negative inside): ``±tau / tau_max - (1 - margin)``.
+
+    MuJoCo clips the actuator force at the effort limit; the knot model does not. With the rectify
+    norm this term is ~0 inside the limits and grows linearly beyond, so plans stay within what the
+    actuators deliver at the planned states (the ankles saturate first when the plan leans far).
+    """
+    limit = {"limit": np.full(nu, 1.0 - margin)}
+    return _pd_torque_residual(robot, model, ndx, nu, "effort_limit", lambda tau, p: ca.vertcat(tau - p["limit"], -tau - p["limit"]), limit)
 
 
 class AvoidMPC:
@@ -206,6 +223,20 @@ class AvoidMPC:
             ``u = u_ff + feedback_gain K (x ⊖ x_plan)``. Default 0: in closed loop with MuJoCo the
             full feedback (1.0) made the targets jitter (action magnitude ~0.3 per step) and the
             robot fall or get hit, while feed-forward only dodged (see the issue-5 notes).
+        capture_weight: weight of the ``capture_point`` term (capture point outside the support
+            rectangle of the soles, rectify norm; :func:`~wbc_avoid.costs.standing.capture_point_residual`)
+            at the knots starting at or after ``capture_after`` [s] (0: every knot; the horizon:
+            the terminal knot only); ``capture_margin`` [m] insets the rectangle. Not in the paper;
+            0 (default) leaves it out. Most failures of the defaults are falls 0.5-2.5 s after a dodge
+            that left the capture point past the toes; on the first seed-0 trajectories the term
+            turned falls into hits instead (weight 100: 4 successes / 10 hits / 2 falls in 16 vs
+            5 / 6 / 5 without; weight 1000 from 0.5 s on: 5 / 12 / 2 in 19 vs 7 / 7 / 5), so it is
+            opt-in.
+        effort_limit_weight: weight of an ``effort_limit`` term, ``±tau / tau_max - (1 -
+            effort_limit_margin)`` per joint with the rectify norm (MuJoCo clips the PD torque at
+            the limit, the knot model does not). Not in the paper; 0 (default) leaves it out. At
+            1000 it did as the capture-point term (4 / 11 / 2 in the first 17 seed-0 trajectories
+            vs 5 / 7 / 5).
     """
 
     def __init__(
@@ -232,6 +263,11 @@ class AvoidMPC:
         reg_init: float = 0.0,
         warm_start: str | None = None,
         adaptive_line_search: bool = False,
+        capture_weight: float = 0.0,
+        capture_margin: float = 0.03,
+        capture_after: float = 0.0,
+        effort_limit_weight: float = 0.0,
+        effort_limit_margin: float = 0.1,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -276,8 +312,21 @@ class AvoidMPC:
         if not (np.isfinite(feedback_gain) and 0.0 <= feedback_gain <= 1.0):
             raise InvalidInputError(f"feedback_gain must be in [0, 1], got {feedback_gain}")
         self.feedback_gain = float(feedback_gain)
+        if not (np.isfinite(capture_weight) and capture_weight >= 0):
+            raise InvalidInputError(f"capture_weight must be >= 0, got {capture_weight}")
+        self.capture_weight, self.capture_margin = float(capture_weight), float(capture_margin)
+        if not (np.isfinite(capture_after) and 0.0 <= capture_after <= horizon):
+            raise InvalidInputError(f"capture_after must be in [0, horizon] s, got {capture_after}")
+        self.capture_after = float(capture_after)
+        if not (np.isfinite(effort_limit_weight) and effort_limit_weight >= 0):
+            raise InvalidInputError(f"effort_limit_weight must be >= 0, got {effort_limit_weight}")
+        if not (np.isfinite(effort_limit_margin) and 0.0 <= effort_limit_margin < 1.0):
+            raise InvalidInputError(f"effort_limit_margin must be in [0, 1), got {effort_limit_margin}")
+        self.effort_limit_weight, self.effort_limit_margin = float(effort_limit_weight), float(effort_limit_margin)
 
-        knots = [self._knot(terminal=False, dt=h) for h in self.knot_dts] + [self._knot(terminal=True, dt=self.knot_dts[-1])]
+        starts = np.r_[0.0, np.cumsum(self.knot_dts)]
+        knots = [self._knot(terminal=False, dt=h, start=t) for h, t in zip(self.knot_dts, starts, strict=False)]
+        knots.append(self._knot(terminal=True, dt=self.knot_dts[-1], start=starts[-1]))
         self.running = [model for model, _ in knots[:-1]]
         self.terminal = knots[-1][0]
         self.avoidance = [terms for _, terms in knots]  # per knot, for the obstacle prediction
@@ -306,16 +355,21 @@ class AvoidMPC:
     config_radius = 0.15
     """Obstacle radius [m] the avoidance terms assume (the paper's 30 cm sphere)."""
 
-    def _knot(self, terminal: bool, dt: float) -> tuple[IntegratedActionModel, list]:
+    def _knot(self, terminal: bool, dt: float, start: float) -> tuple[IntegratedActionModel, list]:
         model = IntegratedActionModel.from_robot(self.robot, dt=dt, actuation="pd")
         ndx, nu = model.state.ndx, model.nu
         costs = CostSum(model.state, nu, terminal=terminal)
-        for term in standing_terms(self.robot, ndx, nu, weights=self.weights):
+        capture = self.capture_weight if start >= self.capture_after - 1e-9 else 0.0
+        extra = {"capture_weight": capture, "capture_margin": self.capture_margin}
+        for term in standing_terms(self.robot, ndx, nu, weights=self.weights, **extra):
             if terminal and term.residual.uses_u:
                 continue
             costs.add(term)
         if self.effort_weight > 0 and not terminal:
             costs.add(CostTerm("effort", _effort_residual(self.robot, model, ndx, nu), Norm(NormKind.QUADRATIC), self.effort_weight))
+        if self.effort_limit_weight > 0 and not terminal:
+            residual = _effort_limit_residual(self.robot, model, ndx, nu, self.effort_limit_margin)
+            costs.add(CostTerm("effort_limit", residual, Norm(NormKind.RECTIFY, p=0.01), self.effort_limit_weight))
         if self.contact_weight > 0 and not terminal:
             for term in contact_terms(self.robot, ndx, nu, weight=self.contact_weight, p=self.contact_smoothing):
                 costs.add(term)

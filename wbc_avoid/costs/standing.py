@@ -67,6 +67,7 @@ import numpy as np
 import pinocchio as pin
 
 from . import CostConfigError
+from .contact_costs import SOLE_HALF_LENGTH, SOLE_HALF_WIDTH
 from .cost_sum import CostSum, CostTerm
 from .features import (
     CenterOfMass,
@@ -91,7 +92,10 @@ __all__ = [
     "STANDING_TERM_NAMES",
     "TORSO_FRAME",
     "PELVIS_FRAME",
+    "CAPTURE_POINT_NORM",
+    "SUPPORT_MARGIN",
     "balance_residual",
+    "capture_point_residual",
     "com_velocity_residual",
     "control_residual",
     "foot_velocity_residual",
@@ -155,6 +159,12 @@ STANDING_HEIGHT_SCALE = 0.45
 STANDING_OFFSET = 0.4
 FOOT_DISTANCE_EPS = 1e-6
 """Regularisation of the foot distance in Balance [m]."""
+SUPPORT_MARGIN = 0.03
+"""Default inset [m] of the support rectangle of :func:`capture_point_residual` from the sole edges."""
+CAPTURE_POINT_NORM = (8, (0.01,))
+"""MJPC norm id and parameters of the (extra) ``capture_point`` term: rectify, 1 cm smoothing."""
+GRAVITY = 9.81
+"""[m/s²] of the capture point's natural frequency."""
 UPRIGHT_PELVIS_SCALE = 0.3
 UPRIGHT_FOOT_SCALE = 0.1
 
@@ -272,6 +282,40 @@ def balance_residual(robot, ndx, nu, *, compile=False, features=None, group=None
     return _standing_residual(robot, "standing_balance", names, lambda phi, p, u: _balance(phi), None, ndx, nu, compile, features, group)
 
 
+def _capture_point(phi, p, u=None):
+    left, right = phi["p_left"], phi["p_right"]
+    com, vcom = phi["com"], phi["vcom"]
+    hc = ca.fmax(com[2] - 0.5 * (left[2] + right[2]), 0.1)  # CoM height above the soles, floored at 10 cm
+    xi = com[:2] + vcom[:2] * ca.sqrt(hc / GRAVITY)  # instantaneous capture point (LIP), xy
+    delta = left[:2] - right[:2]
+    dist = ca.sqrt(ca.sumsqr(delta) + FOOT_DISTANCE_EPS**2)
+    ey = delta / dist  # right -> left foot
+    ex = ca.vertcat(ey[1], -ey[0])  # forward
+    rel = xi - 0.5 * (left[:2] + right[:2])
+    a, b = ca.dot(rel, ex), ca.dot(rel, ey)
+    ax = SOLE_HALF_LENGTH - p["margin"]
+    by = 0.5 * dist + SOLE_HALF_WIDTH - p["margin"]
+    return ca.vertcat(a - ax, -ax - a, b - by, -by - b)
+
+
+def capture_point_residual(robot, ndx, nu, *, margin: float = SUPPORT_MARGIN, compile=False, features=None, group=None) -> SymbolicResidual:
+    """Capture point beyond the support rectangle of both soles [m] (4; negative inside). Not in the paper.
+
+    ξ = c_xy + v_c,xy sqrt(h_c / g) (linear inverted pendulum, h_c the CoM height above the mean
+    sole height) in the frame of the feet: x forward (perpendicular to the right→left sole
+    segment), y along it, origin at the soles' midpoint. Rows ``[a − X', −X' − a, b − Y', −Y' − b]``
+    with (a, b) = ξ there, X' = X − margin (X the sole half length) and Y' = ½ |Δ| + Y − margin.
+    A state whose ξ leaves the feet's support cannot be stopped without a step; with the rectify norm
+    the term is ~0 inside and grows linearly outside. The rectangle is the support polygon of two
+    parallel soles side by side (the stance of this task); for staggered feet it approximates it.
+    """
+    _check_sizes(robot, ndx, nu)
+    if not (np.isfinite(margin) and 0.0 <= margin < SOLE_HALF_WIDTH):
+        raise CostConfigError(f"capture-point margin must be in [0, {SOLE_HALF_WIDTH}) m, got {margin}")
+    names = ("com", "vcom", "p_left", "p_right")
+    return _standing_residual(robot, "standing_capture_point", names, _capture_point, {"margin": margin}, ndx, nu, compile, features, group)
+
+
 def _upright(phi):
     s = standing_factor(_torso_height(phi))
     ez = ca.DM([0.0, 0.0, 1.0])
@@ -362,8 +406,10 @@ def standing_terms(
     h_goal: float | None = None,
     q_ref: np.ndarray | None = None,
     u_ref: np.ndarray | None = None,
+    capture_weight: float = 0.0,
+    capture_margin: float = SUPPORT_MARGIN,
 ) -> list[CostTerm]:
-    """The standing cost terms of Table V.
+    """The standing cost terms of Table V (and, with ``capture_weight`` > 0, the extra ``capture_point`` term).
 
     Args:
         robot: the :class:`~wbc_avoid.robot.Robot` (H12 frame names ``torso_link``,
@@ -378,10 +424,16 @@ def standing_terms(
             :data:`STANDING_TERM_NAMES` order).
         h_goal: height goal [m] (default: h at the home posture).
         q_ref, u_ref: posture and control references (default ``q_home[7:]``).
+        capture_weight: weight of a ``capture_point`` term (:func:`capture_point_residual`,
+            rectify norm :data:`CAPTURE_POINT_NORM`), appended after the paper's terms and sharing
+            their features; 0 (default) leaves it out, as in the paper.
+        capture_margin: inset [m] of that term's support rectangle.
 
     Returns:
-        CostTerms named as in :data:`STANDING_TERM_NAMES`, all active.
+        CostTerms named as in :data:`STANDING_TERM_NAMES` (plus ``capture_point``), all active.
     """
+    if not (np.isfinite(capture_weight) and capture_weight >= 0.0):
+        raise CostConfigError(f"capture_weight must be >= 0, got {capture_weight}")
     _check_sizes(robot, ndx, nu)
     table = _weights(weights, overrides)
     names = STANDING_TERM_NAMES if include is None else tuple(include)
@@ -405,6 +457,9 @@ def standing_terms(
     for name in names:
         norm_id, params = NORMS[name]
         terms.append(CostTerm(name, builders[name](), Norm.from_mjpc(norm_id, params), table[name]))
+    if capture_weight > 0.0:
+        residual = capture_point_residual(robot, ndx, nu, margin=capture_margin, features=feats, **kw)
+        terms.append(CostTerm("capture_point", residual, Norm.from_mjpc(*CAPTURE_POINT_NORM), capture_weight))
     return terms
 
 

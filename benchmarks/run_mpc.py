@@ -1,13 +1,16 @@
 """Main job: the paper's MPC evaluation (Sec. IV-A, Fig. 3, Fig. 7) in closed loop with MuJoCo.
 
-    python benchmarks/run_mpc.py                 # CPS at 0.25 m on the 100 trajectories
+    python benchmarks/run_mpc.py                 # AvoidMPC, CPS at 0.25 m, the first 10 trajectories
+    python benchmarks/run_mpc.py --limit 100     # the same on all 100 (~1 h on 2 cores)
     python benchmarks/run_mpc.py --full          # {CPS, ToF, CPS+ToF, unnormalized CPS} x 8 ranges x 100
     python benchmarks/run_mpc.py --config tof --range 1.0 --limit 10 --workers 2 --out results/tof
 
 Results are appended per episode to OUT/results.csv (an interrupted run resumes);
 OUT/summary.md holds the success table beside the paper's figures, OUT/*.png the
-plots. The default controller is ``hold`` (the PD loop at home) until AvoidMPC
-is fast enough for the default run (issue 5); ``--controller mpc`` evaluates it.
+plots. AvoidMPC runs at ~0.03-0.04x real time per worker (issue 5), so the
+default run stops after the first 10 trajectories (a few minutes on 2 cores);
+``--limit 100`` (or ``--full``) evaluates the whole set. ``--controller hold``
+evaluates the PD loop at home (every aimed obstacle hits).
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 HERE = Path(__file__).resolve().parent
+DEFAULT_LIMIT = 10
+"""Trajectories of the default MPC run: AvoidMPC is far from real time (issue 5)."""
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -36,14 +41,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--range", action="append", type=float, dest="ranges", help="sensing range [m] (repeatable); default 0.25")
     p.add_argument("--trajectories", type=Path, default=None, help="trajectories JSON (default benchmarks/trajectories.json)")
     p.add_argument("--seed", type=int, default=None, help="draw 100 new trajectories with this seed instead of a file")
-    p.add_argument("--limit", type=int, default=None, help="only the first N trajectories")
+    p.add_argument(
+        "--limit",
+        type=int,
+        default=None,
+        help=f"only the first N trajectories (default: {DEFAULT_LIMIT} for the MPC without --full, else all)",
+    )
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
     p.add_argument("--out", type=Path, default=Path("results") / "run_mpc", help="output folder")
     p.add_argument(
         "--controller",
         choices=CONTROLLERS,
-        default="hold",
-        help="hold: the PD loop at home (default until AvoidMPC is fast enough, issue 5); mpc: AvoidMPC",
+        default="mpc",
+        help="mpc: AvoidMPC (default); hold: the PD loop at home",
     )
     p.add_argument(
         "--mpc",
@@ -64,6 +74,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"sensing ranges must be positive distances in m, got {args.ranges}")
     if args.limit is not None and args.limit < 1:
         p.error(f"--limit must be >= 1, got {args.limit}")
+    if args.limit is None and args.controller == "mpc" and not args.full:
+        args.limit = DEFAULT_LIMIT
     if args.workers < 1:
         p.error(f"--workers must be >= 1, got {args.workers}")
     if args.trajectories is not None and args.seed is not None:
@@ -115,8 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.limit:
         trajectories = trajectories[: args.limit]
     controller = args.controller
-    if controller == "hold":
-        print("Evaluating 'hold' (PD loop at home). AvoidMPC runs at ~0.06x real time so far (issue 5): use --controller mpc for it.")
+    if controller == "mpc" and len(trajectories) < 100:
+        print(f"AvoidMPC on the first {len(trajectories)} trajectories (~0.03x real time per worker, issue 5); --limit 100 for all.")
     # Validate every grid cell's controller before any simulation starts.
     for config in args.config:
         for rng in args.ranges:

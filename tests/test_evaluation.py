@@ -77,9 +77,14 @@ def test_bad_input_fails_before_simulating(h12, tmp_path):
     run_mpc = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(run_mpc)
     bad_argvs = (["--config", "sonar"], ["--range", "-0.1"], ["--limit", "0"], ["--mpc", "n_knots"], ["--mpc", "n_knots=abc"])
-    for argv in (*bad_argvs, ["--mpc", "max_iter=2"]):  # the last: options need --controller mpc
+    for argv in (*bad_argvs, ["--controller", "hold", "--mpc", "max_iter=2"]):  # the last: options need the MPC
         with pytest.raises(SystemExit):
             run_mpc.parse_args(argv)
+    # The default run: AvoidMPC on the first 10 trajectories; --limit / --full / hold: as asked.
+    assert (run_mpc.parse_args([]).controller, run_mpc.parse_args([]).limit) == ("mpc", run_mpc.DEFAULT_LIMIT)
+    assert run_mpc.parse_args(["--limit", "100"]).limit == 100
+    assert run_mpc.parse_args(["--full"]).limit is None
+    assert run_mpc.parse_args(["--controller", "hold"]).limit is None
     bad = tmp_path / "bad.json"
     bad.write_text('{"trajectories": [{"index": 0}]}')
     with pytest.raises(InvalidInputError, match="malformed"):

@@ -263,3 +263,17 @@ def test_capture_point_option_selects_knots(h12):
     for bad in ({"capture_weight": -1.0}, {"capture_after": 2.0}):
         with pytest.raises(InvalidInputError, match=next(iter(bad))):
             AvoidMPC(h12, horizon=0.045, **bad)
+
+
+def test_weight_overrides(h12):
+    """weight_overrides sets any knot term's weight (running and terminal); unknown names and bad weights raise."""
+    mpc = AvoidMPC(
+        h12, sensors="cps_unnormalized", sensing_range=0.2, horizon=0.045, weight_overrides={"cps_proximity": 2.0, "height": 0.0}
+    )
+    for costs in [m.costs for m in mpc.running] + [mpc.terminal.costs]:
+        assert costs.terms["cps_proximity"].weight == 2.0 and costs.terms["height"].weight == 0.0
+        assert costs.terms["cps_com_offset"].weight == 100.0  # untouched: Table V
+    with pytest.raises(InvalidInputError, match="unknown cost terms"):
+        AvoidMPC(h12, horizon=0.045, weight_overrides={"tof_proximity": 1.0})  # not in the cps set
+    with pytest.raises(InvalidInputError, match="finite weight"):
+        AvoidMPC(h12, horizon=0.045, weight_overrides={"height": -1.0})

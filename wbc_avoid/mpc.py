@@ -237,6 +237,8 @@ class AvoidMPC:
             the limit, the knot model does not). Not in the paper; 0 (default) leaves it out. At
             1000 it did as the capture-point term (4 / 11 / 2 in the first 17 seed-0 trajectories
             vs 5 / 7 / 5).
+        weight_overrides: cost term name -> weight (before the dt scaling of running knots), for
+            any term of the knots (standing, avoidance, effort, contact, ...); unknown names raise.
     """
 
     def __init__(
@@ -268,6 +270,7 @@ class AvoidMPC:
         capture_after: float = 0.0,
         effort_limit_weight: float = 0.0,
         effort_limit_margin: float = 0.1,
+        weight_overrides: dict[str, float] | None = None,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -323,6 +326,11 @@ class AvoidMPC:
         if not (np.isfinite(effort_limit_margin) and 0.0 <= effort_limit_margin < 1.0):
             raise InvalidInputError(f"effort_limit_margin must be in [0, 1), got {effort_limit_margin}")
         self.effort_limit_weight, self.effort_limit_margin = float(effort_limit_weight), float(effort_limit_margin)
+        self.weight_overrides = {}
+        for name, value in dict(weight_overrides or {}).items():
+            if not (isinstance(value, int | float) and np.isfinite(value) and value >= 0):
+                raise InvalidInputError(f"weight_overrides[{name!r}] must be a finite weight >= 0, got {value!r}")
+            self.weight_overrides[str(name)] = float(value)
 
         starts = np.r_[0.0, np.cumsum(self.knot_dts)]
         knots = [self._knot(terminal=False, dt=h, start=t) for h, t in zip(self.knot_dts, starts, strict=False)]
@@ -336,6 +344,10 @@ class AvoidMPC:
         self.state = self.terminal.state
         self.knot_times = np.r_[0.0, np.cumsum(self.knot_dts)]
         self._avoid_names = [[t.name for t in terms] for terms in self.avoidance]
+        known = set(self.terminal.costs.terms).union(*(m.costs.terms for m in self.running))
+        unknown = sorted(set(self.weight_overrides) - known)
+        if unknown:
+            raise InvalidInputError(f"weight_overrides: unknown cost terms {unknown}; terms: {sorted(known)}")
         self._costs = [m.costs for m in self.running] + [self.terminal.costs]
         self._reach = skin_reach(robot) + self.sensing_range + self.config_radius
         self.u_home = np.array(robot.u_home)
@@ -376,6 +388,9 @@ class AvoidMPC:
         avoid = avoidance_terms(self.robot, self.config, ndx, nu, obstacle_radius=self.config_radius)
         for term in avoid:
             costs.add(term)
+        for name, value in self.weight_overrides.items():
+            if name in costs:
+                costs.set_weight(name, value)
         if not terminal:
             # Running costs are a Riemann sum over the horizon: a knot of duration dt_k counts
             # dt_k / dt times a knot of dt (1 on the paper's uniform grid), so coarse far knots

@@ -194,13 +194,16 @@ def run(T: int, robot: wbc_avoid.Robot, ocp: StandingOCP, max_iter: int, th_stop
             stamps.append(time.perf_counter())
 
     solver.setCallbacks([Stamp()])
+    c0 = time.thread_time()
     t0 = time.perf_counter()
     solver.solve(init_xs, init_us, max_iter, False)
+    croc_cpu = time.thread_time() - c0
     croc_times = np.diff(np.r_[t0, stamps])
     croc = {
         "iterations": int(solver.iter) + 1,
         "cost": float(solver.cost),
         "ms_per_iter": 1e3 * float(np.median(croc_times)),
+        "cpu_ms_per_iter": 1e3 * croc_cpu / (int(solver.iter) + 1),
         "threads": int(croc_problem.nthreads),
     }
     croc["split_ms"] = crocoddyl_split(solver)
@@ -218,12 +221,15 @@ def run(T: int, robot: wbc_avoid.Robot, ocp: StandingOCP, max_iter: int, th_stop
         return forward_pass(alpha)
 
     ours_solver.forward_pass = counted_forward_pass  # line-search trials per iteration
+    c0 = time.thread_time()
     sol = ours_solver.solve(np.array(init_xs), np.array(init_us), max_iter=max_iter)
+    ours_cpu = time.thread_time() - c0
     durations = np.array([h.duration for h in sol.history])
     ours = {
         "iterations": sol.iterations,
         "cost": sol.cost,
         "ms_per_iter": 1e3 * float(np.median(durations)),
+        "cpu_ms_per_iter": 1e3 * ours_cpu / max(sol.iterations, 1),
         "converged": sol.converged,
         "split_ms": {
             "calc_diff": 1e3 * sol.time_calc_diff / sol.iterations,
@@ -234,6 +240,11 @@ def run(T: int, robot: wbc_avoid.Robot, ocp: StandingOCP, max_iter: int, th_stop
     }
     rel = abs(ours["cost"] - croc["cost"]) / abs(croc["cost"])
     return {"T": T, "ours": ours, "crocoddyl": croc, "ratio": ours["ms_per_iter"] / croc["ms_per_iter"], "cost_rel_diff": rel}
+
+
+def _spread(values: list[float]) -> str:
+    v = np.asarray(values)
+    return f"median {np.median(v):.2f} (min {v.min():.2f}, max {v.max():.2f}, n={v.size})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -259,9 +270,14 @@ def main(argv: list[str] | None = None) -> int:
     for T in args.horizons:
         runs = [run(T, robot, ocp, args.max_iter, args.th_stop, args.croc_threads) for _ in range(args.repeats)]
         r = runs[0]
-        r["ours"]["ms_per_iter"] = float(np.median([x["ours"]["ms_per_iter"] for x in runs]))
-        r["crocoddyl"]["ms_per_iter"] = float(np.median([x["crocoddyl"]["ms_per_iter"] for x in runs]))
+        paired = [x["ratio"] for x in runs]  # each repeat's ours/Crocoddyl (run back to back)
+        cpu = [x["ours"]["cpu_ms_per_iter"] / x["crocoddyl"]["cpu_ms_per_iter"] for x in runs]
+        for key in ("ms_per_iter", "cpu_ms_per_iter"):
+            for side in ("ours", "crocoddyl"):
+                r[side][key] = float(np.median([x[side][key] for x in runs]))
         r["ratio"] = r["ours"]["ms_per_iter"] / r["crocoddyl"]["ms_per_iter"]
+        r["paired_ratios"] = paired
+        r["cpu_ratios"] = cpu
         results.append(r)
         print(
             f"{T:>4} {r['ours']['ms_per_iter']:>11.2f} {r['crocoddyl']['ms_per_iter']:>11.2f} {r['ratio']:>6.2f} "
@@ -273,6 +289,10 @@ def main(argv: list[str] | None = None) -> int:
             f"      ours per iteration: calc_diff {split['calc_diff']:.2f} ms, backward {split['backward']:.2f} ms, "
             f"forward {split['forward']:.2f} ms "
             f"({r['ours']['trials_per_iter']:.2f} line-search trials per iteration)"
+        )
+        print(
+            f"      per repeat: ratio of median ms/it {_spread(r['paired_ratios'])}; "
+            f"ratio of thread CPU time per iteration (mean over the iterations, less sensitive to other load) {_spread(r['cpu_ratios'])}"
         )
         cs = r["crocoddyl"]["split_ms"]
         print(

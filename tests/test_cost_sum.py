@@ -551,3 +551,46 @@ def test_norm_hessian_of_the_term_data(h12, state) -> None:
         _, g, H = term.norm.evaluate(td.rdata.r)
         assert np.allclose(td.g, g, rtol=1e-12, atol=1e-14)
         assert np.allclose(td.H, H, rtol=1e-12, atol=1e-12 * np.abs(H).max())
+
+
+def test_kinematic_needs_follow_the_terms(h12, state) -> None:
+    """The sum's kinematic level is the highest of its residuals', its frames the union of theirs
+    (None once one reads any frame); edits refresh the cached answer."""
+    nu, quad = h12.nu, Norm(K.QUADRATIC)
+    x_ref = np.r_[h12.q_home, np.zeros(h12.nv)]
+    c = CostSum(state, nu)
+    assert c.kinematic_needs() == ("none", ())
+    c.add(CostTerm("state", StateResidual(state, x_ref, nu), quad, 1.0))
+    c.add(CostTerm("control", ControlResidual(nu, ndx=state.ndx), quad, 1.0))
+    assert c.kinematic_needs() == ("none", ())
+    c.add(CostTerm("com", CoMPositionResidual(h12.model, np.zeros(3), nu), quad, 1.0))
+    assert c.kinematic_needs() == ("position", ())
+    feet = sorted(h12.frame_id(n) for n in ("left_foot", "right_foot"))
+    c.add(CostTerm("lf", FrameTranslationResidual(h12.model, feet[1], np.zeros(3), nu), quad, 1.0))
+    c.add(CostTerm("rf", FramePlacementResidual(h12.model, feet[0], pin.SE3.Identity(), nu), quad, 1.0))
+    assert c.kinematic_needs() == ("position", tuple(feet))
+    c.set_active("lf", False)  # inactive terms still count (their data stays consistent)
+    assert c.kinematic_needs() == ("position", tuple(feet))
+
+    class Undeclared(CoMPositionResidual):
+        pass
+
+    c.add(CostTerm("other", Undeclared(h12.model, np.zeros(3), nu), quad, 1.0))
+    assert c.kinematic_needs() == ("velocity", None) and c.kinematic_level() == "velocity"
+    c.remove("other")
+    assert c.kinematic_needs() == ("position", tuple(feet))
+    c["com"].residual = Undeclared(h12.model, np.zeros(3), nu)
+    assert c.kinematic_needs() == ("velocity", None)
+
+
+def test_kinematic_needs_follow_a_frame_change(h12, state) -> None:
+    nu, quad = h12.nu, Norm(K.QUADRATIC)
+    c = CostSum(state, nu)
+    res = FrameTranslationResidual(h12.model, "left_foot", np.zeros(3), nu)
+    c.add(CostTerm("foot", res, quad, 1.0))
+    assert c.kinematic_needs() == ("position", (h12.frame_id("left_foot"),))
+    res.frame_id = "right_foot"
+    assert res.frame_id == h12.frame_id("right_foot")
+    assert c.kinematic_needs() == ("position", (h12.frame_id("right_foot"),))
+    with pytest.raises(CostConfigError):
+        res.frame_id = "no_such_frame"

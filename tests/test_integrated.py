@@ -312,13 +312,15 @@ def test_structured_step_derivatives_match_the_general_path(h12, actuation):
         assert np.shares_memory(getattr(problem, name)[1], getattr(d, name))  # bound, not copied
 
 
-def _batch_problem(h12, actuation: str, T: int = 5):
-    """A shooting problem of integrated knots with the library's quadratic costs, at a random trajectory."""
+def _batch_problem(h12, actuation: str, T: int = 5, placement: bool = False):
+    """A shooting problem of integrated knots with the library's quadratic costs, at a random trajectory
+    (``placement``: plus a foot placement term, a residual the batch evaluates by its own methods)."""
     from wbc_avoid.costs import (
         CoMPositionResidual,
         ControlResidual,
         CostSum,
         CostTerm,
+        FramePlacementResidual,
         FrameTranslationResidual,
         Norm,
         NormKind,
@@ -339,6 +341,9 @@ def _batch_problem(h12, actuation: str, T: int = 5):
             c.add(CostTerm("control", ControlResidual(am.nu, rng.normal(size=am.nu), ndx=am.state.ndx), quad, 1e-3 * w))
         c.add(CostTerm("com", CoMPositionResidual(h12.model, rng.normal(size=3), am.nu), quad, 10.0 * w))
         c.add(CostTerm("torso", FrameTranslationResidual(h12.model, frame, rng.normal(size=3), am.nu), quad, 5.0 + w))
+        if placement:
+            ref = pin.SE3(pin.exp6(rng.normal(scale=0.3, size=6)))
+            c.add(CostTerm("foot", FramePlacementResidual(h12.model, h12.frame_id("left_foot"), ref, am.nu), quad, 2.0 * w))
         am.costs = c
         return am
 
@@ -352,9 +357,10 @@ def _batch_problem(h12, actuation: str, T: int = 5):
     return problem, np.array(xs), np.array(us)
 
 
+@pytest.mark.parametrize("placement", [False, True])
 @pytest.mark.parametrize("actuation", ["torque", "pd"])
-def test_batched_problem_derivatives_match_the_per_knot_path(h12, actuation):
-    problem, xs, us = _batch_problem(h12, actuation)
+def test_batched_problem_derivatives_match_the_per_knot_path(h12, actuation, placement):
+    problem, xs, us = _batch_problem(h12, actuation, placement=placement)
     assert problem._batch is not None
     problem.calc(xs, us)
     problem.calc_diff()
@@ -467,9 +473,10 @@ def _calc_both(problem, xs, us):
     return batched, per_knot
 
 
+@pytest.mark.parametrize("placement", [False, True])
 @pytest.mark.parametrize("actuation", ["torque", "pd"])
-def test_batched_problem_calc_matches_the_per_knot_path(h12, actuation):
-    problem, xs, us = _batch_problem(h12, actuation)
+def test_batched_problem_calc_matches_the_per_knot_path(h12, actuation, placement):
+    problem, xs, us = _batch_problem(h12, actuation, placement=placement)
     assert problem._batch is not None
     batched, per_knot = _calc_both(problem, xs, us)
     _assert_same_calc(batched, per_knot)
@@ -481,7 +488,6 @@ def test_batched_problem_calc_matches_the_per_knot_path(h12, actuation):
 
 
 def test_calc_dynamics_then_calc_costs_is_calc(h12):
-    am = IntegratedActionModel.from_robot(h12, dt=0.015, actuation="pd")
     problem, xs, us = _batch_problem(h12, "pd", T=2)
     am = problem.running_models[0]
     d1, d2 = am.create_data(), am.create_data()
@@ -490,20 +496,90 @@ def test_calc_dynamics_then_calc_costs_is_calc(h12):
     am.calc_dynamics(d2, xs[0], us[0])
     np.testing.assert_array_equal(d2.xnext, d1.xnext)
     assert am.calc_costs(d2, xs[0], us[0]) == d1.cost == d2.cost
-    # the costs see the full kinematics at x: constraintDynamics alone leaves data.v elsewhere
-    model, nq = h12.model, h12.model.nq
-    ref = model.createData()
-    pin.forwardKinematics(model, ref, xs[0][:nq], xs[0][nq:])
-    pin.centerOfMass(model, ref, xs[0][:nq], xs[0][nq:], False)
-    for a, b in zip(d2.pin_data.v, ref.v, strict=True):
-        np.testing.assert_allclose(a.vector, b.vector, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(d2.pin_data.vcom[0], ref.vcom[0], rtol=0, atol=1e-12)
     tm, td = problem.terminal_model, problem.terminal_model.create_data()
-    tm.calc_dynamics(td, xs[1], None)  # terminal: no dynamics, the costs run the full kinematics
+    tm.calc_dynamics(td, xs[1], None)  # terminal: no dynamics, the costs run the kinematics
     np.testing.assert_array_equal(td.xnext, xs[1])
     ref = tm.create_data()
     tm.calc(ref, xs[1], None)
     assert tm.calc_costs(td, xs[1], None) == ref.cost
+
+
+def _velocity_level_problem(h12, actuation: str):
+    """_batch_problem whose CoM residuals are an undeclared subclass (so the costs need the velocity level)."""
+    from wbc_avoid.costs import CoMPositionResidual
+
+    class UndeclaredCoM(CoMPositionResidual):
+        pass
+
+    problem, xs, us = _batch_problem(h12, actuation, T=3)
+    for m in [*problem.running_models, problem.terminal_model]:
+        term = m.costs.terms["com"]
+        term.residual = UndeclaredCoM(h12.model, term.residual.ref, m.nu)
+    problem = type(problem)(problem.x0, problem.running_models, problem.terminal_model)
+    return problem, xs, us
+
+
+@pytest.mark.parametrize("actuation", ["torque", "pd"])
+def test_costs_get_the_kinematics_they_declare(h12, actuation):
+    """Velocity-level costs see the full kinematics at x (constraintDynamics alone leaves data.v
+    elsewhere); position-level costs see the placements, CoM and declared frames at x."""
+    model, nq = h12.model, h12.model.nq
+    torso = h12.frame_id("torso_link")
+    problem, xs, us = _velocity_level_problem(h12, actuation)
+    assert problem.running_models[0].costs.kinematic_needs() == ("velocity", None)
+    problem.calc(xs, us)
+    problem.calc_diff()
+    for k, d in enumerate([*problem.running_datas, problem.terminal_data]):
+        ref = model.createData()
+        pin.forwardKinematics(model, ref, xs[k][:nq], xs[k][nq:])
+        pin.centerOfMass(model, ref, xs[k][:nq], xs[k][nq:], False)
+        for a, b in zip(d.pin_data.v, ref.v, strict=True):
+            np.testing.assert_allclose(a.vector, b.vector, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(d.pin_data.vcom[0], ref.vcom[0], rtol=0, atol=1e-12)
+    problem, xs, us = _batch_problem(h12, actuation, T=3)
+    assert problem.running_models[0].costs.kinematic_needs() == ("position", (torso,))
+    problem.calc(xs, us)
+    problem.calc_diff()
+    for k, d in enumerate([*problem.running_datas, problem.terminal_data]):
+        ref = model.createData()
+        pin.framesForwardKinematics(model, ref, xs[k][:nq])
+        pin.jacobianCenterOfMass(model, ref, xs[k][:nq], False)
+        pd = d.pin_data
+        for name in ("oMi", "liMi"):
+            for a, b in zip(getattr(pd, name), getattr(ref, name), strict=True):
+                np.testing.assert_allclose(a.homogeneous, b.homogeneous, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(pd.oMf[torso].homogeneous, ref.oMf[torso].homogeneous, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(pd.com[0], ref.com[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(pd.Jcom, ref.Jcom, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(pd.J, ref.J, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("actuation", ["torque", "pd"])
+@pytest.mark.parametrize("use_batch", [True, False])
+def test_position_level_kinematics_give_the_full_kinematics_numbers(h12, actuation, use_batch):
+    """Costs, gaps and derivatives with the position-level shortcut (placements from the contact
+    dynamics, declared frames only, Jacobians from those placements) equal those of the full
+    kinematics at seeded random trajectories."""
+    problem, xs, us = _batch_problem(h12, actuation, T=4)
+    problem.use_batch = use_batch
+    knots = [*problem.running_models, problem.terminal_model]
+    assert all(m.costs.kinematic_needs()[0] == "position" for m in knots)
+    names = ("F", "L", "VT", "fs", "costs")
+
+    def snapshot():
+        problem.calc(xs, us)
+        problem.calc_diff()
+        return {n: getattr(problem, n).copy() for n in names}
+
+    problem.calc(xs + 0.01, us)  # elsewhere first: nothing may be stale
+    problem.calc_diff()
+    fast = snapshot()
+    problem.calc(xs + 0.01, us)
+    for m in knots:
+        m.costs.kinematic_needs = lambda: ("velocity", None)  # instance attribute: the full kinematics
+    full = snapshot()
+    for n in names:
+        np.testing.assert_allclose(fast[n], full[n], rtol=1e-13, atol=1e-13 * max(np.abs(full[n]).max(), 1.0), err_msg=n)
 
 
 def test_batched_calc_honours_term_edits(h12):
@@ -571,3 +647,82 @@ def test_solver_with_and_without_the_batch(h12):
     assert a.iterations == b.iterations
     assert a.cost == pytest.approx(b.cost, rel=1e-12)
     np.testing.assert_allclose(a.xs, b.xs, rtol=0, atol=1e-9)
+
+
+def test_position_level_costs_without_contacts(h12):
+    """Without contact dynamics (ABA) the position-level kinematics run from q: the same cost and
+    derivatives as the full kinematics."""
+    from wbc_avoid.costs import CoMPositionResidual, CostSum, CostTerm, FrameTranslationResidual, Norm, NormKind
+
+    am = IntegratedActionModel.from_robot(h12, (), actuation="torque")
+    quad = Norm(NormKind.QUADRATIC)
+    c = CostSum(am.state, am.nu)
+    c.add(CostTerm("com", CoMPositionResidual(h12.model, np.array([0.1, 0.0, 0.9]), am.nu), quad, 3.0))
+    c.add(CostTerm("torso", FrameTranslationResidual(h12.model, h12.frame_id("torso_link"), np.zeros(3), am.nu), quad, 2.0))
+    am.costs = c
+    assert c.kinematic_needs()[0] == "position" and am.nc == 0
+    rng = np.random.default_rng(3)
+    q, v = random_state(h12, rng)
+    x, u = np.r_[q, v], rng.normal(scale=10.0, size=h12.nu)
+    fast, full = am.create_data(), am.create_data()
+    am.calc(fast, x + 0.0, u)
+    am.calc(fast, np.r_[h12.q_home, v], u)  # elsewhere first
+    am.calc(fast, x, u)
+    am.calc_diff(fast, x, u)
+    c.kinematic_needs = lambda: ("velocity", None)
+    am.calc(full, x, u)
+    am.calc_diff(full, x, u)
+    assert fast.cost == pytest.approx(full.cost, rel=1e-13)
+    for name in ("Lx", "Lxx", "Fx"):
+        np.testing.assert_allclose(getattr(fast, name), getattr(full, name), rtol=0, atol=1e-12 * max(np.abs(getattr(full, name)).max(), 1))
+
+
+@pytest.mark.parametrize("actuation", ["torque", "pd"])
+def test_batched_knot_derivatives_survive_a_later_calc(h12, actuation):
+    """The knots' da_dx, da_du, dforces_dx, dforces_du after a batched calc_diff (filled from the
+    dynamics' buffers when read, without a chain rule) are those of that calc_diff, also when read
+    only after a calc at another trajectory."""
+    names = ("da_dx", "da_du", "dforces_dx", "dforces_du")
+    problem, xs, us = _batch_problem(h12, actuation, T=3)
+    ref, _, _ = _batch_problem(h12, actuation, T=3)
+    ref.use_batch = False
+    ref.calc(xs, us)
+    ref.calc_diff()
+    expected = [{n: getattr(d, n).copy() for n in names} for d in ref.running_datas]
+    problem.calc(xs, us)
+    problem.calc_diff()
+    problem.calc(xs + 0.02, us + 1.0)
+    for e, d in zip(expected, problem.running_datas, strict=True):
+        for n in names:
+            np.testing.assert_allclose(getattr(d, n), e[n], rtol=0, atol=1e-12 * max(np.abs(e[n]).max(), 1.0), err_msg=n)
+
+
+@pytest.mark.parametrize("gaps", [False, True])
+def test_forward_pass_fast_loop_matches_the_general_loop(h12, gaps):
+    """The solver's branch-free rollout (problem batch, no gap contraction, no bounds) gives the
+    trial trajectory and cost of the general per-knot loop."""
+    from wbc_avoid.solvers import SolverFDDP
+
+    problem, xs, us = _batch_problem(h12, "torque", T=5)
+    x0 = np.r_[h12.q_home, np.zeros(h12.nv)]
+    init_xs = np.tile(x0, (6, 1)) if gaps else None
+    solver = SolverFDDP(problem)
+    solver._init_trajectory(init_xs if gaps else xs, us)
+    if not gaps:
+        problem.rollout(us, out=problem.xs)
+    problem.calc()
+    problem.calc_diff()
+    assert solver.backward_pass(1e-6) is None
+    solver._has_gaps = problem.gap_norm > 0.0
+    assert solver._has_gaps == gaps
+    for alpha in (1.0, 0.5):
+        results = []
+        for use_batch in (True, False):
+            problem.use_batch = use_batch
+            cost = solver.forward_pass(alpha)
+            results.append((cost, solver.xs_try.copy(), solver.us_try.copy()))
+        (ca, xa, ua), (cb, xb, ub) = results
+        assert ca == pytest.approx(cb, rel=1e-13)
+        np.testing.assert_array_equal(xa, xb)
+        np.testing.assert_array_equal(ua, ub)
+    problem.use_batch = True

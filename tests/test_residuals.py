@@ -233,3 +233,55 @@ def test_reference_is_copied_and_settable(h12, state) -> None:
     rd = res.create_data()
     res.calc(rd, x, u, data)
     assert np.allclose(rd.r, data.com[0] - 1.0)
+
+
+def test_state_jacobian_free_flyer_block_is_the_full_dDifference(h12, state) -> None:  # noqa: N802
+    """The state residual writes only the free-flyer block of dDifference (the rest is the constant
+    identity): its Rx equals that of the full model's dDifference at seeded random states, also
+    after the data's Rx was rebound to another buffer."""
+    assert StateResidual(state, np.r_[h12.q_home, np.zeros(h12.nv)], h12.nu)._ff is not None
+    nv = h12.nv
+    for seed in SEEDS:
+        x, u = sample(h12, seed)
+        x_ref, _ = sample(h12, 500 + seed)
+        res = StateResidual(state, x_ref, h12.nu)
+        rd = res.create_data()
+        buf = np.full_like(rd.Rx, np.nan)
+        buf[...] = rd.Rx  # a rebinding copies the contents (as CostSumData / CostSumBatch do)
+        rd.Rx = buf
+        res.calc(rd, x, u, None)
+        res.calc_diff(rd, x, u, None)
+        expected = np.zeros((2 * nv, 2 * nv))
+        expected[:nv, :nv] = pin.dDifference(h12.model, x_ref[: h12.nq], x[: h12.nq], pin.ARG1)
+        expected[nv:, nv:] = np.eye(nv)
+        np.testing.assert_array_equal(rd.Rx, expected)
+
+
+def test_kinematic_declarations(h12, state) -> None:
+    from wbc_avoid.costs.residuals import kinematic_frames, kinematic_level
+
+    x, _ = sample(h12, 0)
+    res = make_residuals(h12, state, x, 0)
+    assert kinematic_level(res["state"]) == kinematic_level(res["control"]) == "none"
+    assert kinematic_frames(res["state"]) == kinematic_frames(res["control"]) == ()
+    assert kinematic_level(res["com"]) == "position" and kinematic_frames(res["com"]) == ()
+    fid = h12.frame_id("left_foot")
+    for kind in ("translation", "placement"):
+        assert kinematic_level(res[f"{kind}:left_foot"]) == "position"
+        assert kinematic_frames(res[f"{kind}:left_foot"]) == (fid,)
+
+    class Sub(CoMPositionResidual):  # inherits the declaration only: not trusted
+        pass
+
+    class Declared(CoMPositionResidual):
+        kinematics = "position"
+        frames = (3, 4)
+
+    sub = Sub(h12.model, np.zeros(3), h12.nu)
+    assert kinematic_level(sub) == "velocity" and kinematic_frames(sub) is None
+    dec = Declared(h12.model, np.zeros(3), h12.nu)
+    assert kinematic_level(dec) == "position" and kinematic_frames(dec) == (3, 4)
+    sub.kinematics = "none"  # an instance declaration counts
+    assert kinematic_level(sub) == "none"
+    sub.kinematics = "bogus"
+    assert kinematic_level(sub) == "velocity"

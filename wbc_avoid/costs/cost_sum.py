@@ -27,6 +27,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import InvalidInputError
+from ..kinematics import NONE, highest_level
 from . import CostConfigError
 from .norms import _DERIVS, _VALUE, Norm, NormKind
 from .residuals import (
@@ -38,6 +39,8 @@ from .residuals import (
     Residual,
     ResidualData,
     StateResidual,
+    kinematic_frames,
+    kinematic_level,
 )
 
 __all__ = ["CostSum", "CostSumData", "CostTerm", "CostTermData"]
@@ -391,6 +394,36 @@ class CostSum:
     def __getitem__(self, name: str) -> CostTerm:
         return self._get(name)
 
+    def kinematic_needs(self) -> tuple[str, tuple[int, ...] | None]:
+        """The Pinocchio kinematics the terms read: ``(level, frames)``, the highest
+        :func:`~wbc_avoid.costs.residuals.kinematic_level` of their residuals (every term, active or
+        not; ``"none"`` without terms) and the union of their
+        :func:`~wbc_avoid.costs.residuals.kinematic_frames` (None: any frame; residuals of level
+        ``"none"`` read no frame). The knots of :mod:`wbc_avoid.dynamics.integrated` update only
+        that much before ``calc``. Cached until a term or sum is edited (a residual's declarations
+        are read when its term is added or edited)."""
+        cached = self.__dict__.get("_needs_cache")
+        if cached is not None and cached[0] == _edits[0]:
+            return cached[1]
+        residuals = [t._residual for t in self._terms.values()]
+        levels = [kinematic_level(r) for r in residuals]
+        frames: set[int] | None = set()
+        for r, level in zip(residuals, levels, strict=True):
+            if level == NONE:
+                continue
+            f = kinematic_frames(r)
+            if f is None:
+                frames = None
+                break
+            frames.update(f)
+        needs = (highest_level(levels), None if frames is None else tuple(sorted(frames)))
+        self._needs_cache = (_edits[0], needs)
+        return needs
+
+    def kinematic_level(self) -> str:
+        """The level of :meth:`kinematic_needs`."""
+        return self.kinematic_needs()[0]
+
     def _get(self, name: str) -> CostTerm:
         try:
             return self._terms[name]
@@ -604,6 +637,7 @@ class CostSum:
 # overriding calc_diff falls back to the dense path).
 _QUADRATIC = NormKind.QUADRATIC
 _Q_ONLY, _STATE, _CONTROL = "q_only", "state", "control"
+_STATE_FF = "state_ff"  # a multibody state residual whose dDifference is I but for a 6 x 6 block (its ``_ff``)
 _STRUCTURE = {
     CoMPositionResidual.calc_diff: _Q_ONLY,
     FrameTranslationResidual.calc_diff: _Q_ONLY,
@@ -611,6 +645,24 @@ _STRUCTURE = {
     StateResidual.calc_diff: _STATE,
     ControlResidual.calc_diff: _CONTROL,
 }
+
+
+def _fused_kind(res: Residual) -> str | None:
+    """The residual's kind for :meth:`CostSumBatch.calc_residuals` / :meth:`CostSumBatch.calc_diff_residuals`
+    (exact library classes only: a subclass may override calc), or None (its own methods are called)."""
+    t = type(res)
+    if t is StateResidual and res._multibody:
+        return _STATE_FF if res._ff is not None else _STATE
+    if t is ControlResidual:
+        return _CONTROL
+    if t is CoMPositionResidual:
+        return _F_COM
+    if t is FrameTranslationResidual:
+        return _F_FRAME
+    return None
+
+
+_F_COM, _F_FRAME = "com", "frame_translation"
 
 
 class CostSumBatch:
@@ -622,12 +674,13 @@ class CostSumBatch:
     placement). Per call, :meth:`prepare` checks that the structure still holds (terms can be
     edited, switched or reweighted between calls) and gathers the weights; the caller then runs
     each term's residual ``calc_diff`` per knot (``knot_terms[k]``, after the kinematics contract of
-    :mod:`wbc_avoid.kinematics`) and :meth:`finish` does the products for all knots with a few
-    batched numpy calls: the same numbers as :meth:`CostSum.calc_diff` knot by knot, up to the
-    rounding of the summation order.
+    :mod:`wbc_avoid.kinematics`), or :meth:`calc_diff_residuals` for all of them, and :meth:`finish`
+    does the products for all knots with a few batched numpy calls: the same numbers as
+    :meth:`CostSum.calc_diff` knot by knot, up to the rounding of the summation order.
 
     The costs themselves (the ``calc`` half): after each term's residual ``calc`` per knot (the
-    residual datas' ``r`` are views of stacked arrays), :meth:`finish_calc` computes the quadratic
+    residual datas' ``r`` are views of stacked arrays; :meth:`calc_residuals` runs them all),
+    :meth:`finish_calc` computes the quadratic
     norms and weights of all knots at once and fills every cost data's ``cost``, ``values`` and the
     terms' ``value``/``cost``, as :meth:`CostSum.calc` does.
 
@@ -653,7 +706,9 @@ class CostSumBatch:
         # ``rd.Rx`` become views of R_j (T, nr) and RX_j (T, nr, ndx) per term j (contents kept;
         # a per-knot CostSum.calc_diff then copies them into its own rows, as for any unbound data).
         # The sqrt(w)-scaled configuration Jacobians / residuals of the q-only and state terms go
-        # into S / sr, one multiply per term.
+        # into S / sr, one multiply per term. A state term whose configuration Jacobian is the
+        # identity but for its free-flyer block (_STATE_FF) is added separately: only that block
+        # is a product, the rest is its weight on the diagonal.
         rows = sum(self._rows[j] for j, kd in enumerate(self._kinds) if kd in (_Q_ONLY, _STATE))
         self._S = np.zeros((T, rows, nv))
         self._sr = np.zeros((T, rows))
@@ -678,9 +733,21 @@ class CostSumBatch:
             elif kd is _Q_ONLY:
                 self._gather.append((j, kd, off, nr, R, RX))
                 off += nr
+            elif kd is _STATE_FF:
+                self._gather.append((j, kd, 0, 0, R, RX))
             else:  # control
                 self._gather.append((j, kd, 0, 0, R, None))
         self._Rs = [R for _, _, _, _, R, _ in self._gather]  # noqa: N806
+        # Per term: the residual of every knot, its fused kind (the same at every knot, else None)
+        # and a (T, size) buffer for the references gathered per call.
+        self._fused = []
+        for j in range(nt):
+            res_j = [r[j] for r in self._residuals]
+            kinds = {_fused_kind(r) for r in res_j}
+            kind = kinds.pop() if len(kinds) == 1 else None
+            size = {_STATE: nv, _STATE_FF: nv, _CONTROL: nu, _F_COM: 3, _F_FRAME: 3}.get(kind, 0)
+            rds = [kt[j][1] for kt in self.knot_terms]
+            self._fused.append((kind, res_j, rds, self._gather[j][4], self._gather[j][5], np.zeros((T, size))))
         self._tdatas = [tuple(cd.terms[name] for name in self._names) for cd in cdatas]
         self._V = np.zeros((T, nt))  # unweighted norm values
         self._Cv = np.zeros((T, nt))  # weighted
@@ -691,6 +758,9 @@ class CostSumBatch:
         self._ru = np.zeros((T, nu))
         self._iv = np.arange(1 + nv, 1 + ndx)
         self._iu = np.arange(1 + ndx, 1 + ndx + nu)
+        self._ij = np.arange(1 + 6, 1 + nv)  # the 1-dof joints' configuration diagonal (_STATE_FF)
+        self._x6 = np.zeros((T, 1, 6))
+        self._j6 = np.zeros((T, 6, 6))
         # L holds entries only this batch writes (zeros elsewhere) unless another path wrote it
         # since the last finish (see mark_dirty); then finish clears all of it once.
         self._dirty = True
@@ -718,6 +788,8 @@ class CostSumBatch:
             kind = _STRUCTURE.get(type(res).calc_diff)
             if kind is None or (kind is _STATE and not res._multibody) or t.norm.kind is not _QUADRATIC:
                 return None
+            if kind is _STATE and res._ff is not None:
+                kind = _STATE_FF
             names.append(name)
             kinds.append(kind)
             rows.append(res.nr)
@@ -782,6 +854,66 @@ class CostSumBatch:
                 values[name] = c
         return tl
 
+    def calc_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:
+        """Every term's residual ``calc`` at every knot (``xs[k]``, ``us[k]``, ``pin_datas[k]``, after the
+        kinematics there): the library's residuals evaluated term by term over all knots (the same
+        numbers as their ``calc``), any other residual by its own ``calc``."""
+        xs = xs[: self.T]  # a problem's xs has the terminal state too
+        nq, nv = xs.shape[1] - self.nv, self.nv
+        for kind, res_j, rds, R, _, ref in self._fused:  # noqa: N806
+            if kind is _STATE or kind is _STATE_FF:
+                difference = pin.difference
+                for k, res in enumerate(res_j):
+                    R[k, :nv] = difference(res.state.model, res._q_ref, xs[k, :nq])
+                    ref[k] = res._v_ref
+                np.subtract(xs[:, nq:], ref, out=R[:, nv:])
+            elif kind is _CONTROL:
+                for k, res in enumerate(res_j):
+                    ref[k] = res._u_ref
+                np.subtract(us, ref, out=R)
+            elif kind is _F_COM:
+                for k, res in enumerate(res_j):
+                    R[k] = pin_datas[k].com[0]
+                    ref[k] = res._ref
+                R -= ref
+            elif kind is _F_FRAME:
+                for k, res in enumerate(res_j):
+                    R[k] = pin_datas[k].oMf[res.frame_id].translation
+                    ref[k] = res._ref
+                R -= ref
+            else:
+                for k, (res, rd) in enumerate(zip(res_j, rds, strict=True)):
+                    res.calc(rd, xs[k], us[k], pin_datas[k])
+
+    def calc_diff_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:
+        """Every term's residual ``calc_diff`` at every knot (after :meth:`calc_residuals` and the
+        kinematics derivatives there): as :meth:`calc_residuals`, the library's residuals term by
+        term (the same numbers as their ``calc_diff``), any other by its own ``calc_diff``."""
+        xs = xs[: self.T]
+        nq, nv = xs.shape[1] - self.nv, self.nv
+        arg1 = pin.ARG1
+        for kind, res_j, rds, _, RX, _ in self._fused:  # noqa: N806
+            if kind is _STATE_FF:
+                ddifference = pin.dDifference
+                for k, res in enumerate(res_j):
+                    RX[k, :6, :6] = ddifference(res._ff, res._q_ref_ff, xs[k, :7], arg1)
+            elif kind is _STATE:
+                ddifference = pin.dDifference
+                for k, res in enumerate(res_j):
+                    RX[k, :nv, :nv] = ddifference(res.state.model, res._q_ref, xs[k, :nq], arg1)
+            elif kind is _CONTROL:
+                continue  # Ru = I, written once
+            elif kind is _F_COM:
+                for k in range(len(res_j)):
+                    RX[k, :, :nv] = pin_datas[k].Jcom
+            elif kind is _F_FRAME:
+                jacobian, lwa = pin.getFrameJacobian, pin.LOCAL_WORLD_ALIGNED
+                for k, res in enumerate(res_j):
+                    RX[k, :, :nv] = jacobian(res.model, pin_datas[k], res.frame_id, lwa)[:3]
+            else:
+                for k, (res, rd) in enumerate(zip(res_j, rds, strict=True)):
+                    res.calc_diff(rd, xs[k], us[k], pin_datas[k])
+
     def mark_dirty(self) -> None:
         """Tell the batch that something else (the per-knot path) writes the knots' L blocks now."""
         self._dirty = True
@@ -801,12 +933,19 @@ class CostSumBatch:
         Lu = L[:, 0, 1 + ndx :]  # noqa: N806
         rv, ru, sqw = self._rv, self._ru, self._sqw
         nrows = 0
+        states = []
         for j, kind, off, nr, R, RX in self._gather:  # noqa: N806
             w = W[:, j : j + 1]
             if kind is _CONTROL:
                 np.multiply(R, w, out=ru)
                 Lu += ru
                 L[:, self._iu, self._iu] += w
+                continue
+            if kind is _STATE_FF:
+                states.append((w, R, RX))
+                np.multiply(R[:, nv:], w, out=rv)
+                Lx[:, nv:] += rv
+                L[:, self._iv, self._iv] += w
                 continue
             np.sqrt(w, out=sqw)
             np.multiply(RX[:, :nr, :nv], sqw[:, :, None], out=S[:, off : off + nr])
@@ -821,3 +960,18 @@ class CostSumBatch:
             np.matmul(srm[:, None, :], Sm, out=self._xq)
             Lx[:, :nv] += self._xq[:, 0]
             np.matmul(Sm.transpose(0, 2, 1), Sm, out=L[:, 1 : 1 + nv, 1 : 1 + nv])
+        elif states:
+            L[:, 1 : 1 + nv, 1 : 1 + nv] = 0.0
+        x6, j6 = self._x6, self._j6
+        for w, R, RX in states:  # noqa: N806
+            # w Jᵀ r and w JᵀJ with J = [[J6, 0], [0, I]] (the configuration block of Rx)
+            J6 = RX[:, :6, :6]  # noqa: N806
+            np.matmul(R[:, None, :6], J6, out=x6)
+            x6 *= w[:, :, None]
+            Lx[:, :6] += x6[:, 0]
+            np.multiply(R[:, 6:nv], w, out=rv[:, 6:])
+            Lx[:, 6:nv] += rv[:, 6:]
+            np.matmul(J6.transpose(0, 2, 1), J6, out=j6)
+            j6 *= w[:, :, None]
+            L[:, 1:7, 1:7] += j6
+            L[:, self._ij, self._ij] += w

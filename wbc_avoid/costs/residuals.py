@@ -12,6 +12,15 @@ Contract (see :mod:`wbc_avoid.kinematics`): before ``calc`` the caller has run
 ``update_kinematics_derivatives(model, pin_data, q)``, and ``calc`` at the same
 point. Residuals read ``pin_data`` and never recompute kinematics.
 
+A residual's ``kinematics`` tells which of those quantities it reads (see
+:mod:`wbc_avoid.kinematics`): ``"none"``, ``"position"`` (placements, CoM position,
+Jacobians) or ``"velocity"`` (the default, also velocities). A knot whose residuals all
+read at most positions may skip the joint velocities; :func:`kinematic_level` trusts a
+declaration only on the residual's own class (a subclass that does not declare it again
+counts as ``"velocity"``). A residual may also declare ``frames``, the ids of the frames
+whose placement it reads (:func:`kinematic_frames`, same rule); at the ``"position"`` level
+only the declared frames' ``oMf`` are then updated.
+
 Entries of ``Rx``/``Ru`` a residual does not depend on stay zero: they are zero
 when the data is created and no residual writes them.
 """
@@ -24,6 +33,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import InvalidInputError
+from ..kinematics import NONE, POSITION, VELOCITY, free_flyer_model, has_free_flyer_prefix
 from ..state import StateMultibody
 from . import CostConfigError
 
@@ -36,6 +46,8 @@ __all__ = [
     "Residual",
     "ResidualData",
     "StateResidual",
+    "kinematic_frames",
+    "kinematic_level",
 ]
 
 
@@ -65,11 +77,17 @@ class Residual(ABC):
             features do not use v. ``False`` lets the sum touch only the
             configuration block of Lxx for this term; a subclass whose
             ``calc_diff`` writes velocity columns must not declare ``False``.
+        kinematics: the Pinocchio quantities ``calc``/``calc_diff`` read (module docstring):
+            ``"none"``, ``"position"`` or ``"velocity"`` (default); see :func:`kinematic_level`.
+        frames: ids of the frames whose ``oMf`` it reads, or None (default: any frame); see
+            :func:`kinematic_frames`.
     """
 
     uses_x: bool = True
     uses_u: bool = False
     uses_v: bool | None = None
+    kinematics: str = VELOCITY
+    frames: tuple[int, ...] | None = None
 
     def __init__(self, nr: int, ndx: int, nu: int) -> None:
         for name, size in (("nr", nr), ("ndx", ndx), ("nu", nu)):
@@ -91,6 +109,42 @@ class Residual(ABC):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(nr={self.nr}, ndx={self.ndx}, nu={self.nu})"
+
+
+def kinematic_level(res: Residual) -> str:
+    """The kinematic level ``res`` needs: its ``kinematics`` when set on the instance or declared by
+    its own class (not only inherited), else ``"velocity"``."""
+    level = getattr(res, "__dict__", {}).get("kinematics")
+    if level is None:
+        level = type(res).__dict__.get("kinematics", VELOCITY)
+    return level if level in (NONE, POSITION, VELOCITY) else VELOCITY
+
+
+def kinematic_frames(res: Residual) -> tuple[int, ...] | None:
+    """The frames whose placement ``res`` reads: its ``frames`` when set on the instance or declared
+    by its own class (not only inherited), else None (any frame)."""
+    frames = getattr(res, "__dict__", {}).get("frames")
+    if frames is None:
+        if "frames" not in type(res).__dict__:
+            return None
+        frames = res.frames
+    return None if frames is None else tuple(int(f) for f in frames)
+
+
+def _frame_id_property() -> property:
+    """``frame_id`` of a frame residual: validated, and an edit (the cost sums' cached kinematic
+    needs, which list the frames, are refreshed)."""
+
+    def get(self) -> int:
+        return self._frame_id
+
+    def set(self, value: int | str) -> None:
+        self._frame_id = _frame(self.model, value, type(self).__name__)
+        from .cost_sum import _edited  # cost_sum imports this module
+
+        _edited()
+
+    return property(get, set, doc="Id of the frame (a name is looked up).")
 
 
 def _vec(value: np.ndarray, size: int, what: str) -> np.ndarray:
@@ -120,12 +174,18 @@ class StateResidual(Residual):
     difference [m/s, rad/s].
     """
 
+    kinematics = NONE
+    frames = ()
+
     def __init__(self, state, x_ref: np.ndarray, nu: int) -> None:
         super().__init__(state.ndx, state.ndx, nu)
         self.state = state
         # For a multibody state Rx = [[dDifference(q_ref, q, ARG1), 0], [0, I]]: only the
         # configuration block varies (the constant identity is written once into the data).
         self._multibody = type(state) is StateMultibody
+        # Free flyer + 1-dof joints: dDifference is the identity (written once) but for its leading
+        # 6 x 6 block, that of the lone free flyer.
+        self._ff = free_flyer_model() if self._multibody and has_free_flyer_prefix(state.model) else None
         self.x_ref = x_ref
 
     @property
@@ -139,12 +199,15 @@ class StateResidual(Residual):
         if self._multibody:
             self._q_ref = self._x_ref[: self.state.nq]
             self._v_ref = self._x_ref[self.state.nq :]
+            self._q_ref_ff = self._x_ref[:7]
 
     def create_data(self) -> ResidualData:
         data = super().create_data()
         if self._multibody:
             nv = self.state.nv
             data.Rx[nv:, nv:] = np.eye(nv)  # d(v - v_ref)/dv: constant, written once
+            if self._ff is not None:
+                data.Rx[6:nv, 6:nv] = np.eye(nv - 6)  # the 1-dof joints' block of dDifference
         return data
 
     def calc(self, rdata, x, u, pin_data) -> None:
@@ -157,7 +220,9 @@ class StateResidual(Residual):
             rdata.r[:] = self.state.diff(self._x_ref, x)
 
     def calc_diff(self, rdata, x, u, pin_data) -> None:
-        if self._multibody:
+        if self._ff is not None:
+            rdata.Rx[:6, :6] = pin.dDifference(self._ff, self._q_ref_ff, x[:7], pin.ARG1)
+        elif self._multibody:
             st = self.state
             rdata.Rx[: st.nv, : st.nv] = pin.dDifference(st.model, self._q_ref, x[: st.nq], pin.ARG1)
         else:
@@ -176,6 +241,8 @@ class ControlResidual(Residual):
 
     uses_x = False
     uses_u = True
+    kinematics = NONE
+    frames = ()
 
     def __init__(self, nu: int, u_ref: np.ndarray | None = None, *, ndx: int) -> None:
         if nu < 1:
@@ -211,6 +278,9 @@ class ControlResidual(Residual):
 class CoMPositionResidual(Residual):
     """r = com − ref [m] (3) from ``pin_data.com[0]``; Rx = [Jcom, 0]."""
 
+    kinematics = POSITION
+    frames = ()
+
     def __init__(self, model: pin.Model, ref: np.ndarray, nu: int) -> None:
         super().__init__(3, 2 * model.nv, nu)
         self.model = model
@@ -233,11 +303,19 @@ class CoMPositionResidual(Residual):
 
 
 class FrameTranslationResidual(Residual):
-    """r = oMf.translation − ref [m] (3); Rx = [R J_local[:3], 0], R = oMf.rotation.
+    """r = oMf.translation − ref [m] (3); Rx = [R J_local[:3], 0], R = oMf.rotation (the LOCAL_WORLD_ALIGNED Jacobian's linear rows).
 
     Pinocchio's LOCAL Jacobian gives the frame's linear velocity in the frame's
     axes; rotating by R expresses it in the world, where ``ref`` lives.
     """
+
+    kinematics = POSITION
+    frame_id = _frame_id_property()
+
+    @property
+    def frames(self) -> tuple[int, ...]:
+        """The frame whose placement it reads."""
+        return (self.frame_id,)
 
     def __init__(self, model: pin.Model, frame_id: int | str, ref: np.ndarray, nu: int) -> None:
         super().__init__(3, 2 * model.nv, nu)
@@ -258,8 +336,8 @@ class FrameTranslationResidual(Residual):
         np.subtract(pin_data.oMf[self.frame_id].translation, self._ref, out=rdata.r)
 
     def calc_diff(self, rdata, x, u, pin_data) -> None:
-        J = pin.getFrameJacobian(self.model, pin_data, self.frame_id, pin.LOCAL)
-        np.matmul(pin_data.oMf[self.frame_id].rotation, J[:3], out=rdata.Rx[:, : self.model.nv])
+        # R J_local[:3] is the linear part of the LOCAL_WORLD_ALIGNED Jacobian
+        rdata.Rx[:, : self.model.nv] = pin.getFrameJacobian(self.model, pin_data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)[:3]
 
 
 class FramePlacementData(ResidualData):
@@ -274,6 +352,14 @@ class FramePlacementData(ResidualData):
 
 class FramePlacementResidual(Residual):
     """r = log6(ref⁻¹ oMf) (6: linear [m] then angular [rad]); Rx = [Jlog6(ref⁻¹ oMf) J_local, 0]."""
+
+    kinematics = POSITION
+    frame_id = _frame_id_property()
+
+    @property
+    def frames(self) -> tuple[int, ...]:
+        """The frame whose placement it reads."""
+        return (self.frame_id,)
 
     def __init__(self, model: pin.Model, frame_id: int | str, ref: pin.SE3, nu: int) -> None:
         super().__init__(6, 2 * model.nv, nu)

@@ -47,6 +47,12 @@ a Pinocchio data of the robot model it owns (``data.pin_data``), before
 ``costs.calc_diff`` :func:`wbc_avoid.kinematics.update_kinematics_derivatives`.
 (Pinocchio's ``constraintDynamics`` leaves the joint placements at q but not the
 local joint velocities ``data.v`` at v, so the full forward kinematics runs again.)
+Costs that declare a lower kinematic level (``costs.kinematic_needs()``, see
+:meth:`wbc_avoid.costs.cost_sum.CostSum.kinematic_needs`) get less: ``"position"`` only the
+CoM position and the placements of the frames they declare (all frames if they do not say),
+from the joint placements the contact dynamics left at q (``data.v``, ``data.vcom`` and the
+other frames' ``oMf`` are then not those at x); ``"none"`` nothing. The Jacobians before
+``costs.calc_diff`` start from those placements too.
 
 ``calc`` is :meth:`IntegratedActionModel.calc_dynamics` (the step) followed by
 :meth:`IntegratedActionModel.calc_costs`; a problem whose knots form a
@@ -71,7 +77,16 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import InvalidInputError
-from ..kinematics import update_kinematics, update_kinematics_derivatives
+from ..kinematics import (
+    NONE,
+    POSITION,
+    VELOCITY,
+    free_flyer_model,
+    has_free_flyer_prefix,
+    update_kinematics,
+    update_kinematics_derivatives,
+    update_positions,
+)
 from ..solvers.action import ActionData, ActionModel
 from ..state import StateMultibody
 from .actuation import PDActuation, TorqueActuation
@@ -89,17 +104,22 @@ def _diagonal(a: np.ndarray, start: int, stop: int) -> np.ndarray:
     return np.lib.stride_tricks.as_strided(a[start:, start:], shape=(max(stop - start, 0),), strides=(s0 + s1,))
 
 
+_ALL = (VELOCITY, None)
+
+
+def _cost_needs(costs) -> tuple[str, tuple[int, ...] | None]:
+    """Kinematics the costs need, ``(level, frames)`` (``costs.kinematic_needs()``; full kinematics
+    and every frame when they do not say)."""
+    needs = getattr(costs, "kinematic_needs", None)
+    return _ALL if needs is None else needs()
+
+
 def _identity_tail(model: pin.Model) -> int | None:
     """6 when the model is a free flyer followed by 1-dof joints with nq = nv (revolute,
     prismatic): ``pin.dIntegrate`` is then exactly the identity outside its leading 6 x 6
-    block; None otherwise (general path)."""
-    joints = list(model.joints)[1:]
-    if not joints or joints[0].shortname() != "JointModelFreeFlyer" or joints[0].idx_v != 0:
-        return None
-    for j in joints[1:]:
-        if j.nq != 1 or j.nv != 1:
-            return None
-    return 6
+    block, which is that of the lone free flyer (:func:`~wbc_avoid.kinematics.free_flyer_model`);
+    None otherwise (general path)."""
+    return 6 if has_free_flyer_prefix(model) else None
 
 
 class IntegratedActionData(ActionData):
@@ -157,11 +177,13 @@ class IntegratedActionData(ActionData):
             self.Lx, self.Lu, self.Lxx, self.Lxu, self.Luu = c.Lx, c.Lu, c.Lxx, c.Lxu, c.Luu
         self.a = self.dynamics.a
         self.forces = self.dynamics.lam
+        self._pending = False  # see _sync_derivatives
         self.da_dx = np.zeros((nv, state.ndx))
         self.da_du = np.zeros((nv, model.nu))
         self.dforces_dx = np.zeros((nc, state.ndx))
         self.dforces_du = np.zeros((nc, model.nu))
         self._dt_vnext = np.zeros(nv)
+        self._dt_vnext_base = self._dt_vnext[:6]  # free-flyer part (see kinematics.free_flyer_model)
         self._xnext_q, self._xnext_v = self.xnext[: state.nq], self.xnext[state.nq :]
         # Column-scaled copies of d(a, lambda)/dtau_j (diagonal actuation derivatives).
         nu = model.nu
@@ -170,8 +192,64 @@ class IntegratedActionData(ActionData):
         self._nb = model._nbase or 0
         self._make_views()
 
+    # da_dx, da_du, dforces_dx, dforces_du: a problem batch without a chain rule (torque actuation)
+    # assembles Fx/Fu straight from the dynamics' buffers and leaves these to be copied from them on
+    # first access (``_pending``); those buffers keep the last calc_diff's values until the next one
+    # (a calc does not touch them).
+    def _sync_derivatives(self) -> None:
+        self._pending = False
+        dd = self.dynamics
+        nv = self._da_dx.shape[0]
+        self._da_dx[:, :nv] = dd.da_dq
+        self._da_dx[:, nv:] = dd.da_dv
+        self._da_du[:] = dd.da_dtau[:, 6:]
+        if self._dforces_dx.shape[0]:
+            self._dforces_dx[:, :nv] = dd.dlam_dq
+            self._dforces_dx[:, nv:] = dd.dlam_dv
+            self._dforces_du[:] = dd.dlam_dtau[:, 6:]
+
+    @property
+    def da_dx(self) -> np.ndarray:
+        if self._pending:
+            self._sync_derivatives()
+        return self._da_dx
+
+    @da_dx.setter
+    def da_dx(self, value: np.ndarray) -> None:
+        self._da_dx = value
+
+    @property
+    def da_du(self) -> np.ndarray:
+        if self._pending:
+            self._sync_derivatives()
+        return self._da_du
+
+    @da_du.setter
+    def da_du(self, value: np.ndarray) -> None:
+        self._da_du = value
+
+    @property
+    def dforces_dx(self) -> np.ndarray:
+        if self._pending:
+            self._sync_derivatives()
+        return self._dforces_dx
+
+    @dforces_dx.setter
+    def dforces_dx(self, value: np.ndarray) -> None:
+        self._dforces_dx = value
+
+    @property
+    def dforces_du(self) -> np.ndarray:
+        if self._pending:
+            self._sync_derivatives()
+        return self._dforces_du
+
+    @dforces_du.setter
+    def dforces_du(self, value: np.ndarray) -> None:
+        self._dforces_du = value
+
     def _make_views(self) -> None:
-        nv = self.da_dx.shape[0]
+        nv = self._da_dx.shape[0]
         # Diagonals of Fx's velocity-velocity block and of its configuration block past the
         # free-flyer dofs (see _identity_tail), as strided views of Fx (any strides).
         self._fx_vv_diag = _diagonal(self.Fx, nv, 2 * nv)
@@ -236,6 +314,7 @@ class IntegratedActionModel(ActionModel):
         self._zero_dtau_dx = type(actuation) is TorqueActuation  # dtau/dq = dtau/dv = 0
         self._unit_dtau_du = type(actuation) is TorqueActuation  # dtau/du = I
         self._nbase = _identity_tail(state.model)
+        self._ff_model = free_flyer_model() if self._nbase == 6 else None
 
     @classmethod
     def from_robot(
@@ -306,10 +385,35 @@ class IntegratedActionModel(ActionModel):
         if self.costs is None:
             data.cost = 0.0
             return 0.0
-        nq = self.state.nq
-        update_kinematics(self.state.model, data.pin_data, x[:nq], x[nq:])
+        self._update_kinematics(data, x, _cost_needs(self.costs))
         data.cost = c = float(self.costs.calc(data.costs, x, u, data.pin_data))
         return c
+
+    def _placements_current(self, data: IntegratedActionData) -> bool:
+        """The joint placements in ``data.pin_data`` are those at the knot's x: the contact dynamics
+        (``pin.constraintDynamics``, which computes them) ran there in :meth:`calc_dynamics`."""
+        return data.has_forces and self.nc > 0
+
+    def _update_kinematics(self, data: IntegratedActionData, x: np.ndarray, needs: tuple[str, tuple[int, ...] | None]) -> None:
+        """The kinematics the costs read at x (``needs``: see :func:`_cost_needs`), after
+        :meth:`calc_dynamics` there (module docstring)."""
+        level = needs[0]
+        if level == NONE:
+            return
+        nq = self.state.nq
+        if level == POSITION:
+            update_positions(self.state.model, data.pin_data, None if self._placements_current(data) else x[:nq], needs[1])
+        else:
+            update_kinematics(self.state.model, data.pin_data, x[:nq], x[nq:])
+
+    def _update_kinematics_derivatives(self, data: IntegratedActionData, x: np.ndarray, needs: tuple[str, tuple[int, ...] | None]) -> None:
+        """The Jacobians the costs read at x, after :meth:`calc_costs` there."""
+        if needs[0] == NONE:
+            return
+        # After calc_costs the joint placements are those at x (from the contact dynamics or
+        # the kinematics update); only without contact dynamics are they recomputed, as before.
+        q = None if self._placements_current(data) else x[: self.state.nq]
+        update_kinematics_derivatives(self.state.model, data.pin_data, q)
 
     def calc_diff(self, data: IntegratedActionData, x: np.ndarray, u: np.ndarray | None = None) -> None:
         state = self.state
@@ -318,7 +422,7 @@ class IntegratedActionModel(ActionModel):
         if u is not None:
             self._step_diff(data, q, v, u)
         if self.costs is not None:
-            update_kinematics_derivatives(state.model, data.pin_data, q)
+            self._update_kinematics_derivatives(data, x, _cost_needs(self.costs))
             cd = data.costs
             self.costs.calc_diff(cd, x, u, data.pin_data)
             if (
@@ -362,6 +466,7 @@ class IntegratedActionModel(ActionModel):
     def _step_diff(self, data: IntegratedActionData, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> None:
         nv, dt = self.state.nv, self.dt
         dd, ad = data.dynamics, data.actuation
+        data._pending = False  # written below
         self.dynamics.calc_diff(dd, q, v, ad.tau)
         self.actuation.calc_diff(ad, q, v, u, self.implicit_dt)
         # Chain rule through tau_e: only its actuated columns (6:) depend on x, u, diagonally.
@@ -379,14 +484,15 @@ class IntegratedActionModel(ActionModel):
         model = self.state.model
         nb = self._nbase
         if nb is not None:
-            # Free flyer + 1-dof joints: Jq and Jv are identity outside their leading nb x nb block.
-            jq = pin.dIntegrate(model, q, data._dt_vnext, pin.ARG0)
-            jv = pin.dIntegrate(model, q, data._dt_vnext, pin.ARG1)
-            jvb = jv[:nb, :nb]
+            # Free flyer + 1-dof joints: Jq and Jv are identity outside their leading nb x nb block,
+            # which is that of the lone free flyer.
+            ff, qb, dtvb = self._ff_model, q[:7], data._dt_vnext_base
+            jq = pin.dIntegrate(ff, qb, dtvb, pin.ARG0)
+            jvb = pin.dIntegrate(ff, qb, dtvb, pin.ARG1)
             jvb *= dt
             np.matmul(jvb, fv[:nb], out=Fx[:nb])
             np.multiply(fv[nb:], dt, out=Fx[nb:nv])
-            Fx[:nb, :nb] += jq[:nb, :nb]
+            Fx[:nb, :nb] += jq
             data._fx_qq_diag_joints += 1.0
             np.matmul(jvb, fuv[:nb], out=Fu[:nb])
             np.multiply(fuv[nb:], dt, out=Fu[nb:nv])
@@ -409,7 +515,8 @@ class _KnotBatch:
     numpy calls on stacked arrays (the problem's ``F`` (T, 1+ndx, n) and ``L`` (T, n, n)). The
     results are those of :meth:`IntegratedActionModel.calc_diff` knot by knot (up to the rounding
     of the summation order). The knots' ``da_dx``, ``da_du``, ``dforces_dx``, ``dforces_du`` become
-    views of stacked buffers (same shapes; the per-knot path writes them the same way).
+    views of stacked buffers (same shapes; the per-knot path writes them the same way); without a
+    chain rule (torque actuation) they are filled from the dynamics' buffers when first read.
 
     Supported: exact :class:`IntegratedActionModel` knots (no subclass) on the same state with a
     free-flyer + 1-dof joints model, the same number of contacts, :class:`TorqueActuation` or
@@ -419,9 +526,17 @@ class _KnotBatch:
     :meth:`calc_costs` returns None then.
     """
 
+    lxu_zero = True
+    """After a successful :meth:`calc_diff` the Lxu and Lux blocks of ``L`` are zero: the costs a
+    :class:`~wbc_avoid.costs.cost_sum.CostSumBatch` accepts have no residual of both x and u, it never
+    writes those blocks and clears all of ``L`` after another writer (so the problem need not
+    mirror Lxu into Lux)."""
+
     def __init__(self, models, datas, F, L, cost_batch) -> None:  # noqa: N803
         self.models, self.datas, self.F, self.L, self.cost_batch = models, datas, F, L, cost_batch
         self._costs = [m.costs for m in models]  # the cost objects the batch was built on
+        self._pin_datas = [d.pin_data for d in datas]
+        self._pin_models = [m.state.model for m in models]
         m0 = models[0]
         T, nv, nu, nc = len(models), m0.state.nv, m0.nu, m0.nc
         ndx = 2 * nv
@@ -444,6 +559,11 @@ class _KnotBatch:
         # indices into F of the diagonals of the velocity-velocity block and of the joint block
         self._dv = 1 + nv + np.arange(nv)
         self._dq = 1 + np.arange(nb, nv)
+        # per knot: F's velocity rows and its joints' configuration rows (past the free-flyer block)
+        self._fv_views = [
+            (F[k, 1 + nv :, 1:], F[k, 1 + nv :, 1 : 1 + nv], F[k, 1 + nv :, 1 + nv : 1 + ndx], F[k, 1 + nv :, 1 + ndx :]) for k in range(T)
+        ]
+        self._fq_views = [F[k, 1 + nb : 1 + nv, 1:] for k in range(T)]
 
     @classmethod
     def create(cls, models, datas, F, L) -> _KnotBatch | None:  # noqa: N803
@@ -486,17 +606,32 @@ class _KnotBatch:
         cb = self.cost_batch
         if not cb.prepare() or not self._costs_current():
             return None
-        nq = self.nq
-        for k, (m, d, kterms) in enumerate(zip(self.models, self.datas, cb.knot_terms, strict=True)):
-            x, u = xs[k], us[k]
-            pd = d.pin_data
-            update_kinematics(m.state.model, pd, x[:nq], x[nq:])
-            for res, rd in kterms:
-                res.calc(rd, x, u, pd)
+        com, level, frame = pin.centerOfMass, pin.KinematicLevel.POSITION, pin.updateFramePlacement
+        for k, (m, d, model, pdata) in enumerate(zip(self.models, self.datas, self._pin_models, self._pin_datas, strict=True)):
+            needs = m.costs.kinematic_needs()
+            if needs[0] == POSITION and needs[1] is not None and m._placements_current(d):
+                com(model, pdata, level, False)  # update_positions from the dynamics' placements, inlined
+                for f in needs[1]:
+                    frame(model, pdata, f)
+            else:
+                m._update_kinematics(d, xs[k], needs)
+        self._residuals(cb, "calc", xs, us)
         costs = cb.finish_calc()
         for d, c in zip(self.datas, costs, strict=True):
             d.cost = c
         return costs
+
+    def _residuals(self, cb, method: str, xs: np.ndarray, us: np.ndarray) -> None:
+        """Every knot's residual ``calc`` / ``calc_diff``: the cost batch's ``calc_residuals`` /
+        ``calc_diff_residuals`` when it has them, else each residual's own, knot by knot."""
+        run = getattr(cb, method + "_residuals", None)
+        if run is not None:
+            run(xs, us, self._pin_datas)
+            return
+        for k, (kterms, pdata) in enumerate(zip(cb.knot_terms, self._pin_datas, strict=True)):
+            x, u = xs[k], us[k]
+            for res, rd in kterms:
+                getattr(res, method)(rd, x, u, pdata)
 
     def mark_dirty(self) -> None:
         """The per-knot path is writing the stacked cost blocks (see :meth:`CostSumBatch.mark_dirty`)."""
@@ -509,57 +644,75 @@ class _KnotBatch:
             return False  # the problem's per-knot path then runs and marks the batch dirty
         nq, nb, nv = self.nq, self.nb, self.nv
         jq, jv, dts = self._JQ, self._JV, self._dts
-        arg0, arg1 = pin.ARG0, pin.ARG1
+        arg0, arg1, dintegrate, ff = pin.ARG0, pin.ARG1, pin.dIntegrate, free_flyer_model()
         GA, GF, act = self.GA, self.GF, self._act  # noqa: N806
         ndx = 2 * nv
         nc, pd = self.nc, self._pd
+        fvs, fqs = self._fv_views, self._fq_views
+        multiply = np.multiply
         for k, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
             x, u = xs[k], us[k]
             q, v = x[:nq], x[nq:]
             ad, dd = d.actuation, d.dynamics
             m.dynamics.calc_diff(dd, q, v, ad.tau)
-            # Copy Pinocchio's derivative buffers into the stacked arrays while they are hot.
-            ga = GA[k]
-            ga[:, :nv] = dd.da_dq
-            ga[:, nv:ndx] = dd.da_dv
-            ga[:, ndx:] = dd.da_dtau[:, 6:]
-            if nc:
-                gf = GF[k]
-                gf[:, :nv] = dd.dlam_dq
-                gf[:, nv:ndx] = dd.dlam_dv
-                gf[:, ndx:] = dd.dlam_dtau[:, 6:]
             if pd:
+                # Copy Pinocchio's derivative buffers into the stacked arrays while they are hot.
+                d._pending = False
+                ga = GA[k]
+                ga[:, :nv] = dd.da_dq
+                ga[:, nv:ndx] = dd.da_dv
+                ga[:, ndx:] = dd.da_dtau[:, 6:]
+                if nc:
+                    gf = GF[k]
+                    gf[:, :nv] = dd.dlam_dq
+                    gf[:, nv:ndx] = dd.dlam_dv
+                    gf[:, ndx:] = dd.dlam_dtau[:, 6:]
                 m.actuation.calc_diff(ad, q, v, u, m.implicit_dt)
                 act[0, k, 0] = ad.dtau_dqj
                 act[1, k, 0] = ad.dtau_dvj
                 act[2, k, 0] = ad.dtau_du
-            model = m.state.model
-            jq[k] = pin.dIntegrate(model, q, d._dt_vnext, arg0)[:nb, :nb]
-            jv[k] = pin.dIntegrate(model, q, d._dt_vnext, arg1)[:nb, :nb]
+            else:
+                # No chain rule: the velocity rows [0 I 0] + dt da/d(x, u) and the joints'
+                # configuration rows dt dv+/d(x, u) of F straight from Pinocchio's buffers (hot);
+                # the knot's da_dx, ..., dforces_du are copied from them when read.
+                d._pending = True
+                dt = m.dt
+                fv, fv_q, fv_v, fv_u = fvs[k]
+                multiply(dd.da_dq, dt, out=fv_q)
+                multiply(dd.da_dv, dt, out=fv_v)
+                multiply(dd.da_dtau[:, 6:], dt, out=fv_u)
+                d._fx_vv_diag += 1.0
+                multiply(fv[nb:], dt, out=fqs[k])
+            qb, dtvb = q[:7], d._dt_vnext_base
+            jq[k] = dintegrate(ff, qb, dtvb, arg0)
+            jv[k] = dintegrate(ff, qb, dtvb, arg1)
             dts[k] = m.dt
         if pd:
             self._chain(GA)
             if nc:
                 self._chain(GF)
         # The costs after the chain rules: contact-force costs read the knots' da_dx/dforces_dx
-        # (views of GA/GF), complete only now.
-        for k, (m, d, kterms) in enumerate(zip(self.models, self.datas, cb.knot_terms, strict=True)):
-            x, u = xs[k], us[k]
-            pd = d.pin_data
-            update_kinematics_derivatives(m.state.model, pd, x[:nq])
-            for res, rd in kterms:
-                res.calc_diff(rd, x, u, pd)
+        # (views of GA/GF, or copied from Pinocchio's buffers on access), complete only now.
+        jcom = pin.jacobianCenterOfMass
+        for k, (m, d, model, pdata) in enumerate(zip(self.models, self.datas, self._pin_models, self._pin_datas, strict=True)):
+            needs = m.costs.kinematic_needs()
+            if needs[0] != NONE and m._placements_current(d):
+                jcom(model, pdata, False)  # update_kinematics_derivatives from the placements, inlined
+            else:
+                m._update_kinematics_derivatives(d, xs[k], needs)
+        self._residuals(cb, "calc_diff", xs, us)
         # Velocity rows: dv+/d(x, u) = [0 I 0] + dt da/d(x, u).
         F = self.F  # noqa: N806
         fv = F[:, 1 + nv :, 1:]
-        np.multiply(self.GA, dts, out=fv)
-        F[:, self._dv, self._dv] += 1.0
+        if pd:
+            np.multiply(self.GA, dts, out=fv)
+            F[:, self._dv, self._dv] += 1.0
         # Configuration rows: dq+/d(x, u) = [Jq 0 0] + dt Jv dv+/d(x, u) (Jq, Jv identity past nb).
         JV = self._JV  # noqa: N806
         JV *= dts
         np.matmul(JV, fv[:, :nb], out=F[:, 1 : 1 + nb, 1:])
-        fq = F[:, 1 + nb : 1 + nv, 1:]
-        np.multiply(fv[:, nb:], dts, out=fq)
+        if pd:
+            np.multiply(fv[:, nb:], dts, out=F[:, 1 + nb : 1 + nv, 1:])
         F[:, self._dq, self._dq] += 1.0
         F[:, 1 : 1 + nb, 1 : 1 + nb] += self._JQ
         cb.finish()

@@ -273,7 +273,7 @@ class SolverFDDP:
         self._FtV = np.zeros((n, z))
         self._Q = np.zeros((n, n))
         self._Quu_r = np.zeros((nu, nu))
-        self._A = np.zeros((z, z))
+        self._Y = np.zeros((z, nu))
         self._B = np.zeros((nu, z))
         self._B2 = np.zeros((nu, z))
         self._S = np.zeros((z, z))
@@ -319,7 +319,7 @@ class SolverFDDP:
         p = self.problem
         T, z = p.T, self._z
         F, L, V, KK, Qu = p.F, p.L, self.V, self.KK, self.Qu
-        FtV, Q, Quu_r, A, B, S, W = self._FtV, self._Q, self._Quu_r, self._A, self._B, self._S, self._B2  # noqa: N806
+        FtV, Q, Quu_r, Y, B, S, W = self._FtV, self._Q, self._Quu_r, self._Y, self._B, self._S, self._B2  # noqa: N806
         muI = reg * self._eye_u  # noqa: N806
         regx = self.reg_vxx and reg > 0.0
         muX = reg * self._eye_x if regx else None  # noqa: N806
@@ -334,16 +334,17 @@ class SolverFDDP:
             np.matmul(FtV, Ft, out=Q)
             Q += L[t]
             Quu = Q[z:, z:]  # noqa: N806
-            np.add(Quu, muI, out=Quu_r)
             Gt = KK[t]  # noqa: N806
             if box and self._bounded[t]:
+                np.add(Quu, muI, out=Quu_r)
                 try:
                     self._box_step(t, Q, Quu_r, Gt)
                 except _NotPositiveDefinite:
                     return self._not_pd(t, Q)
             else:
-                # Quu_r = UᵀU; W = U⁻ᵀ [Qu | Qux], G = -U⁻¹ W (two small GEMMs beat a multi-rhs dpotrs here)
-                c, info = dpotrf(Quu_r, lower=0, clean=1)
+                # Quu_r = UᵀU; W = U⁻ᵀ [Qu | Qux], G = -U⁻¹ W (two small GEMMs beat a multi-rhs dpotrs here).
+                # dpotrf factors a copy: without regularisation Quu itself.
+                c, info = dpotrf(Quu if reg == 0.0 else np.add(Quu, muI, out=Quu_r), lower=0, clean=1)
                 if info != 0:
                     return self._not_pd(t, Q)
                 Ui, info = dtrtri(c, lower=0)  # noqa: N806
@@ -353,13 +354,14 @@ class SolverFDDP:
                 np.negative(Ui, out=Ui)
                 np.matmul(Ui, W, out=Gt)
             Qu[t] = Q[z:, 0]
-            np.matmul(Q[:z, z:], Gt, out=A)
+            # V = sym(Qzz + Gᵀ Quu G + 2 Qzu G) = Qzz + Qzu G + Gᵀ Quz + Gᵀ Quu G (symmetrised):
+            # Y = (Quu G)ᵀ + 2 Qzu, then one product Y G.
             np.matmul(Quu, Gt, out=B)
+            np.multiply(Q[:z, z:], 2.0, out=Y)
+            Y += B.T
             Vt = V[t]  # noqa: N806
-            np.matmul(Gt.T, B, out=Vt)
+            np.matmul(Y, Gt, out=Vt)
             Vt += Q[:z, :z]
-            Vt += A
-            Vt += A.T
             np.add(Vt, Vt.T, out=S)
             np.multiply(S, 0.5, out=Vt)
         if not np.all(np.isfinite(V[0])):
@@ -393,10 +395,14 @@ class SolverFDDP:
         D, F, KK = self._D, p.F, self.KK  # noqa: N806
         D[:, 0] = 1.0
         D[0, 1:z] = p.fs[0]
-        for t in range(T):
-            Dt = D[t]  # noqa: N806
-            np.matmul(KK[t], Dt[:z], out=Dt[z:])
-            np.matmul(F[t], Dt, out=D[t + 1, :z])
+        views = self.__dict__.get("_expected_views")  # per-knot views, cached for these arrays
+        if views is None or views[0] is not F or views[1] is not KK or views[2] is not D:
+            views = (F, KK, D, [(KK[t], F[t], D[t, :z], D[t, z:], D[t], D[t + 1, :z]) for t in range(T)])
+            self._expected_views = views
+        dot = np.dot  # matrix-vector products with out: faster than matmul here
+        for Kt, Ft, dz, du, Dt, dn in views[3]:  # noqa: N806
+            dot(Kt, dz, out=du)
+            dot(Ft, Dt, out=dn)
         Dr = D[:T, 1:]  # noqa: N806
         dT = D[T, 1:z]
         g = float(np.einsum("ti,ti->", p.L[:, 0, 1:], Dr) + p.LxT @ dT)
@@ -458,16 +464,31 @@ class SolverFDDP:
         return float(cost)
 
     def _rollout_views(self) -> list:
-        """Per-knot views (q, v of xs and xs_try, the scaled gaps, the next knot's rows), cached."""
+        """Per-knot views (q, v of xs and xs_try, the next knot's rows, the scaled gaps, then the
+        knot's gains, nominal control, trial control and trial state), cached."""
         p = self.problem
-        key = (p.xs, p.us, self.xs_try, self.us_try, self._scaled_fs, p.fs)
+        key = (p.xs, p.us, self.xs_try, self.us_try, self._scaled_fs, p.fs, self.KK)
         cached = getattr(self, "_views_cache", None)
         if cached is not None and len(cached[0]) == len(key) and all(a is b for a, b in zip(cached[0], key, strict=True)):
             return cached[1]
         nq, nv = p.state.nq, p.state.nv
-        xs, xt, sf = p.xs, self.xs_try, self._scaled_fs
+        xs, us, xt, ut, sf, KK = p.xs, p.us, self.xs_try, self.us_try, self._scaled_fs, self.KK  # noqa: N806
         views = [
-            (xs[t, :nq], xs[t, nq:], xt[t, :nq], xt[t, nq:], xt[t + 1], xt[t + 1, :nq], xt[t + 1, nq:], sf[t + 1, :nv], sf[t + 1, nv:])
+            (
+                xs[t, :nq],
+                xs[t, nq:],
+                xt[t, :nq],
+                xt[t, nq:],
+                xt[t + 1],
+                xt[t + 1, :nq],
+                xt[t + 1, nq:],
+                sf[t + 1, :nv],
+                sf[t + 1, nv:],
+                KK[t],
+                us[t],
+                ut[t],
+                xt[t],
+            )
             for t in range(p.T)
         ]
         self._views_cache = (key, views)
@@ -479,8 +500,8 @@ class SolverFDDP:
         p = self.problem
         st, T = p.state, p.T
         model, nv = st.model, st.nv
-        xs, us, fs = p.xs, p.us, p.fs
-        xt, ut, KK, za = self.xs_try, self.us_try, self.KK, self._za
+        xs, fs = p.xs, p.fs
+        xt, ut, za = self.xs_try, self.us_try, self._za
         box = self._box
         lb, ub = p.u_lb, p.u_ub
         bounded = self._bounded
@@ -497,18 +518,29 @@ class SolverFDDP:
         views = self._rollout_views()
         # With a problem batch the rollout runs only the dynamics; the costs of all knots follow at once.
         batched = p._batch is not None and p.use_batch
-        for t, (m, d, (sq, sv, xq, xv, xn, xnq, xnv, fq, fv)) in enumerate(zip(p.running_models, p.running_datas, views, strict=True)):
+        knots = zip(p.running_models, p.running_datas, views, strict=True)
+        if batched and not contract and not (box and bounded.any()):
+            # the common case without branches: u = ū + K [α, x ⊖ x̄], the step, x_try[t+1] = xnext
+            dot = np.dot  # matrix-vector product with out: faster than matmul here
+            for m, d, (sq, sv, xq, xv, xn, _, _, _, _, Kt, ubar, u, x) in knots:  # noqa: N806
+                dza_q[:] = difference(model, sq, xq)
+                subtract(xv, sv, out=dza_v)
+                dot(Kt, za, out=u)
+                u += ubar
+                m.calc_dynamics(d, x, u)
+                xn[:] = d.xnext
+            knots = ()
+        for t, (m, d, (sq, sv, xq, xv, xn, xnq, xnv, fq, fv, Kt, ubar, u, x)) in enumerate(knots):  # noqa: N806
             dza_q[:] = difference(model, sq, xq)
             subtract(xv, sv, out=dza_v)
-            u = ut[t]
-            matmul(KK[t], za, out=u)
-            u += us[t]
+            matmul(Kt, za, out=u)
+            u += ubar
             if box and bounded[t]:
                 np.clip(u, lb[t], ub[t], out=u)
             if batched:
-                m.calc_dynamics(d, xt[t], u)
+                m.calc_dynamics(d, x, u)
             else:
-                m.calc(d, xt[t], u)
+                m.calc(d, x, u)
                 cost += d.cost
             xnext = d.xnext
             if contract:

@@ -242,7 +242,8 @@ class ShootingProblem:
             self.calc()
         xs, us = self.xs, self.us
         batch = self._batch if self.use_batch else None
-        if batch is None or not batch.calc_diff(xs, us):
+        batched = batch is not None and batch.calc_diff(xs, us)
+        if not batched:
             if self._batch is not None:
                 self._batch.mark_dirty()  # the knots below write the stacked L the batch also fills
             for k, (m, d, names) in enumerate(zip(self.running_models, self.running_datas, self._copy_fields, strict=True)):
@@ -259,7 +260,8 @@ class ShootingProblem:
         F, L = self.F, self.L
         F[:, 1:, 0] = self.fs[1:]
         L[:, 1:, 0] = L[:, 0, 1:]
-        L[:, 1 + nd :, 1 : 1 + nd] = L[:, 1 : 1 + nd, 1 + nd :].transpose(0, 2, 1)
+        if not (batched and getattr(batch, "lxu_zero", False)):  # a batch may leave Lxu = Luxᵀ = 0 itself
+            L[:, 1 + nd :, 1 : 1 + nd] = L[:, 1 : 1 + nd, 1 + nd :].transpose(0, 2, 1)
         self.VT[1:, 0] = self.VT[0, 1:]
         self._diff_valid = True
 

@@ -94,13 +94,19 @@ def fd_states(robot):
 
 
 # --------------------------------------------------------------- reference
-def mujoco_residuals(robot, q, v, u, h_goal):
-    """The standing residuals from MuJoCo quantities only (independent of Pinocchio and CasADi)."""
+def mujoco_moving(robot, q, v):
+    """MuJoCo model and data at (q, v) after mj_forward and mj_subtreeVel."""
     m = robot.mj_model
     d = mujoco_at(robot, q)
     d.qvel[:] = robot.v_to_mujoco(q, v)
     mujoco.mj_forward(m, d)
     mujoco.mj_subtreeVel(m, d)
+    return m, d
+
+
+def mujoco_residuals(robot, q, v, u, h_goal):
+    """The standing residuals from MuJoCo quantities only (independent of Pinocchio and CasADi)."""
+    m, d = mujoco_moving(robot, q, v)
     root = robot.mj_root_body
     com, vcom = d.subtree_com[root].copy(), d.subtree_linvel[root].copy()
     torso_b, pelvis_b = m.body("torso_link").id, m.body("pelvis").id
@@ -405,11 +411,7 @@ def test_shared_feature_cache_follows_the_point_and_the_data(h12):
 # ------------------------------------------------------------ capture point (extra term)
 def mujoco_capture_rows(robot, q, v, margin):
     """The capture_point rows from MuJoCo quantities (subtree CoM and velocity, sole sites)."""
-    m = robot.mj_model
-    d = mujoco_at(robot, q)
-    d.qvel[:] = robot.v_to_mujoco(q, v)
-    mujoco.mj_forward(m, d)
-    mujoco.mj_subtreeVel(m, d)
+    _, d = mujoco_moving(robot, q, v)
     root = robot.mj_root_body
     com, vcom = d.subtree_com[root], d.subtree_linvel[root]
     left, right = (d.site_xpos[robot.mj_site_id(n)] for n in robot.foot_frames)

@@ -726,3 +726,119 @@ def test_forward_pass_fast_loop_matches_the_general_loop(h12, gaps):
         np.testing.assert_array_equal(xa, xb)
         np.testing.assert_array_equal(ua, ub)
     problem.use_batch = True
+
+
+def test_batched_costs_read_positions_from_views_and_honour_edits(h12, monkeypatch):
+    """The batch's CoM / frame positions gathered from views of the Pinocchio datas (one concatenate
+    per term) equal those of the per-knot path and of the per-element reads, also after a frame id
+    change (the view cache follows the edit) and an in-place edit of a reference."""
+    from wbc_avoid.costs.cost_sum import CostSumBatch
+
+    problem, xs, us = _batch_problem(h12, "torque", T=4)
+    cb = problem._batch.cost_batch
+    _assert_same_calc(*_calc_both(problem, xs, us))
+    assert cb._pos_views and all(v[2] is not None for v in cb._pos_views.values())  # the views were used
+    torso = problem.running_models[2].costs["torso"].residual
+    torso.frame_id = h12.frame_id("left_foot")  # an edit: the cached views of that term are rebuilt
+    _assert_same_calc(*_calc_both(problem, xs, us))
+    problem.running_models[1].costs["com"].residual.ref[:] += 0.25  # in place: read at every call
+    problem.running_models[3].costs["state"].residual.x_ref[-3:] += 0.5
+    problem.running_models[0].costs["control"].residual.u_ref[:4] -= 2.0
+    batched, per_knot = _calc_both(problem, xs, us)
+    _assert_same_calc(batched, per_knot)
+    # the per-element fallback (bindings returning copies) gives the same numbers
+    monkeypatch.setattr(CostSumBatch, "_position_views", lambda *args: None)
+    problem.calc(xs, us)
+    _assert_same_calc(_calc_snapshot(problem), batched, rtol=0)
+
+
+def test_batched_term_values_are_those_of_the_last_calc(h12):
+    """The per-term values a batched calc leaves pending (copied on first read) are those of that calc,
+    also when read only after a later batched calc, or after a per-knot calc of one knot's costs."""
+    problem, xs, us = _batch_problem(h12, "torque", T=4)
+    ref, _, _ = _batch_problem(h12, "torque", T=4)
+    ref.use_batch = False
+    problem.calc(xs, us)
+    problem.calc(xs + 0.01, us + 0.5)  # nothing read in between
+    ref.calc(xs + 0.01, us + 0.5)
+    _assert_same_calc(_calc_snapshot(problem), _calc_snapshot(ref))
+    problem.calc(xs, us)
+    ref.calc(xs, us)
+    # a per-knot calc of knot 2's costs at another point before any read: its values are that calc's
+    m, d = problem.running_models[2], problem.running_datas[2]
+    mr, dr = ref.running_models[2], ref.running_datas[2]
+    for mm, dd in ((m, d), (mr, dr)):
+        mm.calc(dd, xs[3], us[3])
+    for k, (dd, de) in enumerate(zip(problem.running_datas, ref.running_datas, strict=True)):
+        if k == 1:  # the first read resolves: the values (1), a term's value (0), a term's cost (3)
+            assert dd.costs.values == pytest.approx(de.costs.values, rel=1e-14)
+        for name, td in dd.costs.terms.items():
+            te = de.costs.terms[name]
+            pair = (td.cost, td.value) if k == 3 else (td.value, td.cost)
+            assert pair == pytest.approx((te.cost, te.value) if k == 3 else (te.value, te.cost), rel=1e-14)
+        assert dd.costs.values == pytest.approx(de.costs.values, rel=1e-14)
+    # an inactive term keeps the value of the calc that had it active, as in the per-knot path
+    problem.calc(xs, us)
+    ref.calc(xs, us)
+    for mm, dd in ((m, d), (mr, dr)):
+        mm.costs.set_active("com", False)
+        mm.calc(dd, xs[1], us[1])
+        mm.costs.set_active("com", True)
+    assert d.costs.terms["com"].value == pytest.approx(dr.costs.terms["com"].value, rel=1e-14)
+    assert d.costs.values["com"] == 0.0 and d.costs.terms["com"].cost == 0.0
+
+
+@pytest.mark.parametrize("actuation", ["torque", "pd"])
+def test_forward_pass_inlined_dynamics_match_calc_dynamics(h12, actuation, monkeypatch):
+    """The rollout's inlined torque-actuated step (the batch's dynamics plan) gives the trial
+    trajectory, cost, next states and forces of the loop that calls calc_dynamics; PD knots have no plan."""
+    from wbc_avoid.dynamics.integrated import _KnotBatch
+    from wbc_avoid.solvers import SolverFDDP
+
+    problem, xs, us = _batch_problem(h12, actuation, T=5)
+    assert (problem._batch.dynamics_plan() is not None) == (actuation == "torque")
+    solver = SolverFDDP(problem)
+    solver._init_trajectory(xs, us)
+    problem.rollout(us, out=problem.xs)
+    problem.calc()
+    problem.calc_diff()
+    assert solver.backward_pass(1e-6) is None
+    solver._has_gaps = False
+    results = []
+    for plan in (True, False):
+        if not plan:
+            monkeypatch.setattr(_KnotBatch, "dynamics_plan", lambda self: None)
+        runs = []
+        for alpha in (1.0, 0.5):
+            cost = solver.forward_pass(alpha)
+            datas = [(d.xnext.copy(), d.forces.copy(), d.a.copy(), d.has_forces) for d in problem.running_datas]
+            runs.append((cost, solver.xs_try.copy(), solver.us_try.copy(), datas))
+        results.append(runs)
+    for ra, rb in zip(*results, strict=True):
+        assert ra[0] == rb[0]
+        np.testing.assert_array_equal(ra[1], rb[1])
+        np.testing.assert_array_equal(ra[2], rb[2])
+        for da, db in zip(ra[3], rb[3], strict=True):
+            for a, b in zip(da[:3], db[:3], strict=True):
+                np.testing.assert_array_equal(a, b)
+            assert da[3] is db[3] is True
+
+
+def test_batched_com_jacobians_from_views_match_the_per_element_reads(h12, monkeypatch):
+    """The batch's CoM Jacobians gathered from views of the Pinocchio datas equal the per-element
+    reads (the fallback when the bindings return copies) and the per-knot path."""
+    from wbc_avoid.costs.cost_sum import CostSumBatch
+
+    problem, xs, us = _batch_problem(h12, "pd", T=4)
+    problem.calc(xs, us)
+    problem.calc_diff()
+    assert problem._batch.cost_batch._jcom_cache[1] is not None  # the views were used
+    L_views = problem.L.copy()  # noqa: N806
+    monkeypatch.setattr(CostSumBatch, "_jcom_views", lambda *args: None)
+    problem._diff_valid = False
+    problem.calc_diff()
+    np.testing.assert_array_equal(problem.L, L_views)
+    problem.use_batch = False
+    problem._diff_valid = False
+    problem.calc_diff()
+    np.testing.assert_allclose(problem.L, L_views, rtol=0, atol=1e-12 * max(np.abs(L_views).max(), 1.0))

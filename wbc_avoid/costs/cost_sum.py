@@ -149,7 +149,7 @@ class CostTermData:
     written by :meth:`CostSum.calc_diff` for active terms (quadratic norm: ``g = r``, ``hd = 1``).
     """
 
-    __slots__ = ("residual", "rdata", "g", "hd", "u", "beta", "_H", "value", "cost")
+    __slots__ = ("residual", "rdata", "g", "hd", "u", "beta", "_H", "_value", "_cost", "_owner")
 
     def __init__(self, term: CostTerm, g: np.ndarray | None = None, hd: np.ndarray | None = None) -> None:
         res = term.residual
@@ -160,8 +160,33 @@ class CostTermData:
         self.u = np.zeros(res.nr)
         self.beta = 0.0
         self._H = np.zeros((res.nr, res.nr))
-        self.value = 0.0  # norm value (unweighted)
-        self.cost = 0.0  # weight * value; 0 when inactive
+        self._value = 0.0  # norm value (unweighted)
+        self._cost = 0.0  # weight * value; 0 when inactive
+        self._owner: CostSumData | None = None  # the sum's data (its values may be pending, see CostSumData)
+
+    @property
+    def value(self) -> float:
+        """Norm value (unweighted) of the last calc."""
+        o = self._owner
+        if o is not None and o._pending is not None:
+            o._resolve()
+        return self._value
+
+    @value.setter
+    def value(self, v: float) -> None:
+        self._value = v
+
+    @property
+    def cost(self) -> float:
+        """weight * value of the last calc; 0 when inactive."""
+        o = self._owner
+        if o is not None and o._pending is not None:
+            o._resolve()
+        return self._cost
+
+    @cost.setter
+    def cost(self, c: float) -> None:
+        self._cost = c
 
     @property
     def H(self) -> np.ndarray:  # noqa: N802
@@ -234,7 +259,11 @@ class CostSumData:
         self.Lxx = np.zeros((ndx, ndx))
         self.Lxu = np.zeros((ndx, nu))
         self.Luu = np.zeros((nu, nu))
-        self.values: dict[str, float] = dict.fromkeys(terms, 0.0)  # weighted cost of each term
+        self._values: dict[str, float] = dict.fromkeys(terms, 0.0)  # weighted cost of each term
+        # (V, C, k, names, term datas): a CostSumBatch's calc left the per-term values of this knot
+        # in row k of its arrays V (unweighted) and C (weighted), copied into values / the terms
+        # on first read
+        self._pending: tuple | None = None
         nv = ndx // 2
         self._nv = nv
         # scratch (rank-one parts without a row of their own)
@@ -292,6 +321,7 @@ class CostSumData:
                 s.name, s.nr, s.kind, s.rows = name, nr, grp, slice(start, start + n)
                 s.g, s.hd = self._G[start : start + nr], self._Hd[start : start + nr]
                 td = CostTermData(t, s.g, s.hd)
+                td._owner = self
                 rd = td.rdata
                 s.td, s.rd = td, rd
                 s.x = s.xu = s.rank_x = s.rank_u = None
@@ -318,6 +348,23 @@ class CostSumData:
                 start += n
         self.terms = {name: self.terms[name] for name in terms}  # insertion order of the sum
         self._make_views()
+
+    @property
+    def values(self) -> dict[str, float]:
+        """Weighted cost of each term (by name) of the last calc."""
+        if self._pending is not None:
+            self._resolve()
+        return self._values
+
+    def _resolve(self) -> None:
+        """Copy the per-term values a :class:`CostSumBatch` calc left pending into the terms and ``values``."""
+        V, C, k, names, tdatas = self._pending  # noqa: N806
+        self._pending = None
+        values = self._values
+        for name, td, v, c in zip(names, tdatas, V[k].tolist(), C[k].tolist(), strict=True):
+            td._value = v
+            td._cost = c
+            values[name] = c
 
     def _make_views(self) -> None:
         nv = self._nv
@@ -489,7 +536,7 @@ class CostSum:
         """Total cost ``Σ w norm(r)`` over active terms; stores per-term values in ``cdata.values``."""
         self._check(x, u)
         total = 0.0
-        values, tdatas = cdata.values, cdata.terms
+        values, tdatas = cdata.values, cdata.terms  # (values resolves what a batch left pending)
         for name, term in self._terms.items():
             td = tdatas.get(name)
             res = term.residual
@@ -844,46 +891,74 @@ class CostSumBatch:
         tot[:] = C[:, 0]
         for j in range(1, C.shape[1]):  # the per-knot order of the sum
             tot += C[:, j]
-        vl, cl, tl = V.tolist(), C.tolist(), tot.tolist()
-        for k, cd in enumerate(self.cdatas):
-            cd.cost = tl[k]
-            values = cd.values
-            for name, td, v, c in zip(self._names, self._tdatas[k], vl[k], cl[k], strict=True):
-                td.value = v
-                td.cost = c
-                values[name] = c
+        tl = tot.tolist()
+        # the per-term values are copied on first read (CostSumData._resolve): V, C keep them
+        # until the next finish_calc, which leaves every knot's pending again
+        names = self._names
+        for k, (cd, c, tds) in enumerate(zip(self.cdatas, tl, self._tdatas, strict=True)):
+            cd.cost = c
+            cd._pending = (V, C, k, names, tds)
         return tl
 
     def calc_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:
         """Every term's residual ``calc`` at every knot (``xs[k]``, ``us[k]``, ``pin_datas[k]``, after the
         kinematics there): the library's residuals evaluated term by term over all knots (the same
-        numbers as their ``calc``), any other residual by its own ``calc``."""
+        numbers as their ``calc``), any other residual by its own ``calc``.
+
+        The references (read at every call: they can be edited in place) and the CoM and frame
+        positions are gathered with one ``np.concatenate`` per term; the positions from views of
+        the Pinocchio datas' own storage (see :meth:`_position_views`) when it has them."""
         xs = xs[: self.T]  # a problem's xs has the terminal state too
         nq, nv = xs.shape[1] - self.nv, self.nv
-        for kind, res_j, rds, R, _, ref in self._fused:  # noqa: N806
+        concatenate = np.concatenate
+        for j, (kind, res_j, rds, R, _, ref) in enumerate(self._fused):  # noqa: N806
             if kind is _STATE or kind is _STATE_FF:
                 difference = pin.difference
                 for k, res in enumerate(res_j):
                     R[k, :nv] = difference(res.state.model, res._q_ref, xs[k, :nq])
-                    ref[k] = res._v_ref
+                concatenate([res._v_ref for res in res_j], out=ref.reshape(-1))
                 np.subtract(xs[:, nq:], ref, out=R[:, nv:])
             elif kind is _CONTROL:
-                for k, res in enumerate(res_j):
-                    ref[k] = res._u_ref
+                concatenate([res._u_ref for res in res_j], out=ref.reshape(-1))
                 np.subtract(us, ref, out=R)
-            elif kind is _F_COM:
-                for k, res in enumerate(res_j):
-                    R[k] = pin_datas[k].com[0]
-                    ref[k] = res._ref
-                R -= ref
-            elif kind is _F_FRAME:
-                for k, res in enumerate(res_j):
-                    R[k] = pin_datas[k].oMf[res.frame_id].translation
-                    ref[k] = res._ref
+            elif kind is _F_COM or kind is _F_FRAME:
+                views = self._position_views(j, kind, res_j, pin_datas)
+                if views is not None:
+                    concatenate(views, out=R.reshape(-1))
+                elif kind is _F_COM:
+                    for k in range(len(res_j)):
+                        R[k] = pin_datas[k].com[0]
+                else:
+                    for k, res in enumerate(res_j):
+                        R[k] = pin_datas[k].oMf[res.frame_id].translation
+                concatenate([res._ref for res in res_j], out=ref.reshape(-1))
                 R -= ref
             else:
                 for k, (res, rd) in enumerate(zip(res_j, rds, strict=True)):
                     res.calc(rd, xs[k], us[k], pin_datas[k])
+
+    def _position_views(self, j: int, kind: str, res_j, pin_datas: list) -> list | None:
+        """Term j's CoM (``pin_data.com[0]``) or frame positions (``pin_data.oMf[frame].translation``)
+        of every knot as arrays viewing the Pinocchio datas' storage (the bindings return references
+        there; they stay valid as long as the datas, which the cache holds), cached per list of datas
+        and edit count (a frame id change is an edit); None when the bindings return copies."""
+        cache = self.__dict__.setdefault("_pos_views", {})
+        hit = cache.get(j)
+        if hit is not None and hit[0] is pin_datas and hit[1] == _edits[0]:
+            return hit[2]
+        if kind is _F_COM:
+            get = [lambda k: pin_datas[k].com[0]] * len(res_j)
+        else:
+            get = [lambda k, f=res.frame_id: pin_datas[k].oMf[f].translation for res in res_j]
+        views = [g(k) for k, g in enumerate(get)]
+        for k, (g, v) in enumerate(zip(get, views, strict=True)):
+            again = g(k)
+            # a view of the datas' storage: two reads share memory (copies would not)
+            if v.shape != (3,) or v.dtype != np.float64 or not np.shares_memory(v, again):
+                views = None
+                break
+        cache[j] = (pin_datas, _edits[0], views)
+        return views
 
     def calc_diff_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:
         """Every term's residual ``calc_diff`` at every knot (after :meth:`calc_residuals` and the
@@ -904,8 +979,12 @@ class CostSumBatch:
             elif kind is _CONTROL:
                 continue  # Ru = I, written once
             elif kind is _F_COM:
-                for k in range(len(res_j)):
-                    RX[k, :, :nv] = pin_datas[k].Jcom
+                views = self._jcom_views(pin_datas)
+                if views is not None:
+                    np.stack(views, out=RX[:, :, :nv])
+                else:
+                    for k in range(len(res_j)):
+                        RX[k, :, :nv] = pin_datas[k].Jcom
             elif kind is _F_FRAME:
                 jacobian, lwa = pin.getFrameJacobian, pin.LOCAL_WORLD_ALIGNED
                 for k, res in enumerate(res_j):
@@ -913,6 +992,20 @@ class CostSumBatch:
             else:
                 for k, (res, rd) in enumerate(zip(res_j, rds, strict=True)):
                     res.calc_diff(rd, xs[k], us[k], pin_datas[k])
+
+    def _jcom_views(self, pin_datas: list) -> list | None:
+        """Every knot's ``pin_data.Jcom`` as arrays viewing the datas' storage (as
+        :meth:`_position_views`), cached per list of datas; None when the bindings return copies."""
+        hit = self.__dict__.get("_jcom_cache")
+        if hit is not None and hit[0] is pin_datas:
+            return hit[1]
+        views = [pd.Jcom for pd in pin_datas]
+        for v, pd in zip(views, pin_datas, strict=True):
+            if v.shape != (3, self.nv) or v.dtype != np.float64 or not np.shares_memory(v, pd.Jcom):
+                views = None
+                break
+        self._jcom_cache = (pin_datas, views)
+        return views
 
     def mark_dirty(self) -> None:
         """Tell the batch that something else (the per-knot path) writes the knots' L blocks now."""

@@ -607,11 +607,14 @@ class _KnotBatch:
         if not cb.prepare() or not self._costs_current():
             return None
         com, level, frame = pin.centerOfMass, pin.KinematicLevel.POSITION, pin.updateFramePlacement
-        for k, (m, d, model, pdata) in enumerate(zip(self.models, self.datas, self._pin_models, self._pin_datas, strict=True)):
-            needs = m.costs.kinematic_needs()
-            if needs[0] == POSITION and needs[1] is not None and m._placements_current(d):
+        # knots with contacts (nc > 0, the same for all): the placements are current when the
+        # dynamics ran there (has_forces, see IntegratedActionModel._placements_current)
+        knots = zip(self.models, self.datas, self._pin_models, self._pin_datas, self._needs(), strict=True)
+        for k, (m, d, model, pdata, needs) in enumerate(knots):
+            frames = needs[1]
+            if needs[0] == POSITION and frames is not None and self.nc and d.has_forces:
                 com(model, pdata, level, False)  # update_positions from the dynamics' placements, inlined
-                for f in needs[1]:
+                for f in frames:
                     frame(model, pdata, f)
             else:
                 m._update_kinematics(d, xs[k], needs)
@@ -620,6 +623,58 @@ class _KnotBatch:
         for d, c in zip(self.datas, costs, strict=True):
             d.cost = c
         return costs
+
+    def dynamics_plan(self) -> list | None:
+        """Per knot, what :meth:`IntegratedActionModel.calc_dynamics` of a torque-actuated knot with
+        contacts reads and writes, for a rollout that inlines it (see
+        :meth:`wbc_avoid.solvers.ddp.SolverFDDP.forward_pass`): ``(dynamics model, Pinocchio data,
+        constraint models, constraint datas, proximal settings, tau, tau[6:], a, v+ (view of
+        xnext), dt v+, q+ (view of xnext), dt, knot data, state model)``; None with PD actuation or
+        without contacts. Built once (the knots' dynamics, actuation and dt are fixed at
+        construction, as their derivative structure is)."""
+        plan = self.__dict__.get("_dyn_plan", False)
+        if plan is False:
+            plan = None
+            if not self._pd and self.nc and all(m._unit_dtau_du and m.dynamics.nc for m in self.models):
+                plan = []
+                for m, d in zip(self.models, self.datas, strict=True):
+                    dyn, dd, ad = m.dynamics, d.dynamics, d.actuation
+                    plan.append((
+                        dyn.model, dd.pin_data, dd.constraint_models, dd.constraint_datas, dyn.prox_settings, ad.tau, ad.tau[6:],
+                        dd.a, d._xnext_v, d._dt_vnext, d._xnext_q, m.dt, d, m.state.model,
+                    ))  # fmt: skip
+            self._dyn_plan = plan
+        return plan
+
+    def _diff_plan(self) -> list | None:
+        """Per knot, what the torque-actuated branch of :meth:`calc_diff` reads and writes
+        (Pinocchio's constraint-dynamics derivative arguments and buffers, F's velocity-row and
+        joint configuration-row views), or None with PD actuation or without contacts; built once
+        (as :meth:`dynamics_plan`)."""
+        plan = self.__dict__.get("_cd_plan", False)
+        if plan is False:
+            plan = None
+            if self.dynamics_plan() is not None:
+                plan = []
+                for k, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+                    dyn, dd = m.dynamics, d.dynamics
+                    fv, fv_q, fv_v, fv_u = self._fv_views[k]
+                    plan.append((
+                        dyn.model, dd.pin_data, dd.constraint_models, dd.constraint_datas, dyn.prox_settings, d, m.dt,
+                        fv, fv_q, fv_v, fv_u, self._fq_views[k], dd.da_dq, dd.da_dv, dd.da_dtau[:, 6:],
+                    ))  # fmt: skip
+            self._cd_plan = plan
+        return plan
+
+    def _needs(self) -> list:
+        """Every knot's ``costs.kinematic_needs()``, cached until a cost term or sum is edited (the
+        cost sums cache theirs the same way)."""
+        from ..costs.cost_sum import _edits
+
+        cached = self.__dict__.get("_needs_cache")
+        if cached is None or cached[0] != _edits[0]:
+            cached = self._needs_cache = (_edits[0], [m.costs.kinematic_needs() for m in self.models])
+        return cached[1]
 
     def _residuals(self, cb, method: str, xs: np.ndarray, us: np.ndarray) -> None:
         """Every knot's residual ``calc`` / ``calc_diff``: the cost batch's ``calc_residuals`` /
@@ -650,7 +705,24 @@ class _KnotBatch:
         nc, pd = self.nc, self._pd
         fvs, fqs = self._fv_views, self._fq_views
         multiply = np.multiply
-        for k, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+        plan = None if pd else self._diff_plan()
+        if plan is not None:
+            # torque actuation with contacts: the loop below without a chain rule, the dynamics'
+            # calc_diff inlined (the same operations)
+            cdd = pin.computeConstraintDynamicsDerivatives
+            for k, (pm, pdat, cms, cds, prox, d, dt, fv, fv_q, fv_v, fv_u, fq, da_dq, da_dv, da_du) in enumerate(plan):
+                cdd(pm, pdat, cms, cds, prox)
+                d._pending = True
+                multiply(da_dq, dt, out=fv_q)
+                multiply(da_dv, dt, out=fv_v)
+                multiply(da_du, dt, out=fv_u)
+                d._fx_vv_diag += 1.0
+                multiply(fv[nb:], dt, out=fq)
+                qb, dtvb = xs[k, :7], d._dt_vnext_base
+                jq[k] = dintegrate(ff, qb, dtvb, arg0)
+                jv[k] = dintegrate(ff, qb, dtvb, arg1)
+                dts[k] = dt
+        for k, (m, d) in enumerate(() if plan is not None else zip(self.models, self.datas, strict=True)):
             x, u = xs[k], us[k]
             q, v = x[:nq], x[nq:]
             ad, dd = d.actuation, d.dynamics
@@ -694,9 +766,9 @@ class _KnotBatch:
         # The costs after the chain rules: contact-force costs read the knots' da_dx/dforces_dx
         # (views of GA/GF, or copied from Pinocchio's buffers on access), complete only now.
         jcom = pin.jacobianCenterOfMass
-        for k, (m, d, model, pdata) in enumerate(zip(self.models, self.datas, self._pin_models, self._pin_datas, strict=True)):
-            needs = m.costs.kinematic_needs()
-            if needs[0] != NONE and m._placements_current(d):
+        knots = zip(self.models, self.datas, self._pin_models, self._pin_datas, self._needs(), strict=True)
+        for k, (m, d, model, pdata, needs) in enumerate(knots):
+            if needs[0] != NONE and self.nc and d.has_forces:  # m._placements_current(d)
                 jcom(model, pdata, False)  # update_kinematics_derivatives from the placements, inlined
             else:
                 m._update_kinematics_derivatives(d, xs[k], needs)

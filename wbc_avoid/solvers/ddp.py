@@ -522,13 +522,32 @@ class SolverFDDP:
         if batched and not contract and not (box and bounded.any()):
             # the common case without branches: u = ū + K [α, x ⊖ x̄], the step, x_try[t+1] = xnext
             dot = np.dot  # matrix-vector product with out: faster than matmul here
-            for m, d, (sq, sv, xq, xv, xn, _, _, _, _, Kt, ubar, u, x) in knots:  # noqa: N806
-                dza_q[:] = difference(model, sq, xq)
-                subtract(xv, sv, out=dza_v)
-                dot(Kt, za, out=u)
-                u += ubar
-                m.calc_dynamics(d, x, u)
-                xn[:] = d.xnext
+            plan = p._batch.dynamics_plan() if hasattr(p._batch, "dynamics_plan") else None
+            if plan is not None:
+                # torque actuation with contacts: calc_dynamics inlined (the same operations)
+                cdyn, multiply = pin.constraintDynamics, np.multiply
+                for step, (sq, sv, xq, xv, xn, _, _, _, _, Kt, ubar, u, _) in zip(plan, views, strict=True):  # noqa: N806
+                    pm, pd, cms, cds, prox, tau, tau_j, a, vn, dtv, qn, dt, d, sm = step
+                    dza_q[:] = difference(model, sq, xq)
+                    subtract(xv, sv, out=dza_v)
+                    dot(Kt, za, out=u)
+                    u += ubar
+                    d.has_forces = True
+                    tau_j[:] = u
+                    cdyn(pm, pd, xq, xv, tau, cms, cds, prox)
+                    multiply(a, dt, out=vn)
+                    vn += xv
+                    multiply(vn, dt, out=dtv)
+                    qn[:] = integrate(sm, xq, dtv)
+                    xn[:] = d.xnext
+            else:
+                for m, d, (sq, sv, xq, xv, xn, _, _, _, _, Kt, ubar, u, x) in knots:  # noqa: N806
+                    dza_q[:] = difference(model, sq, xq)
+                    subtract(xv, sv, out=dza_v)
+                    dot(Kt, za, out=u)
+                    u += ubar
+                    m.calc_dynamics(d, x, u)
+                    xn[:] = d.xnext
             knots = ()
         for t, (m, d, (sq, sv, xq, xv, xn, xnq, xnv, fq, fv, Kt, ubar, u, x)) in enumerate(knots):  # noqa: N806
             dza_q[:] = difference(model, sq, xq)

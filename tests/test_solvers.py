@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 import pinocchio as pin
@@ -484,6 +485,35 @@ def test_nan_model_raises(where, solver_cls):
     p = ShootingProblem(p0.x0, running, p0.terminal_model)
     with pytest.raises(SolverError):
         solver_cls(p).solve()
+
+
+class BlowUpModel(ActionModelLQ):
+    """An LQ knot whose next state overflows to 1e200 when |u| exceeds a threshold."""
+
+    def __init__(self, base: ActionModelLQ, u_max: float) -> None:
+        super().__init__(base.A, base.B, base.Q, base.R, base.N, base.c, base.q, base.r)
+        self.u_max = u_max
+
+    def calc(self, data, x, u=None):
+        super().calc(data, x, u)
+        if u is not None and np.abs(u).max() > self.u_max:
+            data.xnext[:] = 1e200  # the next knot's quadratic cost overflows to inf
+
+
+@pytest.mark.parametrize("solver_cls", [SolverDDP, SolverFDDP, SolverBoxFDDP])
+def test_diverging_trial_is_rejected_without_warnings(solver_cls):
+    """A line-search trial whose rollout overflows is rejected quietly; a shorter step is taken."""
+    p0 = lq_problem()
+    u_star = solver_cls(p0).solve().us[3]
+    running = list(p0.running_models)
+    running[3] = BlowUpModel(running[3], 0.75 * np.abs(u_star).max())
+    p = ShootingProblem(p0.x0, running, p0.terminal_model)
+    solver = solver_cls(p)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sol = solver.solve(max_iter=1)
+    assert 0.0 < sol.history[0].step < 1.0  # α = 1 diverged and was rejected
+    assert np.all(np.isfinite(sol.us)) and np.isfinite(sol.cost)
 
 
 def test_not_positive_definite_raises():

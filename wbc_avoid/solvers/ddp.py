@@ -650,7 +650,8 @@ class SolverFDDP:
                 if i > 0 and time_budget is not None and time.perf_counter() - t_start >= time_budget:
                     time_up = True
                     break
-                cost_try = self.forward_pass(alpha)
+                with np.errstate(over="ignore", invalid="ignore"):  # a diverging trial is rejected below, silently
+                    cost_try = self.forward_pass(alpha)
                 if cost_try is None:
                     n_bad += 1
                     continue

@@ -457,9 +457,16 @@ def test_boxfddp_nonlinear_bounds_respected():
 
 
 # ---------------------------------------------------------------------- failures and budgets
-class NaNModel(ActionModelLQ):
-    def __init__(self, base: ActionModelLQ, where: str) -> None:
+class CopiedLQ(ActionModelLQ):
+    """An LQ knot with the matrices of ``base`` (subclasses alter its calc)."""
+
+    def __init__(self, base: ActionModelLQ) -> None:
         super().__init__(base.A, base.B, base.Q, base.R, base.N, base.c, base.q, base.r)
+
+
+class NaNModel(CopiedLQ):
+    def __init__(self, base: ActionModelLQ, where: str) -> None:
+        super().__init__(base)
         self.where = where
 
     def calc(self, data, x, u=None):
@@ -487,11 +494,11 @@ def test_nan_model_raises(where, solver_cls):
         solver_cls(p).solve()
 
 
-class BlowUpModel(ActionModelLQ):
+class BlowUpModel(CopiedLQ):
     """An LQ knot whose next state overflows to 1e200 when |u| exceeds a threshold."""
 
     def __init__(self, base: ActionModelLQ, u_max: float) -> None:
-        super().__init__(base.A, base.B, base.Q, base.R, base.N, base.c, base.q, base.r)
+        super().__init__(base)
         self.u_max = u_max
 
     def calc(self, data, x, u=None):

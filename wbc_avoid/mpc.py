@@ -21,6 +21,7 @@ good plan, or holds ``home`` if there is none, and counts the failure in
 
 from __future__ import annotations
 
+import numbers
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -328,7 +329,7 @@ class AvoidMPC:
         self.effort_limit_weight, self.effort_limit_margin = float(effort_limit_weight), float(effort_limit_margin)
         self.weight_overrides = {}
         for name, value in dict(weight_overrides or {}).items():
-            if not (isinstance(value, int | float) and np.isfinite(value) and value >= 0):
+            if isinstance(value, bool) or not (isinstance(value, numbers.Real) and np.isfinite(value) and value >= 0):
                 raise InvalidInputError(f"weight_overrides[{name!r}] must be a finite weight >= 0, got {value!r}")
             self.weight_overrides[str(name)] = float(value)
 

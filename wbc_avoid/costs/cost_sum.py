@@ -26,6 +26,7 @@ from types import MappingProxyType
 import numpy as np
 import pinocchio as pin
 
+from .._lazy import LazyAttribute
 from ..errors import InvalidInputError
 from ..kinematics import NONE, highest_level
 from . import CostConfigError
@@ -164,29 +165,13 @@ class CostTermData:
         self._cost = 0.0  # weight * value; 0 when inactive
         self._owner: CostSumData | None = None  # the sum's data (its values may be pending, see CostSumData)
 
-    @property
-    def value(self) -> float:
-        """Norm value (unweighted) of the last calc."""
+    def _resolve_owner(self) -> None:
         o = self._owner
         if o is not None and o._pending is not None:
             o._resolve()
-        return self._value
 
-    @value.setter
-    def value(self, v: float) -> None:
-        self._value = v
-
-    @property
-    def cost(self) -> float:
-        """weight * value of the last calc; 0 when inactive."""
-        o = self._owner
-        if o is not None and o._pending is not None:
-            o._resolve()
-        return self._cost
-
-    @cost.setter
-    def cost(self, c: float) -> None:
-        self._cost = c
+    value = LazyAttribute("_resolve_owner", "Norm value (unweighted) of the last calc.")
+    cost = LazyAttribute("_resolve_owner", "weight * value of the last calc; 0 when inactive.")
 
     @property
     def H(self) -> np.ndarray:  # noqa: N802

@@ -76,6 +76,7 @@ from collections.abc import Sequence
 import numpy as np
 import pinocchio as pin
 
+from .._lazy import LazyAttribute
 from ..errors import InvalidInputError
 from ..kinematics import (
     NONE,
@@ -208,45 +209,14 @@ class IntegratedActionData(ActionData):
             self._dforces_dx[:, nv:] = dd.dlam_dv
             self._dforces_du[:] = dd.dlam_dtau[:, 6:]
 
-    @property
-    def da_dx(self) -> np.ndarray:
+    def _sync_pending(self) -> None:
         if self._pending:
             self._sync_derivatives()
-        return self._da_dx
 
-    @da_dx.setter
-    def da_dx(self, value: np.ndarray) -> None:
-        self._da_dx = value
-
-    @property
-    def da_du(self) -> np.ndarray:
-        if self._pending:
-            self._sync_derivatives()
-        return self._da_du
-
-    @da_du.setter
-    def da_du(self, value: np.ndarray) -> None:
-        self._da_du = value
-
-    @property
-    def dforces_dx(self) -> np.ndarray:
-        if self._pending:
-            self._sync_derivatives()
-        return self._dforces_dx
-
-    @dforces_dx.setter
-    def dforces_dx(self, value: np.ndarray) -> None:
-        self._dforces_dx = value
-
-    @property
-    def dforces_du(self) -> np.ndarray:
-        if self._pending:
-            self._sync_derivatives()
-        return self._dforces_du
-
-    @dforces_du.setter
-    def dforces_du(self, value: np.ndarray) -> None:
-        self._dforces_du = value
+    da_dx = LazyAttribute("_sync_pending")
+    da_du = LazyAttribute("_sync_pending")
+    dforces_dx = LazyAttribute("_sync_pending")
+    dforces_du = LazyAttribute("_sync_pending")
 
     def _make_views(self) -> None:
         nv = self._da_dx.shape[0]

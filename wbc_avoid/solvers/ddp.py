@@ -412,7 +412,14 @@ class SolverFDDP:
 
     # ------------------------------------------------------------------ forward pass
     def forward_pass(self, alpha: float) -> float | None:
-        """Nonlinear rollout of the policy with step α into xs_try/us_try; the cost, or None if non-finite."""
+        """Nonlinear rollout of the policy with step α into xs_try/us_try; the cost, or None if non-finite.
+
+        A diverging rollout is an expected outcome of a trial: its overflows raise no numpy warnings.
+        """
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self._forward_pass(alpha)
+
+    def _forward_pass(self, alpha: float) -> float | None:
         p = self.problem
         st, T = p.state, p.T
         xs, us, fs = p.xs, p.us, p.fs
@@ -650,8 +657,7 @@ class SolverFDDP:
                 if i > 0 and time_budget is not None and time.perf_counter() - t_start >= time_budget:
                     time_up = True
                     break
-                with np.errstate(over="ignore", invalid="ignore"):  # a diverging trial is rejected below, silently
-                    cost_try = self.forward_pass(alpha)
+                cost_try = self.forward_pass(alpha)
                 if cost_try is None:
                     n_bad += 1
                     continue

@@ -222,6 +222,60 @@ def test_feature_jacobians_against_finite_differences(h12, sites):
                 np.testing.assert_array_equal(rows, np.flatnonzero(d <= cfg.sensing_range))
 
 
+@pytest.mark.parametrize("inside", ["signed", "none"])
+def test_tof_sensor_inside_the_obstacle(h12, inside):
+    """A sensor inside the sphere (a predicted collision) reads its signed surface distance, or no hit."""
+    rng = np.random.default_rng(404)
+    state = StateMultibody(h12.model)
+    r = 0.5
+    tof = ToFRanges("range", h12, R_OBS, r, inside=inside)
+    cfg = AvoidanceConfig(sensors="tof", sensing_range=r, tof_inside=inside)
+    (prox,) = [t for t in avoidance_terms(h12, cfg, obstacle_radius=R_OBS) if t.name == "tof_proximity"]
+    checked = 0
+    for _ in range(3):
+        q, v = random_state(h12, rng)
+        x = np.r_[q, v]
+        pd = kinematics_at(h12, q, v)
+        k = int(rng.integers(len(h12.tof_frame_ids)))
+        M = pd.oMf[int(h12.tof_frame_ids[k])]
+        direction = rng.normal(size=3)
+        p_obs = M.translation + rng.uniform(0.03, 0.12) * direction / np.linalg.norm(direction)  # sensor k 3-12 cm deep
+        tof.set_obstacle(p_obs)
+        out = np.zeros(tof.size)
+        tof.value(pd, x, out)
+        depth = np.linalg.norm(M.translation - p_obs) - R_OBS
+        assert depth < -0.02
+        set_obstacle([prox], p_obs)
+        entries = np.zeros(prox.residual.nr)
+        rd = prox.residual.create_data()
+        prox.residual.calc(rd, x, None, pd)
+        entries[:] = rd.r
+        if inside == "none":
+            assert out[k] == r and not tof.has_hit[k]
+            assert entries[k] == 0.0  # a predicted collision costs nothing: why "signed" is the default
+            continue
+        assert out[k] == pytest.approx(depth, abs=1e-12) and tof.penetrating[k]
+        assert entries[k] == pytest.approx(1.0 - depth / r) and entries[k] > 1.0  # more than any reading outside
+        jac = np.zeros((tof.size, state.ndx))
+        tof.jacobian(pd, x, jac)
+        assert k in tof.active_rows()
+
+        def val(xx, tof=tof):
+            o = np.zeros(tof.size)
+            tof.value(kinematics_at(h12, xx[: h12.nq]), xx, o)
+            return o
+
+        fd = manifold_fd_x(h12, state, val, x, check=lambda xx, tof=tof: (val(xx), tof.penetrating.copy())[1])
+        assert rel_err(jac[k], fd[k]) <= 1e-6, rel_err(jac[k], fd[k])
+        assert np.linalg.norm(jac[k]) > 0.5  # the radial direction moves the sensor out
+        checked += 1
+    assert checked == (3 if inside == "signed" else 0)
+    with pytest.raises(CostConfigError, match="inside"):
+        ToFRanges("range", h12, R_OBS, r, inside="exit")
+    with pytest.raises(CostConfigError, match="tof_inside"):
+        AvoidanceConfig(sensors="tof", tof_inside="exit")
+
+
 def test_feature_values_match_mujoco_ground_truth(h12):
     rng = np.random.default_rng(7)
     geom = h12.mj_model.geom("obstacle").id
@@ -250,10 +304,11 @@ def test_feature_values_match_mujoco_ground_truth(h12):
         np.testing.assert_allclose(vals["a"].reshape(-1, 3), axes, atol=1e-6)
         depths = tof_depths_mujoco(h12, mjd, geom, ToFConfig(sensing_range=r), obstacle_only=True)
         truth = np.where(np.isfinite(depths).any(axis=1), depths.min(axis=1), r)
-        outside = np.linalg.norm(mjd.site_xpos[tof_ids] - p_obs, axis=1) > R_OBS  # inside the sphere: no hit by design
+        centre = np.linalg.norm(mjd.site_xpos[tof_ids] - p_obs, axis=1)
+        outside = centre > R_OBS  # inside the sphere: the signed surface distance by design
         assert outside.sum() >= len(tof_ids) - 15
         np.testing.assert_allclose(vals["range"][outside], truth[outside], atol=1e-6)
-        np.testing.assert_array_equal(vals["range"][~outside], r)
+        np.testing.assert_allclose(vals["range"][~outside], centre[~outside] - R_OBS, atol=1e-6)
         n_hits += int(np.isfinite(depths).any(axis=1).sum())
     assert n_hits >= 6
 
@@ -335,13 +390,15 @@ def reference_residuals(robot, cfg, mjd, geom):
             out["tof_com_offset"] = eq6(weight, hits, 1.0 / max(0.1, r - w))
         else:
             depths = tof_depths_mujoco(robot, mjd, geom, ToFConfig(sensing_range=min(r, 4.0)), obstacle_only=True)
-            # design choice of ToFRanges: a sensor inside the sphere sees no hit (MuJoCo would see the exit)
-            inside = np.linalg.norm(pos - p_obs, axis=1) <= mjd.model.geom_size[geom, 0]
-            rng_ = np.where(inside, np.inf, depths.min(axis=1))  # inf without a hit
-            active = (rng_ > 0) & (rng_ < r)
+            # design choice of ToFRanges: a sensor inside the sphere reads its signed surface distance
+            # (MuJoCo would see the exit)
+            centre = np.linalg.norm(pos - p_obs, axis=1)
+            inside = centre <= mjd.model.geom_size[geom, 0]
+            rng_ = np.where(inside, centre - R_OBS, depths.min(axis=1))  # inf without a hit
+            active = rng_ < r
             out["tof_proximity"] = np.where(active, 1 - rng_ / r, 0.0)
             weight = np.where(active, 1.0 / np.maximum(np.where(active, rng_, 1.0), 0.1), 0.0)
-            hits = pos[:, :2] + np.where(active, rng_, 0.0)[:, None] * axes[:, :2]
+            hits = pos[:, :2] + np.where(active, np.maximum(rng_, 0.0), 0.0)[:, None] * axes[:, :2]
             out["tof_com_offset"] = eq6(weight, hits, None)
     return out
 

@@ -238,6 +238,10 @@ class AvoidMPC:
             the limit, the knot model does not). Not in the paper; 0 (default) leaves it out. At
             1000 it did as the capture-point term (4 / 11 / 2 in the first 17 seed-0 trajectories
             vs 5 / 7 / 5).
+        tof_inside: what a ToF sensor inside the predicted obstacle reads
+            (:class:`~wbc_avoid.costs.avoidance.AvoidanceConfig`): "signed" (default) its signed
+            surface distance, "none" no hit (the task code: a predicted collision then costs
+            nothing).
         weight_overrides: cost term name -> weight (before the dt scaling of running knots), for
             any term of the knots (standing, avoidance, effort, contact, ...); unknown names raise.
     """
@@ -272,6 +276,7 @@ class AvoidMPC:
         effort_limit_weight: float = 0.0,
         effort_limit_margin: float = 0.1,
         weight_overrides: dict[str, float] | None = None,
+        tof_inside: str = "signed",
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -301,7 +306,9 @@ class AvoidMPC:
         self.replan_period = 1.0 / replan_rate
         self.max_iter, self.time_budget = int(max_iter), time_budget
         self.obstacle_model = obstacle_model or BallisticObstacle()
-        self.config = AvoidanceConfig(sensors=sensors, sensing_range=sensing_range, weights=weights, smooth=smooth)
+        if tof_inside not in ("signed", "none"):
+            raise InvalidInputError(f"tof_inside must be 'signed' or 'none', got {tof_inside!r}")
+        self.config = AvoidanceConfig(sensors=sensors, sensing_range=sensing_range, weights=weights, smooth=smooth, tof_inside=tof_inside)
         self.weights = weights
         if effort_weight < 0 or not np.isfinite(effort_weight):
             raise InvalidInputError(f"effort_weight must be >= 0, got {effort_weight}")

@@ -26,7 +26,9 @@ predicted at the knot is a parameter, set with :func:`set_obstacle`):
 ``tof_proximity`` (58 entries, quadratic)
     ``1 - range_i / r`` when ``0 < range_i < r``, else 0; range_i is the nearest
     zone depth of sensor i's 8x8 image (:class:`~wbc_avoid.costs.skin_features.ToFRanges`,
-    no hit = r).
+    no hit = r). A sensor inside the predicted sphere reads its signed surface
+    distance (``tof_inside="signed"``, default; the entry is then ``1 - range_i / r >= 1``)
+    instead of no hit (``"none"``, the task code, where a predicted collision costs nothing).
 
 ``tof_com_offset`` (2, smooth abs p = 0.1)
     Eq. 6 with p_est the weighted centroid of the estimated hit points
@@ -131,6 +133,10 @@ class AvoidanceConfig:
         tof_weight_floor: floor of the range in the ToF centroid weights 1 / max(floor, range) [m].
         tof_fov_width: width of the smooth ToF field-of-view gate, in cosine units (smooth only).
         tof_resolution, tof_fov: ToF zones per side and field of view [rad].
+        tof_inside: what a ToF sensor inside the obstacle sphere (a predicted collision) reads:
+            "signed" (default) its signed surface distance (<= 0, so its entry is >= 1 and grows
+            with the penetration), "none" no hit (entry 0: a predicted collision would cost less
+            than a near miss). See :class:`~wbc_avoid.costs.skin_features.ToFRanges`.
     """
 
     sensors: str = "cps"
@@ -146,6 +152,7 @@ class AvoidanceConfig:
     tof_fov_width: float = 0.1
     tof_resolution: int = 8
     tof_fov: float = float(np.deg2rad(45.0))
+    tof_inside: str = "signed"
 
     def __post_init__(self) -> None:
         if self.sensors not in SENSOR_SETS:
@@ -165,6 +172,8 @@ class AvoidanceConfig:
                 raise CostConfigError(f"AvoidanceConfig: {name} must be positive and finite, got {getattr(self, name)!r}")
         if not 0 < self.tof_fov < np.pi:
             raise CostConfigError(f"AvoidanceConfig: tof_fov must be in (0, pi) rad, got {self.tof_fov!r}")
+        if self.tof_inside not in ("signed", "none"):
+            raise CostConfigError(f"AvoidanceConfig: tof_inside must be 'signed' or 'none', got {self.tof_inside!r}")
         if int(self.tof_resolution) != self.tof_resolution or self.tof_resolution < 1:
             raise CostConfigError(f"AvoidanceConfig: tof_resolution must be an integer >= 1, got {self.tof_resolution!r}")
 
@@ -405,20 +414,27 @@ def avoidance_terms(
         else:
             tof_range = min(r, MAX_RANGE)
 
+            signed = cfg.tof_inside == "signed"
+
             def tof_read(phi, p):
                 rng = phi["range"]
-                active = (rng > 0.0) * (rng < r)
+                # a sensor inside the sphere reads its signed distance (<= 0) with tof_inside="signed"
+                active = (rng < r) if signed else (rng > 0.0) * (rng < r)
                 zero = ca.SX.zeros(n_tof)
                 entry = ca.if_else(active, 1.0 - rng / r, zero)
                 weight = ca.if_else(active, 1.0 / ca.fmax(rng, floor), zero)
                 hits = None
                 if "p" in phi:
                     pos, axes = _rows(phi["p"], n_tof), _rows(phi["a"], n_tof)
-                    hits = pos[:, :2] + ca.repmat(rng, 1, 2) * axes[:, :2]
+                    hits = pos[:, :2] + ca.repmat(ca.fmax(rng, 0.0), 1, 2) * axes[:, :2]
                 return entry, weight, hits, None
 
             def prox_feats():
-                return [ToFRanges("range", robot, radius, tof_range, cfg.tof_resolution, cfg.tof_fov, no_hit=r, kinematics=kin)]
+                return [
+                    ToFRanges(
+                        "range", robot, radius, tof_range, cfg.tof_resolution, cfg.tof_fov, no_hit=r, kinematics=kin, inside=cfg.tof_inside
+                    )
+                ]
 
             params = None
 

@@ -357,7 +357,14 @@ class ToFRanges(ObstacleFeature):
     ``sensing_range`` reads exactly ``no_hit`` (finite, default
     ``sensing_range``), with a zero Jacobian row. A cost that is active only
     for ``range < no_hit`` (strict), as the ToF proximity of the paper, is then
-    exactly zero there. A sensor inside the sphere sees no hit (penetration).
+    exactly zero there.
+
+    A sensor inside the sphere (a predicted collision): with ``inside="signed"`` (default) it reads
+    its signed surface distance ``‖p_i − c‖ − R <= 0`` with that distance's Jacobian, so a deeper
+    predicted penetration reads less and the cost keeps a gradient that pushes the sensor out
+    (continuous with the zone depths, which tend to 0 as the sensor reaches the surface). With
+    ``inside="none"`` it sees no hit (the ray starts inside the sphere), which makes a predicted
+    collision cost less than a near miss.
 
     Jacobian row of a sensor with a hit = the Jacobian of the depth of its
     nearest zone (the min is differentiable wherever the nearest zone is
@@ -378,7 +385,11 @@ class ToFRanges(ObstacleFeature):
         fov: float = np.deg2rad(45.0),
         no_hit: float | None = None,
         kinematics: SkinKinematics | None = None,
+        inside: str = "signed",
     ) -> None:
+        if inside not in ("signed", "none"):
+            raise CostConfigError(f"{name}: inside must be 'signed' or 'none', got {inside!r}")
+        self.inside = inside
         self.tof = ToFModel(robot, ToFConfig(resolution=resolution, fov=fov, sensing_range=sensing_range), obstacle_radius=obstacle_radius)
         super().__init__(name, self.tof.n, robot.model, self.tof.frame_ids, obstacle_radius, None, kinematics)
         self.sensing_range = float(self.tof.config.sensing_range)
@@ -391,10 +402,17 @@ class ToFRanges(ObstacleFeature):
         self.has_hit = np.zeros(self.n, dtype=bool)
         self.range_ = np.full(self.n, self.no_hit)
         self.ray = np.zeros((self.n, 3))  # world direction of the nearest zone's ray
+        self.penetrating = np.zeros(self.n, dtype=bool)  # inside the sphere, reading the signed distance
 
     def _derive(self) -> None:
         self.has_hit[:] = False
+        self.penetrating[:] = False
         self.range_[:] = self.no_hit
+        if self.inside == "signed":
+            inner = self.surface_distance < 0.0
+            self.penetrating[inner] = self.has_hit[inner] = True
+            self.zone[inner] = -1
+            self.range_[inner] = self.surface_distance[inner]
         near = np.flatnonzero(self.surface_distance <= self.sensing_range)
         if near.size == 0:
             return
@@ -408,7 +426,7 @@ class ToFRanges(ObstacleFeature):
         hit = (h > 0.0) & (t > 0.0) & (t <= self.sensing_range)
         depth = np.where(hit, t, np.inf)
         zone = np.argmin(depth, axis=1)
-        any_hit = hit.any(axis=1)
+        any_hit = hit.any(axis=1) & ~self.penetrating[near]
         idx = near[any_hit]
         self.has_hit[idx] = True
         self.zone[idx] = zone[any_hit]
@@ -423,8 +441,14 @@ class ToFRanges(ObstacleFeature):
         self._read(pin_data, x)
         out[:, : self.nv] = 0.0
         R = self.obstacle_radius
-        sensors = np.flatnonzero(self.has_hit)
-        self._active = sensors
+        self._active = np.flatnonzero(self.has_hit)
+        inner = np.flatnonzero(self.penetrating)
+        if inner.size:
+            # d(‖p − c‖ − R) = unit' J_lin dq
+            offsets = self.positions[inner] - self.p_obs
+            unit = offsets / np.maximum(np.linalg.norm(offsets, axis=1), 1e-9)[:, None]
+            out[inner, : self.nv] = self.kin.project(pin_data, x, self._kin_rows[inner], unit)
+        sensors = np.flatnonzero(self.has_hit & ~self.penetrating)
         w = self.ray[sensors]  # (k, 3) nearest-zone rays
         rel = self.positions[sensors] - self.p_obs  # m = o - c
         b = np.einsum("ki,ki->k", w, rel)

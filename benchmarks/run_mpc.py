@@ -16,6 +16,7 @@ evaluates the PD loop at home (every aimed obstacle hits).
 from __future__ import annotations
 
 import argparse
+import datetime
 import functools
 import json
 import os
@@ -112,7 +113,7 @@ def check_options(out: Path, options: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import wbc_avoid
-    from wbc_avoid.evaluation import make_controller, run_grid, validate_cell
+    from wbc_avoid.evaluation import load_results, make_controller, provenance, run_grid, validate_cell
     from wbc_avoid.launcher import load_trajectories, sample_trajectories, save_trajectories
     from wbc_avoid.report import summarize, summary_markdown, write_figures
     from wbc_avoid.sim import EpisodeConfig
@@ -139,11 +140,13 @@ def main(argv: list[str] | None = None) -> int:
         make_controller(robot, controller, args.config[0], args.ranges[0], args.options)
         factory = functools.partial(make_controller, options=args.options)
     check_options(args.out, args.options)
+    before = len(load_results(args.out / "results.csv"))
     episode = EpisodeConfig(duration=args.duration)
     n = len(args.config) * len(args.ranges) * len(trajectories)
     grid = f"{len(args.config)} config(s) x {len(args.ranges)} range(s) x {len(trajectories)} trajectories"
     print(f"{controller}: {grid} = {n} episodes, {args.workers} worker(s)")
     start = time.perf_counter()
+    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     rows = run_grid(
         args.out / "results.csv",
         factory,
@@ -156,6 +159,10 @@ def main(argv: list[str] | None = None) -> int:
         progress=not args.no_progress,
     )
     wall = time.perf_counter() - start
+    # One line per invocation: which code made which episodes of a resumed folder.
+    run = {"started": started, "argv": sys.argv[1:] if argv is None else list(argv), "episodes_before": before, "episodes_after": len(rows)}
+    with (args.out / "runs.jsonl").open("a") as f:
+        f.write(json.dumps({**run, **provenance(HERE)}, sort_keys=True) + "\n")
     markdown = summary_markdown(rows, controller)
     (args.out / "summary.md").write_text(markdown)
     figures = write_figures(rows, args.out)

@@ -113,3 +113,25 @@ def test_mpc_options(h12, tmp_path):
     run_mpc.check_options(out, {"n_knots": 24})  # same options: resumes
     with pytest.raises(SystemExit, match="options"):
         run_mpc.check_options(out, {"n_knots": 16})
+
+
+def test_runs_record_their_provenance(h12, tmp_path):
+    """Each invocation of the runner appends what made it (commit, versions, episodes before/after) to runs.jsonl."""
+    import json
+    import subprocess
+
+    spec = importlib.util.spec_from_file_location("run_mpc", Path(__file__).resolve().parents[1] / "benchmarks" / "run_mpc.py")
+    run_mpc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_mpc)
+    out = tmp_path / "o"
+    argv = ["--controller", "hold", "--limit", "1", "--duration", "0.05", "--workers", "1", "--no-progress", "--out", str(out)]
+    run_mpc.main(argv)
+    run_mpc.main([*argv[:3], "2", *argv[4:]])  # resumed with one more trajectory
+    runs = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    assert [(r["episodes_before"], r["episodes_after"]) for r in runs] == [(0, 1), (1, 2)]
+    assert runs[0]["argv"] == argv
+    assert runs[0]["versions"]["mujoco"] and runs[0]["versions"]["pin"]
+    repo = Path(__file__).resolve().parents[1]
+    if (repo / ".git").exists():
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True).stdout.strip()
+        assert runs[0]["commit"] == head and isinstance(runs[0]["dirty"], bool)

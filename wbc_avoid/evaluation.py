@@ -31,6 +31,7 @@ __all__ = [
     "EpisodeKey",
     "action_magnitude",
     "load_results",
+    "provenance",
     "run_grid",
 ]
 
@@ -78,6 +79,52 @@ def action_magnitude(targets: np.ndarray, initial: np.ndarray) -> np.ndarray:
     targets = np.asarray(targets, dtype=float)
     previous = np.vstack([np.asarray(initial, dtype=float)[None], targets[:-1]])
     return np.linalg.norm(targets - previous, axis=1)
+
+
+def provenance(source: str | Path | None = None) -> dict:
+    """What produced a run: a git commit (and whether tracked files had local changes), versions, machine.
+
+    Args:
+        source: a path inside the checkout to describe (the runner passes its own folder, so an
+            installed copy of the package run from a checkout still names the checkout's commit);
+            default: the imported package's folder. ``package_path`` says which code was imported.
+
+    ``commit`` and ``dirty`` are None outside a git checkout.
+    """
+    import importlib.metadata
+    import os
+    import platform
+    import subprocess
+
+    root = Path(source).resolve() if source is not None else Path(__file__).resolve().parent
+    if root.is_file():
+        root = root.parent
+    commit = dirty = None
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True, timeout=10, check=True
+        )
+        dirty = bool(status.stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        commit = dirty = None
+    versions = {}
+    for dist in ("wbc_avoid", "pin", "mujoco", "casadi", "coal", "numpy", "scipy"):
+        try:
+            versions[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            versions[dist] = None
+    return {
+        "commit": commit,
+        "dirty": dirty,
+        "package_path": str(Path(__file__).resolve().parent),
+        "versions": versions,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+    }
 
 
 def _row(key: EpisodeKey, record: EpisodeRecord, initial: np.ndarray) -> dict[str, str]:

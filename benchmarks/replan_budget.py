@@ -1,0 +1,101 @@
+"""Where a replan's time goes, against the real-time budget (issue 5's real-time factor target).
+
+Runs AvoidMPC in closed loop on one trajectory and times, per replan, the derivatives
+(``ShootingProblem.calc_diff``: knot dynamics and cost derivatives), the backward passes, the
+line-search trials (``forward_pass``: rollouts with dynamics and cost values) and the rest.
+All figures come from one run, so the shares and the ratio to the budget hold under load even
+when the absolute times move.
+
+    python benchmarks/replan_budget.py                       # CPS 0.25 m, trajectory 0, 0.6 s
+    python benchmarks/replan_budget.py --config tof --range 0.25 --mpc max_iter=1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def _timed(counter: dict, key: str, fn):
+    def wrapper(*args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            counter[key] += time.perf_counter() - t
+            counter["n_" + key] += 1
+
+    return wrapper
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="cps", help="sensor set (default cps)")
+    p.add_argument("--range", type=float, default=0.25, dest="sensing_range", help="sensing range [m]")
+    p.add_argument("--trajectory", type=int, default=0, help="index in the trajectories file")
+    p.add_argument("--trajectories", type=Path, default=HERE / "trajectories.json")
+    p.add_argument("--duration", type=float, default=0.6, help="simulated seconds [s] (the first replan is excluded)")
+    p.add_argument("--mpc", action="append", default=[], metavar="KEY=VALUE", help="AvoidMPC option (JSON value)")
+    args = p.parse_args(argv)
+    options = {}
+    for item in args.mpc:
+        key, _, value = item.partition("=")
+        options[key] = json.loads(value)
+
+    from wbc_avoid import AvoidMPC, load_h12
+    from wbc_avoid.launcher import load_trajectories
+    from wbc_avoid.sim import EpisodeConfig, run_episode
+
+    robot = load_h12()
+    trajectory = load_trajectories(args.trajectories, robot)[args.trajectory]
+    mpc = AvoidMPC(robot, sensors=args.config, sensing_range=args.sensing_range, **options)
+    parts = ("derivatives", "backward", "line_search", "replan")
+    counter = dict.fromkeys(parts, 0.0) | {f"n_{k}": 0 for k in parts}
+    mpc.problem.calc_diff = _timed(counter, "derivatives", mpc.problem.calc_diff)
+    mpc.solver.backward_pass = _timed(counter, "backward", mpc.solver.backward_pass)
+    mpc.solver.forward_pass = _timed(counter, "line_search", mpc.solver.forward_pass)
+    replan = mpc._replan
+    first: dict = {}
+
+    def timed_replan(observation, x):
+        if not first:  # the cold start (warm-up iterations) is not a steady-state replan
+            t = time.perf_counter()
+            replan(observation, x)
+            first["time"] = time.perf_counter() - t
+            first["iterations"] = mpc.stats_.iterations
+            for key in counter:
+                counter[key] = 0 if key.startswith("n_") else 0.0
+            return
+        _timed(counter, "replan", replan)(observation, x)
+
+    mpc._replan = timed_replan
+    record = run_episode(robot, mpc, trajectory, EpisodeConfig(duration=args.duration, record_targets=False))
+    n = counter["n_replan"]
+    if n == 0:
+        sys.exit("no replan after the first one: give a longer --duration")
+    stats = mpc.stats()
+    budget = mpc.replan_period
+    per = {k: counter[k] / n for k in parts}
+    other = per["replan"] - per["derivatives"] - per["backward"] - per["line_search"]
+    iterations = (stats["iterations"] - first["iterations"]) / n
+    print(f"AvoidMPC {args.config} at {args.sensing_range} m, {mpc.T} knots, max_iter {mpc.max_iter}, trajectory {args.trajectory}:")
+    print(f"  {n} replans after the first (cold start {1e3 * first['time']:.0f} ms); episode: success {record.success}, hit {record.hit}")
+    print(f"  iterations per replan {iterations:.2f}, line-search trials per replan {counter['n_line_search'] / n:.2f}")
+    print("  ms per replan (share):")
+    for key in ("derivatives", "backward", "line_search"):
+        print(f"    {key:12s} {1e3 * per[key]:8.1f}  ({per[key] / per['replan']:.0%})")
+    print(f"    {'other':12s} {1e3 * other:8.1f}  ({other / per['replan']:.0%})")
+    print(f"    {'total':12s} {1e3 * per['replan']:8.1f}")
+    print(f"  ms per knot: derivatives {1e3 * per['derivatives'] / max(counter['n_derivatives'] / n, 1) / mpc.T:.3f} per evaluation,")
+    print(f"    line-search trial {1e3 * counter['line_search'] / max(counter['n_line_search'], 1) / mpc.T:.3f}")
+    print(f"  real-time budget per replan at {1 / budget:.0f} Hz: {1e3 * budget:.0f} ms; replan / budget = {per['replan'] / budget:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -91,8 +91,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"    {key:12s} {1e3 * per[key]:8.1f}  ({per[key] / per['replan']:.0%})")
     print(f"    {'other':12s} {1e3 * other:8.1f}  ({other / per['replan']:.0%})")
     print(f"    {'total':12s} {1e3 * per['replan']:8.1f}")
-    print(f"  ms per knot: derivatives {1e3 * per['derivatives'] / max(counter['n_derivatives'] / n, 1) / mpc.T:.3f} per evaluation,")
-    print(f"    line-search trial {1e3 * counter['line_search'] / max(counter['n_line_search'], 1) / mpc.T:.3f}")
+
+    def per_knot(key: str) -> float:
+        return 1e3 * counter[key] / max(counter["n_" + key], 1) / mpc.T
+
+    print(f"  ms per knot: derivatives {per_knot('derivatives'):.3f} per evaluation, line-search trial {per_knot('line_search'):.3f}")
     print(f"  real-time budget per replan at {1 / budget:.0f} Hz: {1e3 * budget:.0f} ms; replan / budget = {per['replan'] / budget:.1f}")
     return 0
 

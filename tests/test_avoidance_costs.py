@@ -246,10 +246,9 @@ def test_tof_sensor_inside_the_obstacle(h12, inside):
         depth = np.linalg.norm(M.translation - p_obs) - R_OBS
         assert depth < -0.02
         set_obstacle([prox], p_obs)
-        entries = np.zeros(prox.residual.nr)
         rd = prox.residual.create_data()
         prox.residual.calc(rd, x, None, pd)
-        entries[:] = rd.r
+        entries = rd.r
         if inside == "none":
             assert out[k] == r and not tof.has_hit[k]
             assert entries[k] == 0.0  # a predicted collision costs nothing: why "signed" is the default
@@ -265,7 +264,11 @@ def test_tof_sensor_inside_the_obstacle(h12, inside):
             tof.value(kinematics_at(h12, xx[: h12.nq]), xx, o)
             return o
 
-        fd = manifold_fd_x(h12, state, val, x, check=lambda xx, tof=tof: (val(xx), tof.penetrating.copy())[1])
+        def penetrating(xx, tof=tof):
+            val(xx)
+            return tof.penetrating.copy()
+
+        fd = manifold_fd_x(h12, state, val, x, check=penetrating)
         assert rel_err(jac[k], fd[k]) <= 1e-6, rel_err(jac[k], fd[k])
         assert np.linalg.norm(jac[k]) > 0.5  # the radial direction moves the sensor out
         checked += 1

@@ -306,8 +306,6 @@ class AvoidMPC:
         self.replan_period = 1.0 / replan_rate
         self.max_iter, self.time_budget = int(max_iter), time_budget
         self.obstacle_model = obstacle_model or BallisticObstacle()
-        if tof_inside not in ("signed", "none"):
-            raise InvalidInputError(f"tof_inside must be 'signed' or 'none', got {tof_inside!r}")
         self.config = AvoidanceConfig(sensors=sensors, sensing_range=sensing_range, weights=weights, smooth=smooth, tof_inside=tof_inside)
         self.weights = weights
         if effort_weight < 0 or not np.isfinite(effort_weight):

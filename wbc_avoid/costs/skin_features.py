@@ -239,6 +239,11 @@ class ObstacleFeature(Feature):
     def _jacobians(self, pin_data: pin.Data, x: np.ndarray, sensors: np.ndarray) -> np.ndarray:
         return self.kin.jacobians(pin_data, x, self._kin_rows[sensors])
 
+    def _surface_distance_rows(self, pin_data: pin.Data, x: np.ndarray, sensors: np.ndarray) -> np.ndarray:
+        """Jacobian rows (k, nv) of d_i = ‖p_i − c‖ − R: the outward unit vector times J_lin."""
+        unit = (self.positions[sensors] - self.p_obs) / (self.surface_distance[sensors] + self.obstacle_radius)[:, None]
+        return self.kin.project(pin_data, x, self._kin_rows[sensors], unit)
+
 
 class SitePositions(ObstacleFeature):
     """World positions [m] of a list of sites, stacked (3n): J rows = world-aligned linear Jacobians.
@@ -339,9 +344,7 @@ class CPSDistances(ObstacleFeature):
         if self.active_range is not None:
             out[:, : self.nv] = 0.0
         sensors = self._gate()
-        offsets = self.positions[sensors] - self.p_obs
-        unit = offsets / (self.surface_distance[sensors] + self.obstacle_radius)[:, None]
-        out[sensors, : self.nv] = self.kin.project(pin_data, x, self._kin_rows[sensors], unit)
+        out[sensors, : self.nv] = self._surface_distance_rows(pin_data, x, sensors)
 
 
 class ToFRanges(ObstacleFeature):
@@ -444,10 +447,7 @@ class ToFRanges(ObstacleFeature):
         self._active = np.flatnonzero(self.has_hit)
         inner = np.flatnonzero(self.penetrating)
         if inner.size:
-            # d(‖p − c‖ − R) = unit' J_lin dq
-            offsets = self.positions[inner] - self.p_obs
-            unit = offsets / np.maximum(np.linalg.norm(offsets, axis=1), 1e-9)[:, None]
-            out[inner, : self.nv] = self.kin.project(pin_data, x, self._kin_rows[inner], unit)
+            out[inner, : self.nv] = self._surface_distance_rows(pin_data, x, inner)
         sensors = np.flatnonzero(self.has_hit & ~self.penetrating)
         w = self.ray[sensors]  # (k, 3) nearest-zone rays
         rel = self.positions[sensors] - self.p_obs  # m = o - c

@@ -160,11 +160,12 @@ CONFIGS = [
     AvoidanceConfig(sensors="cps_unnormalized", smooth=True, sensing_range=0.2),
     AvoidanceConfig(sensors="tof", smooth=True, sensing_range=0.3),
     AvoidanceConfig(sensors="cps+tof", smooth=True, smooth_width=0.03),
+    AvoidanceConfig(sensors="cps_unnormalized", sensing_range=0.2, cps_inside="floor"),
 ]
 
 
 def cfg_id(cfg):
-    return f"{cfg.sensors}-{cfg.cps_form}-{'smooth' if cfg.smooth else 'hard'}-r{cfg.sensing_range}"
+    return f"{cfg.sensors}-{cfg.cps_form}-{'smooth' if cfg.smooth else 'hard'}-r{cfg.sensing_range}-{cfg.cps_inside}"
 
 
 # ------------------------------------------------------------------ features
@@ -279,6 +280,45 @@ def test_tof_sensor_inside_the_obstacle(h12, inside):
         AvoidanceConfig(sensors="tof", tof_inside="exit")
 
 
+@pytest.mark.parametrize("inside", ["linear", "floor"])
+def test_cps_site_inside_the_obstacle_unnormalized(h12, inside):
+    """Below the 1 cm floor the raw reading continues along its tangent ("linear") or stays flat ("floor")."""
+    rng = np.random.default_rng(405)
+    state = StateMultibody(h12.model)
+    cfg = AvoidanceConfig(sensors="cps_unnormalized", sensing_range=0.2, cps_inside=inside)
+    (prox,) = [t for t in avoidance_terms(h12, cfg, obstacle_radius=R_OBS) if t.name == "cps_proximity"]
+    for _ in range(3):
+        q, v = random_state(h12, rng)
+        x = np.r_[q, v]
+        pd = kinematics_at(h12, q, v)
+        k = int(rng.integers(len(h12.cps_frame_ids)))
+        site = pd.oMf[int(h12.cps_frame_ids[k])].translation
+        direction = rng.normal(size=3)
+        p_obs = site + rng.uniform(0.03, 0.12) * direction / np.linalg.norm(direction)  # site k 3-12 cm deep
+        set_obstacle([prox], p_obs)
+        rd = prox.residual.create_data()
+        prox.residual.calc(rd, x, None, pd)
+        prox.residual.calc_diff(rd, x, None, pd)
+        depth = np.linalg.norm(site - p_obs) - R_OBS
+        assert depth < -0.02
+        if inside == "floor":
+            assert rd.r[k] == pytest.approx(100.0)  # 1 / 1 cm, whatever the depth
+            assert np.linalg.norm(rd.Rx[k]) == 0.0  # no way out: why "linear" is the default
+            continue
+        assert rd.r[k] == pytest.approx((0.02 - depth) / 1e-4) and rd.r[k] > 100.0 + 2e-2 / 1e-4
+
+        def val(xx, prox=prox):
+            d2 = prox.residual.create_data()
+            prox.residual.calc(d2, xx, None, kinematics_at(h12, xx[: h12.nq], xx[h12.nq :]))
+            return d2.r.copy()
+
+        fd = manifold_fd_x(h12, state, val, x)
+        assert rel_err(rd.Rx[k], fd[k]) <= 1e-6, rel_err(rd.Rx[k], fd[k])
+        assert np.linalg.norm(rd.Rx[k]) > 0.5 / 1e-4  # |dz/dd| = 1 / floor^2, the site moves out radially
+    with pytest.raises(CostConfigError, match="cps_inside"):
+        AvoidanceConfig(sensors="cps_unnormalized", cps_inside="clamp")
+
+
 def test_feature_values_match_mujoco_ground_truth(h12):
     rng = np.random.default_rng(7)
     geom = h12.mj_model.geom("obstacle").id
@@ -372,6 +412,8 @@ def reference_residuals(robot, cfg, mjd, geom):
         pos = mjd.site_xpos[ids]
         d = np.linalg.norm(pos - p_obs, axis=1) - mjd.model.geom_size[geom, 0]
         z = 1.0 / np.maximum(d, 0.01)
+        if cfg.cps_inside == "linear":
+            z = np.where(d < 0.01, (0.02 - d) / 0.01**2, z)
         if cfg.sensors == "cps_unnormalized":
             entry, weight, ref = z, z, 1.0 / (r - w)
         elif cfg.cps_form == "code":

@@ -73,8 +73,14 @@ def test_standing_terms_equal_casadi(h12, case):
 
 @pytest.mark.parametrize(
     "cfg",
-    [AvoidanceConfig(), AvoidanceConfig(cps_form="code"), AvoidanceConfig(sensors="cps_unnormalized"), AvoidanceConfig(sensing_range=0.4)],
-    ids=["paper", "code", "unnormalized", "range0.4"],
+    [
+        AvoidanceConfig(),
+        AvoidanceConfig(cps_form="code"),
+        AvoidanceConfig(sensors="cps_unnormalized"),
+        AvoidanceConfig(sensors="cps_unnormalized", cps_inside="floor"),
+        AvoidanceConfig(sensing_range=0.4),
+    ],
+    ids=["paper", "code", "unnormalized", "unnormalized-floor", "range0.4"],
 )
 def test_cps_terms_equal_casadi(h12, cfg):
     terms = avoidance_terms(h12, cfg)

@@ -242,6 +242,9 @@ class AvoidMPC:
             (:class:`~wbc_avoid.costs.avoidance.AvoidanceConfig`): "signed" (default) its signed
             surface distance, "none" no hit (the task code: a predicted collision then costs
             nothing).
+        cps_inside: the capacitance z = 1 / max(1 cm, d) below its floor (forms that use z:
+            ``cps_unnormalized``): "linear" (default) its tangent continuation, growing with a
+            predicted penetration, "floor" the task code's constant (no gradient there).
         weight_overrides: cost term name -> weight (before the dt scaling of running knots), for
             any term of the knots (standing, avoidance, effort, contact, ...); unknown names raise.
     """
@@ -277,6 +280,7 @@ class AvoidMPC:
         effort_limit_margin: float = 0.1,
         weight_overrides: dict[str, float] | None = None,
         tof_inside: str = "signed",
+        cps_inside: str = "linear",
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -306,7 +310,9 @@ class AvoidMPC:
         self.replan_period = 1.0 / replan_rate
         self.max_iter, self.time_budget = int(max_iter), time_budget
         self.obstacle_model = obstacle_model or BallisticObstacle()
-        self.config = AvoidanceConfig(sensors=sensors, sensing_range=sensing_range, weights=weights, smooth=smooth, tof_inside=tof_inside)
+        self.config = AvoidanceConfig(
+            sensors=sensors, sensing_range=sensing_range, weights=weights, smooth=smooth, tof_inside=tof_inside, cps_inside=cps_inside
+        )
         self.weights = weights
         if effort_weight < 0 or not np.isfinite(effort_weight):
             raise InvalidInputError(f"effort_weight must be >= 0, got {effort_weight}")

@@ -12,6 +12,13 @@ predicted at the knot is a parameter, set with :func:`set_obstacle`):
       ``d_i <= r``, else 0, with ``z_i = 1 / max(0.01, d_i)``;
     * ``sensors="cps_unnormalized"``: the raw reading ``c_i = z_i`` in range, else 0.
 
+    Below the 1 cm floor the task code's reading is flat (``cps_inside="floor"``): a
+    site predicted inside the obstacle then has no gradient out of it. The default
+    ``cps_inside="linear"`` continues z along its tangent there,
+    ``z = (2 f - d) / f^2`` for ``d < f`` (f the floor; value and slope continuous), so a
+    predicted penetration costs more the deeper it is. Only the forms that use z (code,
+    unnormalized) are affected.
+
 ``cps_com_offset`` (2, smooth abs p = 0.1), Eq. 6
     ``c = (d - d_des) (p_com - p_est) / d`` in the xy plane, d = ‖p_com - p_est‖,
     p_est = Σ w_i p_i / Σ w_i over the CPS sites (xy). Weights ("reading-weighted
@@ -130,6 +137,9 @@ class AvoidanceConfig:
         d_des: desired CoM-to-obstacle distance of Eq. 6 [m].
         com_norm_p: parameter p of the smooth-abs norm (id 6) of the CoM offset terms.
         cps_min_distance: floor of d in the capacitance z = 1 / max(floor, d) [m].
+        cps_inside: z below that floor: "linear" (default) its tangent continuation
+            (2 floor - d) / floor^2, growing with the penetration; "floor" the task code's
+            constant 1 / floor (no gradient for a predicted penetration).
         tof_weight_floor: floor of the range in the ToF centroid weights 1 / max(floor, range) [m].
         tof_fov_width: width of the smooth ToF field-of-view gate, in cosine units (smooth only).
         tof_resolution, tof_fov: ToF zones per side and field of view [rad].
@@ -153,6 +163,7 @@ class AvoidanceConfig:
     tof_resolution: int = 8
     tof_fov: float = float(np.deg2rad(45.0))
     tof_inside: str = "signed"
+    cps_inside: str = "linear"
 
     def __post_init__(self) -> None:
         if self.sensors not in SENSOR_SETS:
@@ -174,6 +185,8 @@ class AvoidanceConfig:
             raise CostConfigError(f"AvoidanceConfig: tof_fov must be in (0, pi) rad, got {self.tof_fov!r}")
         if self.tof_inside not in ("signed", "none"):
             raise CostConfigError(f"AvoidanceConfig: tof_inside must be 'signed' or 'none', got {self.tof_inside!r}")
+        if self.cps_inside not in ("linear", "floor"):
+            raise CostConfigError(f"AvoidanceConfig: cps_inside must be 'linear' or 'floor', got {self.cps_inside!r}")
         if int(self.tof_resolution) != self.tof_resolution or self.tof_resolution < 1:
             raise CostConfigError(f"AvoidanceConfig: tof_resolution must be an integer >= 1, got {self.tof_resolution!r}")
 
@@ -298,7 +311,10 @@ def _rows(block, n: int, cols: int = 3):
 def _cps_reading(d, cfg: AvoidanceConfig):
     """(proximity entries, centroid weights, weight of one sensor at the gate's inner edge)."""
     r, w = cfg.sensing_range, cfg.width
-    z = 1.0 / ca.fmax(d, cfg.cps_min_distance)
+    f = cfg.cps_min_distance
+    z = 1.0 / ca.fmax(d, f)
+    if cfg.cps_inside == "linear":
+        z = ca.if_else(d <= f, (2.0 * f - d) / (f * f), z)  # <=: the slope at the tie is the C1 one
     if cfg.sensors == "cps_unnormalized":
         entry, weight, ref = z, z, 1.0 / max(cfg.cps_min_distance, r - w)
     elif cfg.cps_form == "code":

@@ -204,6 +204,10 @@ def _cps_reading(d: np.ndarray, cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray
         dz = np.where(d > floor, 1.0, np.where(d < floor, 0.0, 0.5))  # d max(d, floor) / d d
         z = 1.0 / dm
         dz = -dz / (dm * dm)
+        if cfg.cps_inside == "linear":  # tangent continuation below the floor
+            below = d < floor
+            z = np.where(below, (2.0 * floor - d) / floor**2, z)
+            dz = np.where(below | (d == floor), -1.0 / floor**2, dz)
         if cfg.sensors == "cps_unnormalized":
             entry, dentry = z, dz
         else:

@@ -277,3 +277,33 @@ def test_weight_overrides(h12):
         AvoidMPC(h12, horizon=0.045, weight_overrides={"tof_proximity": 1.0})  # not in the cps set
     with pytest.raises(InvalidInputError, match="finite weight"):
         AvoidMPC(h12, horizon=0.045, weight_overrides={"height": -1.0})
+
+
+@pytest.mark.parametrize("mode", ["contain", "clip"])
+def test_effort_bounds_hold_the_warm_start(h12, mode):
+    """'contain': updating the effort bounds never clips the shifted plan (no new dynamic gaps)."""
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, effort_bounds=mode)
+    outside = []
+    solve = mpc.solver.solve
+
+    def checked(*args, **kwargs):
+        p = mpc.problem
+        if mpc._plan is not None:
+            outside.append(int(np.count_nonzero((p.us < p.u_lb) | (p.us > p.u_ub))))
+        return solve(*args, **kwargs)
+
+    mpc.solver.solve = checked
+    start = np.array([2.5, 0.0, 1.2])
+    data = h12.model.createData()
+    pin.framesForwardKinematics(h12.model, data, h12.q_home)
+    target = data.oMf[h12.frame_id("cps_torso_link_04")].translation
+    flight = float(np.linalg.norm(target - start) / 5.0)
+    velocity = (target - start) / flight - 0.5 * GRAVITY * flight
+    run_episode(h12, mpc, Trajectory(0, "cps_torso_link_04", tuple(start), tuple(velocity), 5.0, flight), EpisodeConfig(duration=0.3))
+    assert len(outside) >= 10
+    if mode == "contain":
+        assert sum(outside) == 0
+    else:
+        assert sum(outside) > 0  # the dodge leaves the bounds of the next warm start: what 'contain' avoids
+    with pytest.raises(InvalidInputError, match="effort_bounds"):
+        AvoidMPC(h12, effort_bounds="widen")

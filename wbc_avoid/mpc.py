@@ -190,7 +190,14 @@ class AvoidMPC:
             under-converged; see ``contact_weight``).
         time_budget: wall-clock seconds per replan (None: no budget).
         weights: "paper" (Table V) or "code" (the reference task file).
-        bounded: keep the position targets inside the joint ranges (box-FDDP).
+        bounded: keep the position targets inside the joint ranges and the effort bounds (box-FDDP;
+            see :meth:`_effort_bounds`).
+        effort_bounds: how a replan's effort bounds treat the warm start. "contain" (default):
+            widened where needed to hold the shifted plan's controls, so the box-FDDP clips
+            nothing and the warm start keeps its dynamic consistency. "clip": the plain bounds;
+            the solver clips the warm start into them, which opens gaps wherever the last dodge
+            left them (seen up to 1.7 rad/s in joint velocity), and on seed-0 trajectory 1 every
+            line-search trial of several consecutive replans was then rejected.
         obstacle_model: predictor of the obstacle (default ballistic).
         smooth: smooth variants of the avoidance terms.
         effort_weight: weight of an actuator-effort term ``(Kp (u - q_j) - Kd v_j) / tau_max``
@@ -281,6 +288,7 @@ class AvoidMPC:
         weight_overrides: dict[str, float] | None = None,
         tof_inside: str = "signed",
         cps_inside: str = "linear",
+        effort_bounds: str = "contain",
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -368,6 +376,9 @@ class AvoidMPC:
         self._joint_lb = np.array(self.problem.u_lb[0])
         self._joint_ub = np.array(self.problem.u_ub[0])
         self.bounded = bounded
+        if effort_bounds not in ("contain", "clip"):
+            raise InvalidInputError(f"effort_bounds must be 'contain' or 'clip', got {effort_bounds!r}")
+        self.effort_bounds = effort_bounds
         self.stats_ = MPCStats()
         self._plan: tuple[np.ndarray, ...] | None = None
         self._alphas = self.solver.alphas  # the full line-search schedule
@@ -519,6 +530,7 @@ class AvoidMPC:
         The simulator saturates tau = Kp (u - q) - Kd v at the effort limits; the smooth
         model does not. Bounding u to q + (Kd v +- tau_max) / Kp at each knot's warm-start
         state (intersected with the joint ranges) keeps plans inside what the actuators deliver.
+        With ``effort_bounds="contain"`` the box is widened to hold the warm-start controls.
         """
         nq = self.robot.nq
         q = self.problem.xs[:-1, 7:nq]
@@ -527,8 +539,14 @@ class AvoidMPC:
         half = self._effort / self._kp
         lb = np.maximum(self._joint_lb, centre - half)
         ub = np.minimum(self._joint_ub, centre + half)
-        self.problem.u_lb[:] = np.minimum(lb, ub)
-        self.problem.u_ub[:] = np.maximum(lb, ub)
+        lo, hi = np.minimum(lb, ub), np.maximum(lb, ub)
+        if self.effort_bounds == "contain" and self._plan is not None:
+            # widened to hold the warm start: the box-FDDP then clips nothing, so updating the
+            # bounds opens no dynamic gaps in the shifted plan
+            us = self.problem.us
+            lo, hi = np.minimum(lo, us), np.maximum(hi, us)
+        self.problem.u_lb[:] = lo
+        self.problem.u_ub[:] = hi
 
     def _control(self, t: float, x: np.ndarray) -> np.ndarray:
         if self._plan is None:

@@ -110,6 +110,13 @@ def check_options(out: Path, options: dict) -> None:
     path.write_text(json.dumps(options, sort_keys=True) + "\n")
 
 
+def _log_run(out: Path, record: dict) -> None:
+    """Append one JSON line to ``out/runs.jsonl``."""
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "runs.jsonl").open("a") as f:
+        f.write(json.dumps(record, sort_keys=True) + "\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import wbc_avoid
@@ -147,6 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{controller}: {grid} = {n} episodes, {args.workers} worker(s)")
     start = time.perf_counter()
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    # Two lines per invocation (which code made which episodes of a resumed folder): one now, so a
+    # run killed midway still names its code, and one at the end with the episode count.
+    run = {"started": started, "argv": sys.argv[1:] if argv is None else list(argv), "episodes_before": before}
+    _log_run(args.out, {**run, "event": "start", **provenance(HERE)})
     rows = run_grid(
         args.out / "results.csv",
         factory,
@@ -159,10 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         progress=not args.no_progress,
     )
     wall = time.perf_counter() - start
-    # One line per invocation: which code made which episodes of a resumed folder.
-    run = {"started": started, "argv": sys.argv[1:] if argv is None else list(argv), "episodes_before": before, "episodes_after": len(rows)}
-    with (args.out / "runs.jsonl").open("a") as f:
-        f.write(json.dumps({**run, **provenance(HERE)}, sort_keys=True) + "\n")
+    _log_run(args.out, {**run, "event": "end", "episodes_after": len(rows), "wall_s": round(wall, 1)})
     markdown = summary_markdown(rows, controller)
     (args.out / "summary.md").write_text(markdown)
     figures = write_figures(rows, args.out)

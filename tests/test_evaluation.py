@@ -127,11 +127,40 @@ def test_runs_record_their_provenance(h12, tmp_path):
     argv = ["--controller", "hold", "--limit", "1", "--duration", "0.05", "--workers", "1", "--no-progress", "--out", str(out)]
     run_mpc.main(argv)
     run_mpc.main([*argv[:3], "2", *argv[4:]])  # resumed with one more trajectory
-    runs = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
-    assert [(r["episodes_before"], r["episodes_after"]) for r in runs] == [(0, 1), (1, 2)]
+    lines = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    assert [(r["event"], r["episodes_before"], r.get("episodes_after")) for r in lines] == [
+        ("start", 0, None),
+        ("end", 0, 1),
+        ("start", 1, None),
+        ("end", 1, 2),
+    ]
+    assert lines[0]["started"] == lines[1]["started"] and lines[0]["argv"] == lines[1]["argv"] == argv
+    runs = lines[::2]  # the start lines carry the provenance
     assert runs[0]["argv"] == argv
     assert runs[0]["versions"]["mujoco"] and runs[0]["versions"]["pin"]
     repo = Path(__file__).resolve().parents[1]
     if (repo / ".git").exists():
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True).stdout.strip()
         assert runs[0]["commit"] == head and isinstance(runs[0]["dirty"], bool)
+
+
+def test_a_killed_run_still_names_its_code(h12, tmp_path, monkeypatch):
+    """The start line of runs.jsonl is written before any episode: an interrupted run keeps its provenance."""
+    import json
+
+    import wbc_avoid.evaluation as evaluation
+
+    spec = importlib.util.spec_from_file_location("run_mpc", Path(__file__).resolve().parents[1] / "benchmarks" / "run_mpc.py")
+    run_mpc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_mpc)
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluation, "run_grid", killed)
+    out = tmp_path / "o"
+    with pytest.raises(KeyboardInterrupt):
+        run_mpc.main(["--controller", "hold", "--limit", "1", "--duration", "0.05", "--workers", "1", "--no-progress", "--out", str(out)])
+    (line,) = [json.loads(x) for x in (out / "runs.jsonl").read_text().splitlines()]
+    assert line["event"] == "start" and line["episodes_before"] == 0 and "episodes_after" not in line
+    assert line["versions"]["mujoco"]

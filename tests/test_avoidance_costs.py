@@ -223,6 +223,17 @@ def test_feature_jacobians_against_finite_differences(h12, sites):
                 np.testing.assert_array_equal(rows, np.flatnonzero(d <= cfg.sensing_range))
 
 
+def site_inside_obstacle(robot, rng, frame_ids):
+    """A random state with site k of ``frame_ids`` 3-12 cm deep in the obstacle: (x, pin data, k, p_obs, signed depth [m])."""
+    q, v = random_state(robot, rng)
+    pd = kinematics_at(robot, q, v)
+    k = int(rng.integers(len(frame_ids)))
+    site = pd.oMf[int(frame_ids[k])].translation.copy()
+    direction = rng.normal(size=3)
+    p_obs = site + rng.uniform(0.03, 0.12) * direction / np.linalg.norm(direction)
+    return np.r_[q, v], pd, k, p_obs, float(np.linalg.norm(site - p_obs) - R_OBS)
+
+
 @pytest.mark.parametrize("inside", ["signed", "none"])
 def test_tof_sensor_inside_the_obstacle(h12, inside):
     """A sensor inside the sphere (a predicted collision) reads its signed surface distance, or no hit."""
@@ -234,17 +245,10 @@ def test_tof_sensor_inside_the_obstacle(h12, inside):
     (prox,) = [t for t in avoidance_terms(h12, cfg, obstacle_radius=R_OBS) if t.name == "tof_proximity"]
     checked = 0
     for _ in range(3):
-        q, v = random_state(h12, rng)
-        x = np.r_[q, v]
-        pd = kinematics_at(h12, q, v)
-        k = int(rng.integers(len(h12.tof_frame_ids)))
-        M = pd.oMf[int(h12.tof_frame_ids[k])]
-        direction = rng.normal(size=3)
-        p_obs = M.translation + rng.uniform(0.03, 0.12) * direction / np.linalg.norm(direction)  # sensor k 3-12 cm deep
+        x, pd, k, p_obs, depth = site_inside_obstacle(h12, rng, h12.tof_frame_ids)
         tof.set_obstacle(p_obs)
         out = np.zeros(tof.size)
         tof.value(pd, x, out)
-        depth = np.linalg.norm(M.translation - p_obs) - R_OBS
         assert depth < -0.02
         set_obstacle([prox], p_obs)
         rd = prox.residual.create_data()
@@ -288,18 +292,11 @@ def test_cps_site_inside_the_obstacle_unnormalized(h12, inside):
     cfg = AvoidanceConfig(sensors="cps_unnormalized", sensing_range=0.2, cps_inside=inside)
     (prox,) = [t for t in avoidance_terms(h12, cfg, obstacle_radius=R_OBS) if t.name == "cps_proximity"]
     for _ in range(3):
-        q, v = random_state(h12, rng)
-        x = np.r_[q, v]
-        pd = kinematics_at(h12, q, v)
-        k = int(rng.integers(len(h12.cps_frame_ids)))
-        site = pd.oMf[int(h12.cps_frame_ids[k])].translation
-        direction = rng.normal(size=3)
-        p_obs = site + rng.uniform(0.03, 0.12) * direction / np.linalg.norm(direction)  # site k 3-12 cm deep
+        x, pd, k, p_obs, depth = site_inside_obstacle(h12, rng, h12.cps_frame_ids)
         set_obstacle([prox], p_obs)
         rd = prox.residual.create_data()
         prox.residual.calc(rd, x, None, pd)
         prox.residual.calc_diff(rd, x, None, pd)
-        depth = np.linalg.norm(site - p_obs) - R_OBS
         assert depth < -0.02
         if inside == "floor":
             assert rd.r[k] == pytest.approx(100.0)  # 1 / 1 cm, whatever the depth

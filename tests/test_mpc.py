@@ -19,15 +19,20 @@ def mpc(h12):
     return AvoidMPC(h12, sensors="cps", sensing_range=0.25)
 
 
-def miss_trajectory(robot) -> Trajectory:
-    """An obstacle that passes 1.5 m to the side of the torso."""
+def torso_shot(robot, start, miss=(0.0, 0.0, 0.0)) -> Trajectory:
+    """A 5 m/s ballistic shot from ``start`` [m] at the torso site (at home) shifted by ``miss`` [m]."""
     data = robot.model.createData()
     pin.framesForwardKinematics(robot.model, data, robot.q_home)
-    start = np.array([2.5, 0.0, 1.3])
-    target = data.oMf[robot.frame_id("cps_torso_link_04")].translation + np.array([0.0, 1.5, 0.0])
+    start = np.asarray(start, dtype=float)
+    target = data.oMf[robot.frame_id("cps_torso_link_04")].translation + np.asarray(miss, dtype=float)
     flight = float(np.linalg.norm(target - start) / 5.0)
     velocity = (target - start) / flight - 0.5 * GRAVITY * flight
     return Trajectory(0, "cps_torso_link_04", tuple(start), tuple(velocity), 5.0, flight)
+
+
+def miss_trajectory(robot) -> Trajectory:
+    """An obstacle that passes 1.5 m to the side of the torso."""
+    return torso_shot(robot, (2.5, 0.0, 1.3), miss=(0.0, 1.5, 0.0))
 
 
 def test_stands_without_obstacle(h12, mpc):
@@ -293,13 +298,7 @@ def test_effort_bounds_hold_the_warm_start(h12, mode):
         return solve(*args, **kwargs)
 
     mpc.solver.solve = checked
-    start = np.array([2.5, 0.0, 1.2])
-    data = h12.model.createData()
-    pin.framesForwardKinematics(h12.model, data, h12.q_home)
-    target = data.oMf[h12.frame_id("cps_torso_link_04")].translation
-    flight = float(np.linalg.norm(target - start) / 5.0)
-    velocity = (target - start) / flight - 0.5 * GRAVITY * flight
-    run_episode(h12, mpc, Trajectory(0, "cps_torso_link_04", tuple(start), tuple(velocity), 5.0, flight), EpisodeConfig(duration=0.3))
+    run_episode(h12, mpc, torso_shot(h12, (2.5, 0.0, 1.2)), EpisodeConfig(duration=0.3))
     assert len(outside) >= 10
     if mode == "contain":
         assert sum(outside) == 0

@@ -201,13 +201,13 @@ def _cps_reading(d: np.ndarray, cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray
     floor = cfg.cps_min_distance
     if cfg.sensors == "cps_unnormalized" or cfg.cps_form == "code":
         dm = np.maximum(d, floor)
-        dz = np.where(d > floor, 1.0, np.where(d < floor, 0.0, 0.5))  # d max(d, floor) / d d
-        z = 1.0 / dm
-        dz = -dz / (dm * dm)
-        if cfg.cps_inside == "linear":  # tangent continuation below the floor
-            below = d < floor
-            z = np.where(below, (2.0 * floor - d) / floor**2, z)
-            dz = np.where(below | (d == floor), -1.0 / floor**2, dz)
+        if cfg.cps_inside == "linear":  # tangent continuation below the floor: slope -1/floor^2 there
+            z = np.where(d < floor, (2.0 * floor - d) / floor**2, 1.0 / dm)
+            dz = -1.0 / (dm * dm)
+        else:
+            dz = np.where(d > floor, 1.0, np.where(d < floor, 0.0, 0.5))  # d max(d, floor) / d d
+            z = 1.0 / dm
+            dz = -dz / (dm * dm)
         if cfg.sensors == "cps_unnormalized":
             entry, dentry = z, dz
         else:

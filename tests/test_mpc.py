@@ -265,6 +265,12 @@ def test_capture_point_option_selects_knots(h12):
     assert mpc.running[-1].costs.terms["capture_point"].weight == 20.0  # uniform grid: no dt scaling
     assert mpc.terminal.costs.terms["capture_point"].weight == 20.0
     assert not any("capture_point" in m.costs for m in AvoidMPC(h12, horizon=0.045).running)
+    # capture_after = horizon: the terminal knot only, also where the knots end short of the horizon
+    # (6 knots of 15 ms end at 0.09 s of a 0.1 s horizon, as 66 end at 0.99 s of 1 s)
+    end = AvoidMPC(h12, horizon=0.1, capture_weight=20.0, capture_after=0.1)
+    assert end.knot_times[-1] < 0.1
+    assert ["capture_point" in m.costs for m in end.running] == [False] * 6
+    assert "capture_point" in end.terminal.costs
     for bad in ({"capture_weight": -1.0}, {"capture_after": 2.0}):
         with pytest.raises(InvalidInputError, match=next(iter(bad))):
             AvoidMPC(h12, horizon=0.045, **bad)

@@ -233,9 +233,10 @@ class AvoidMPC:
             robot fall or get hit, while feed-forward only dodged (see the issue-5 notes).
         capture_weight: weight of the ``capture_point`` term (capture point outside the support
             rectangle of the soles, rectify norm; :func:`~wbc_avoid.costs.standing.capture_point_residual`)
-            at the knots starting at or after ``capture_after`` [s] (0: every knot; the horizon:
-            the terminal knot only); ``capture_margin`` [m] insets the rectangle. Not in the paper;
-            0 (default) leaves it out. Most failures of the defaults are falls 0.5-2.5 s after a dodge
+            at the knots starting at or after ``capture_after`` [s] and at the terminal knot (0: every
+            knot; the horizon: the terminal knot only, also where the knots end short of it);
+            ``capture_margin`` [m] insets the rectangle. Not in the paper; 0 (default) leaves it out.
+            Most failures of the defaults are falls 0.5-2.5 s after a dodge
             that left the capture point past the toes; on the first seed-0 trajectories the term
             turned falls into hits instead (weight 100: 4 successes / 10 hits / 2 falls in 16 vs
             5 / 6 / 5 without; weight 1000 from 0.5 s on: 5 / 12 / 2 in 19 vs 7 / 7 / 5), so it is
@@ -394,7 +395,9 @@ class AvoidMPC:
         model = IntegratedActionModel.from_robot(self.robot, dt=dt, actuation="pd")
         ndx, nu = model.state.ndx, model.nu
         costs = CostSum(model.state, nu, terminal=terminal)
-        capture = self.capture_weight if start >= self.capture_after - 1e-9 else 0.0
+        # the terminal knot is the horizon's end, at or after every capture_after in [0, horizon]
+        # (its start, T dt, falls short of the horizon when dt does not divide it: 0.99 s for 1 s)
+        capture = self.capture_weight if terminal or start >= self.capture_after - 1e-9 else 0.0
         extra = {"capture_weight": capture, "capture_margin": self.capture_margin}
         for term in standing_terms(self.robot, ndx, nu, weights=self.weights, **extra):
             if terminal and term.residual.uses_u:

@@ -16,7 +16,6 @@ its effort limit (MuJoCo clips there, the knot model does not).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -75,28 +74,15 @@ def _fmt_terms(terms: dict[str, float]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default="cps", help="sensor set (default cps)")
-    p.add_argument("--range", type=float, default=0.15, dest="sensing_range", help="sensing range [m]")
-    p.add_argument("--trajectory", type=int, default=2, help="index in the trajectories file")
-    p.add_argument("--trajectories", type=Path, default=HERE / "trajectories.json")
-    p.add_argument("--duration", type=float, default=3.0, help="simulated seconds [s]")
-    p.add_argument("--every", type=float, default=0.1, help="print period [s] (a multiple of the replan period)")
-    p.add_argument("--at", type=float, default=0.6, help="time [s] of the rollout comparison (none if past the episode)")
-    p.add_argument("--mpc", action="append", default=[], metavar="KEY=VALUE", help="AvoidMPC option (JSON value)")
-    args = p.parse_args(argv)
-    options = {}
-    for item in args.mpc:
-        key, _, value = item.partition("=")
-        options[key] = json.loads(value)
-
-    from wbc_avoid import AvoidMPC, load_h12
-    from wbc_avoid.launcher import load_trajectories
+    from wbc_avoid.evaluation import episode_arguments, episode_setup
     from wbc_avoid.sim import EpisodeConfig, run_episode
 
-    robot = load_h12()
-    trajectory = load_trajectories(args.trajectories, robot)[args.trajectory]
-    mpc = AvoidMPC(robot, sensors=args.config, sensing_range=args.sensing_range, **options)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    episode_arguments(p, sensing_range=0.15, trajectory=2, trajectories=HERE / "trajectories.json", duration=3.0)
+    p.add_argument("--every", type=float, default=0.1, help="print period [s] (a multiple of the replan period)")
+    p.add_argument("--at", type=float, default=0.6, help="time [s] of the rollout comparison (none if past the episode)")
+    args = p.parse_args(argv)
+    robot, trajectory, mpc = episode_setup(p, args)
     data = robot.model.createData()
     every = max(1, int(round(args.every / mpc.replan_period)))
     at = int(round(args.at / mpc.replan_period))

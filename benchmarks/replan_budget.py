@@ -13,7 +13,6 @@ when the absolute times move.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -34,26 +33,14 @@ def _timed(counter: dict, key: str, fn):
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default="cps", help="sensor set (default cps)")
-    p.add_argument("--range", type=float, default=0.25, dest="sensing_range", help="sensing range [m]")
-    p.add_argument("--trajectory", type=int, default=0, help="index in the trajectories file")
-    p.add_argument("--trajectories", type=Path, default=HERE / "trajectories.json")
-    p.add_argument("--duration", type=float, default=0.6, help="simulated seconds [s] (the first replan is excluded)")
-    p.add_argument("--mpc", action="append", default=[], metavar="KEY=VALUE", help="AvoidMPC option (JSON value)")
-    args = p.parse_args(argv)
-    options = {}
-    for item in args.mpc:
-        key, _, value = item.partition("=")
-        options[key] = json.loads(value)
-
-    from wbc_avoid import AvoidMPC, load_h12
-    from wbc_avoid.launcher import load_trajectories
+    from wbc_avoid.evaluation import episode_arguments, episode_setup
     from wbc_avoid.sim import EpisodeConfig, run_episode
 
-    robot = load_h12()
-    trajectory = load_trajectories(args.trajectories, robot)[args.trajectory]
-    mpc = AvoidMPC(robot, sensors=args.config, sensing_range=args.sensing_range, **options)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    excluded = " (the first replan is excluded)"
+    episode_arguments(p, sensing_range=0.25, trajectory=0, trajectories=HERE / "trajectories.json", duration=0.6, duration_help=excluded)
+    args = p.parse_args(argv)
+    robot, trajectory, mpc = episode_setup(p, args)
     parts = ("derivatives", "backward", "line_search", "replan")
     counter = dict.fromkeys(parts, 0.0) | {f"n_{k}": 0 for k in parts}
     mpc.problem.calc_diff = _timed(counter, "derivatives", mpc.problem.calc_diff)

@@ -34,7 +34,8 @@ DEFAULT_LIMIT = 10
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    from wbc_avoid.evaluation import CONTROLLERS, PAPER_RANGES, SENSOR_CONFIGS
+    from wbc_avoid.errors import InvalidInputError
+    from wbc_avoid.evaluation import CONTROLLERS, PAPER_RANGES, SENSOR_CONFIGS, parse_options
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--full", action="store_true", help="the paper's grid: 4 configurations x 8 ranges")
@@ -81,15 +82,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--workers must be >= 1, got {args.workers}")
     if args.trajectories is not None and args.seed is not None:
         p.error("give either --trajectories or --seed, not both")
-    args.options = {}
-    for item in args.mpc:
-        key, sep, value = item.partition("=")
-        if not sep or not key.isidentifier():
-            p.error(f"--mpc takes KEY=VALUE, got {item!r}")
-        try:
-            args.options[key] = json.loads(value)
-        except json.JSONDecodeError:
-            p.error(f"--mpc {key}: VALUE must be JSON (a number, true/false, null or a quoted string), got {value!r}")
+    try:
+        args.options = parse_options(args.mpc)
+    except InvalidInputError as exc:
+        p.error(str(exc))
     if args.options and args.controller != "mpc":
         p.error("--mpc options need --controller mpc")
     return args

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
+from pathlib import Path
 
 # Small matrices: multi-threaded BLAS only adds contention on a shared machine (and
 # changes timings from run to run). Set before numpy is imported.
@@ -18,6 +20,17 @@ from wbc_avoid import Robot, load_h12  # noqa: E402
 @pytest.fixture(scope="session")
 def h12() -> Robot:
     return load_h12()
+
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str):
+    """The script ``benchmarks/<name>.py`` as a module (its ``main`` is not run)."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def random_state(robot: Robot, rng: np.random.Generator, joint_spread: float = 0.6) -> tuple[np.ndarray, np.ndarray]:

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_benchmark
 
 from wbc_avoid import InvalidInputError
-from wbc_avoid.evaluation import action_magnitude, load_results, make_controller, run_grid
+from wbc_avoid.evaluation import action_magnitude, load_results, make_controller, parse_options, run_grid
 from wbc_avoid.launcher import sample_trajectories
 from wbc_avoid.report import summary_markdown, write_figures
 from wbc_avoid.sim import EpisodeConfig
@@ -73,9 +73,7 @@ def test_bad_input_fails_before_simulating(h12, tmp_path):
     (tmp_path / "x.csv").write_text("a,b,c\n1,2,3\n")
     with pytest.raises(InvalidInputError, match="not a wbc_avoid results file"):
         load_results(tmp_path / "x.csv")
-    spec = importlib.util.spec_from_file_location("run_mpc", Path(__file__).resolve().parents[1] / "benchmarks" / "run_mpc.py")
-    run_mpc = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(run_mpc)
+    run_mpc = load_benchmark("run_mpc")
     bad_argvs = (["--config", "sonar"], ["--range", "-0.1"], ["--limit", "0"], ["--mpc", "n_knots"], ["--mpc", "n_knots=abc"])
     for argv in (*bad_argvs, ["--controller", "hold", "--mpc", "max_iter=2"]):  # the last: options need the MPC
         with pytest.raises(SystemExit):
@@ -103,9 +101,7 @@ def test_mpc_options(h12, tmp_path):
         make_controller(h12, "mpc", "cps", 0.25, {"sensing_range": 0.5})
     with pytest.raises(InvalidInputError, match="no options"):
         make_controller(h12, "hold", "cps", 0.25, {"max_iter": 2})
-    spec = importlib.util.spec_from_file_location("run_mpc", Path(__file__).resolve().parents[1] / "benchmarks" / "run_mpc.py")
-    run_mpc = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(run_mpc)
+    run_mpc = load_benchmark("run_mpc")
     args = run_mpc.parse_args(["--controller", "mpc", "--mpc", "n_knots=24", "--mpc", "smooth=true", "--mpc", "time_budget=null"])
     assert args.options == {"n_knots": 24, "smooth": True, "time_budget": None}
     out = tmp_path / "o"
@@ -120,9 +116,7 @@ def test_runs_record_their_provenance(h12, tmp_path):
     import json
     import subprocess
 
-    spec = importlib.util.spec_from_file_location("run_mpc", Path(__file__).resolve().parents[1] / "benchmarks" / "run_mpc.py")
-    run_mpc = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(run_mpc)
+    run_mpc = load_benchmark("run_mpc")
     out = tmp_path / "o"
     argv = ["--controller", "hold", "--limit", "1", "--duration", "0.05", "--workers", "1", "--no-progress", "--out", str(out)]
     run_mpc.main(argv)
@@ -150,9 +144,7 @@ def test_a_killed_run_still_names_its_code(h12, tmp_path, monkeypatch):
 
     import wbc_avoid.evaluation as evaluation
 
-    spec = importlib.util.spec_from_file_location("run_mpc", Path(__file__).resolve().parents[1] / "benchmarks" / "run_mpc.py")
-    run_mpc = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(run_mpc)
+    run_mpc = load_benchmark("run_mpc")
 
     def killed(*args, **kwargs):
         raise KeyboardInterrupt
@@ -164,3 +156,12 @@ def test_a_killed_run_still_names_its_code(h12, tmp_path, monkeypatch):
     (line,) = [json.loads(x) for x in (out / "runs.jsonl").read_text().splitlines()]
     assert line["event"] == "start" and line["episodes_before"] == 0 and "episodes_after" not in line
     assert line["versions"]["mujoco"]
+
+
+def test_parse_options_reads_json_values_and_names_bad_items():
+    items = ["max_iter=4", 'weights="code"', "avoidance_margin=null", 'weight_overrides={"cps_proximity": 20}']
+    assert parse_options(items) == {"max_iter": 4, "weights": "code", "avoidance_margin": None, "weight_overrides": {"cps_proximity": 20}}
+    assert parse_options([]) == {}
+    for bad, message in (("max_iter", "KEY=VALUE"), ("1x=2", "KEY=VALUE"), ("weights=code", "weights: VALUE must be JSON")):
+        with pytest.raises(InvalidInputError, match=message):
+            parse_options([bad])

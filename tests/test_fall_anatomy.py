@@ -2,24 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pinocchio as pin
 import pytest
+from conftest import load_benchmark
 
 from wbc_avoid import AvoidMPC
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "fall_anatomy.py"
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("fall_anatomy", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("fall_anatomy")
 
 
 def test_posture_at_home_and_pitched(h12, bench):

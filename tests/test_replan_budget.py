@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import re
-from pathlib import Path
+
+from conftest import load_benchmark
 
 
 def test_replan_budget_runs(capsys):
-    spec = importlib.util.spec_from_file_location("replan_budget", Path(__file__).resolve().parents[1] / "benchmarks" / "replan_budget.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_benchmark("replan_budget")
     assert module.main(["--duration", "0.07", "--mpc", "horizon=0.15", "--mpc", "warmup_iter=2"]) == 0
     out = capsys.readouterr().out
     assert "replans after the first" in out and "10 knots" in out

@@ -30,7 +30,10 @@ __all__ = [
     "SENSOR_CONFIGS",
     "EpisodeKey",
     "action_magnitude",
+    "episode_arguments",
+    "episode_setup",
     "load_results",
+    "parse_options",
     "provenance",
     "run_grid",
 ]
@@ -292,6 +295,53 @@ def validate_cell(controller: str, config: str, sensing_range: float) -> None:
         raise InvalidInputError(f"unknown sensor configuration {config!r}; choose from {SENSOR_CONFIGS}")
     if not np.isfinite(sensing_range) or sensing_range <= 0:
         raise InvalidInputError(f"sensing range must be a positive distance in m, got {sensing_range}")
+
+
+def parse_options(items: Iterable[str]) -> dict:
+    """AvoidMPC keywords from ``KEY=VALUE`` strings (the scripts' ``--mpc``), VALUE as JSON.
+
+    Raises InvalidInputError naming the item when it has no ``=``, the key is not an identifier or
+    the value is not JSON (a number, true/false, null, a quoted string, a list or an object).
+    """
+    options = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.isidentifier():
+            raise InvalidInputError(f"--mpc takes KEY=VALUE, got {item!r}")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise InvalidInputError(
+                f"--mpc {key}: VALUE must be JSON (a number, true/false, null or a quoted string), got {value!r}"
+            ) from None
+    return options
+
+
+def episode_arguments(
+    parser, *, sensing_range: float, trajectory: int, trajectories: Path, duration: float, duration_help: str = ""
+) -> None:
+    """Add the one-episode options of the diagnostic scripts to an argparse parser (defaults given):
+    ``--config``, ``--range``, ``--trajectory``, ``--trajectories``, ``--duration``, ``--mpc KEY=VALUE``."""
+    parser.add_argument("--config", default="cps", help="sensor set (default cps)")
+    parser.add_argument("--range", type=float, default=sensing_range, dest="sensing_range", help="sensing range [m]")
+    parser.add_argument("--trajectory", type=int, default=trajectory, help="index in the trajectories file")
+    parser.add_argument("--trajectories", type=Path, default=trajectories)
+    parser.add_argument("--duration", type=float, default=duration, help="simulated seconds [s]" + duration_help)
+    parser.add_argument("--mpc", action="append", default=[], metavar="KEY=VALUE", help="AvoidMPC option (JSON value)")
+
+
+def episode_setup(parser, args):
+    """(robot, trajectory, AvoidMPC) of :func:`episode_arguments`' options; a bad ``--mpc`` item is a parser error."""
+    from .launcher import load_trajectories
+    from .mpc import AvoidMPC
+
+    try:
+        options = parse_options(args.mpc)
+    except InvalidInputError as exc:
+        parser.error(str(exc))
+    robot = load_h12()
+    trajectory = load_trajectories(args.trajectories, robot)[args.trajectory]
+    return robot, trajectory, AvoidMPC(robot, sensors=args.config, sensing_range=args.sensing_range, **options)
 
 
 def make_controller(robot: Robot, controller: str, config: str, sensing_range: float, options: dict | None = None) -> Controller:

@@ -555,20 +555,29 @@ def test_max_iter_time_budget_callbacks():
     assert sol.stop_reason is StopReason.CALLBACK and sol.iterations == 1
 
 
-class SlowUnicycle(Unicycle):
-    def calc(self, data, x, u=None):
-        time.sleep(2e-4)
-        super().calc(data, x, u)
+class TickingClock:
+    """A stand-in for ``time.perf_counter`` that advances ``tick`` seconds per call: budgets become deterministic."""
+
+    def __init__(self, tick: float) -> None:
+        self.t, self.tick = 0.0, tick
+
+    def __call__(self) -> float:
+        self.t += self.tick
+        return self.t
 
 
-def test_time_budget_stops_a_slow_solve():
-    p = ShootingProblem(np.array([-1.0, -1.0, 1.0]), [SlowUnicycle() for _ in range(30)], Unicycle(wx=100.0))
-    t0 = time.perf_counter()
+def test_time_budget_stops_the_solve(monkeypatch):
+    p = ShootingProblem(np.array([-1.0, -1.0, 1.0]), [Unicycle() for _ in range(30)], Unicycle(wx=100.0))
+    clock = TickingClock(1e-3)
+    monkeypatch.setattr(time, "perf_counter", clock)  # the solver reads time.perf_counter
     sol = SolverDDP(p).solve(max_iter=1000, time_budget=0.03)
-    elapsed = time.perf_counter() - t0
     assert sol.stop_reason is StopReason.TIME_BUDGET and not sol.converged
-    assert sol.iterations >= 1 and elapsed < 0.03 + 0.1
+    assert 1 <= sol.iterations < 30  # each iteration reads the clock several times
+    assert 0.03 <= sol.time_total < 0.03 + 0.02  # stopped at the first check past the budget
     assert np.all(np.isfinite(sol.us))
+    # without the budget the same problem converges: the stop above is the budget's
+    monkeypatch.setattr(time, "perf_counter", TickingClock(0.0))
+    assert SolverDDP(p).solve(max_iter=1000).stop_reason is StopReason.CONVERGED
 
 
 def test_mpc_warm_start_with_shift():

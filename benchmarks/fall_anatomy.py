@@ -39,7 +39,8 @@ def posture(robot, data: pin.Data, q: np.ndarray) -> tuple[float, np.ndarray, fl
 
 
 def term_totals(problem, top: int = 3) -> dict[str, float]:
-    """The ``top`` largest cost terms of the problem's last ``calc``, summed over the running knots."""
+    """The ``top`` largest cost terms, summed over the running knots, of the problem's datas (after a
+    ``calc`` at its stored trajectory: after a solve they may hold a rejected line-search trial)."""
     totals: dict[str, float] = {}
     for d in problem.running_datas:
         for name, value in d.costs.values.items():
@@ -52,14 +53,14 @@ def rollout_report(mpc, us: np.ndarray) -> dict:
 
     Returns the cost, its largest terms, the CoM offset x [m] at the knots 0, T/3, 2T/3, T, and
     the largest |PD torque| / effort limit over the rollout. The problem's stored trajectory is
-    left as it was.
+    restored, and its datas evaluated there again.
     """
     robot, problem = mpc.robot, mpc.problem
     saved = problem.xs.copy(), problem.us.copy()
     xs = problem.rollout(us)
     cost = problem.calc(xs, us)
     terms = term_totals(problem)
-    problem.xs[:], problem.us[:] = saved
+    problem.calc(*saved)
     data = robot.model.createData()
     knots = [round(i * mpc.T / 3) for i in range(4)]
     com_x = [float(posture(robot, data, xs[k][: robot.nq])[1][0]) for k in knots]
@@ -97,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         if i % every == 0:
             pitch, com, tilt = posture(robot, data, observation.q)
             end_pitch, end_com, _ = posture(robot, data, mpc.problem.xs[-1][: robot.nq])
-            cost = mpc.stats_.costs[-1] if mpc.stats_.costs else float("nan")
+            cost = mpc.problem.calc()  # the plan's cost, and its terms in the datas
             print(
                 f"  {observation.time:5.2f} | {pitch:+6.1f} ({com[0]:+.3f}, {com[1]:+.3f}) {tilt:5.1f} | "
                 f"{end_pitch:+6.1f} ({end_com[0]:+.3f}, {end_com[1]:+.3f}) | {cost:.3g}: {_fmt_terms(term_totals(mpc.problem))}"

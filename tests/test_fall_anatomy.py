@@ -37,12 +37,12 @@ def test_rollout_report_home_stands_and_a_lean_tips(h12, bench):
     assert home["knots"] == [0, 7, 13, 20] and len(home["com_x"]) == 4
     assert max(abs(c - home["com_x"][0]) for c in home["com_x"]) < 0.005  # PD at home holds the robot
     assert home["torque_ratio"] < 0.5 and np.isfinite(home["cost"]) and home["terms"]
-    # ankle pitch targets 0.3 rad forward: the robot leans, the CoM moves, the ankles ask for more than they have
+    # ankle pitch targets +0.3 rad: the robot leans back (CoM -0.23 m in 0.3 s), the ankles ask 5x what they have
     u = mpc.u_home.copy()
     u[[h12.joint_names.index(n) for n in h12.joint_names if "ankle_pitch" in n]] += 0.3
     lean = bench.rollout_report(mpc, np.tile(u, (mpc.T, 1)))
-    assert abs(lean["com_x"][-1] - lean["com_x"][0]) > 0.01
-    assert lean["torque_ratio"] > 1.0 and lean["cost"] > home["cost"]
+    assert lean["com_x"][-1] < lean["com_x"][0] - 0.1
+    assert lean["torque_ratio"] > 2.0 and lean["cost"] > home["cost"]
 
 
 def test_main_prints_the_trace_and_the_rollouts(bench, capsys):

@@ -8,6 +8,7 @@ re-run. Never a duplicate, never a lost episode.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import io
 import json
@@ -318,7 +319,7 @@ def parse_options(items: Iterable[str]) -> dict:
 
 
 def episode_arguments(
-    parser, *, sensing_range: float, trajectory: int, trajectories: Path, duration: float, duration_help: str = ""
+    parser: argparse.ArgumentParser, *, sensing_range: float, trajectory: int, trajectories: Path, duration: float, duration_help: str = ""
 ) -> None:
     """Add the one-episode options of the diagnostic scripts to an argparse parser (defaults given):
     ``--config``, ``--range``, ``--trajectory``, ``--trajectories``, ``--duration``, ``--mpc KEY=VALUE``."""
@@ -330,18 +331,17 @@ def episode_arguments(
     parser.add_argument("--mpc", action="append", default=[], metavar="KEY=VALUE", help="AvoidMPC option (JSON value)")
 
 
-def episode_setup(parser, args):
-    """(robot, trajectory, AvoidMPC) of :func:`episode_arguments`' options; a bad ``--mpc`` item is a parser error."""
+def episode_setup(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[Robot, Trajectory, Controller]:
+    """(robot, trajectory, AvoidMPC) of :func:`episode_arguments`' options (:func:`make_controller`);
+    a bad ``--mpc`` item, sensor set or range is a parser error."""
     from .launcher import load_trajectories
-    from .mpc import AvoidMPC
 
+    robot = load_h12()
     try:
-        options = parse_options(args.mpc)
+        controller = make_controller(robot, "mpc", args.config, args.sensing_range, parse_options(args.mpc))
     except InvalidInputError as exc:
         parser.error(str(exc))
-    robot = load_h12()
-    trajectory = load_trajectories(args.trajectories, robot)[args.trajectory]
-    return robot, trajectory, AvoidMPC(robot, sensors=args.config, sensing_range=args.sensing_range, **options)
+    return robot, load_trajectories(args.trajectories, robot)[args.trajectory], controller
 
 
 def make_controller(robot: Robot, controller: str, config: str, sensing_range: float, options: dict | None = None) -> Controller:

@@ -3,7 +3,10 @@
 Runs AvoidMPC in closed loop on one trajectory and times, per replan, the derivatives
 (``ShootingProblem.calc_diff``: knot dynamics and cost derivatives), the backward passes, the
 line-search trials (``forward_pass``: rollouts with dynamics and cost values) and the rest.
-All figures come from one run, so the shares and the ratio to the budget hold under load even
+It also times, at the last plan, the knots' contact dynamics alone (Pinocchio's
+``constraintDynamics`` and its derivatives, nothing else) and scales them by the evaluations a
+replan made: the floor that no cost evaluation, batching or Python work can go below with this
+many knots and iterations. All figures come from one run, so the shares and the ratio to the budget hold under load even
 when the absolute times move.
 
     python benchmarks/replan_budget.py                       # CPS 0.25 m, trajectory 0, 0.6 s
@@ -16,6 +19,8 @@ import argparse
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 HERE = Path(__file__).resolve().parent
 
@@ -32,6 +37,30 @@ def _timed(counter: dict, key: str, fn):
     return wrapper
 
 
+def dynamics_floor(mpc, repeats: int = 20) -> tuple[float, float]:
+    """Seconds per knot of the contact dynamics ``calc`` and ``calc_diff`` (Pinocchio only) at the
+    plan's states and the actuation torques of its controls, best of ``repeats`` passes over the
+    horizon. Uses copies of the knots' dynamics datas, so the plan is untouched."""
+    problem = mpc.problem
+    xs, us, nq = problem.xs, problem.us, problem.state.nq
+    points = []
+    for k, m in enumerate(problem.running_models):
+        q, v = xs[k, :nq], xs[k, nq:]
+        tau = m.actuation.calc(m.actuation.create_data(), q, v, us[k], m.implicit_dt).copy()
+        points.append((m.dynamics, m.dynamics.create_data(), q.copy(), v.copy(), tau))
+    best_calc = best_diff = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for dyn, dd, q, v, tau in points:
+            dyn.calc(dd, q, v, tau)
+        t1 = time.perf_counter()
+        for dyn, dd, q, v, tau in points:  # each knot's own data holds its calc at this point
+            dyn.calc_diff(dd, q, v, tau)
+        t2 = time.perf_counter()
+        best_calc, best_diff = min(best_calc, t1 - t0), min(best_diff, t2 - t1)
+    return best_calc / len(points), best_diff / len(points)
+
+
 def main(argv: list[str] | None = None) -> int:
     from wbc_avoid.evaluation import episode_arguments, episode_setup
     from wbc_avoid.sim import EpisodeConfig, run_episode
@@ -42,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     robot, trajectory, mpc = episode_setup(p, args)
     parts = ("derivatives", "backward", "line_search", "replan")
-    counter = dict.fromkeys(parts, 0.0) | {f"n_{k}": 0 for k in parts}
+    counter = dict.fromkeys((*parts, "calc"), 0.0) | {f"n_{k}": 0 for k in (*parts, "calc")}
+    mpc.problem.calc = _timed(counter, "calc", mpc.problem.calc)  # counted: a full evaluation of every knot
     mpc.problem.calc_diff = _timed(counter, "derivatives", mpc.problem.calc_diff)
     mpc.solver.backward_pass = _timed(counter, "backward", mpc.solver.backward_pass)
     mpc.solver.forward_pass = _timed(counter, "line_search", mpc.solver.forward_pass)
@@ -84,6 +114,15 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"  ms per knot: derivatives {per_knot('derivatives'):.3f} per evaluation, line-search trial {per_knot('line_search'):.3f}")
     print(f"  real-time budget per replan at {1 / budget:.0f} Hz: {1e3 * budget:.0f} ms; replan / budget = {per['replan'] / budget:.1f}")
+    t_calc, t_diff = dynamics_floor(mpc)
+    calcs = (counter["n_line_search"] + counter["n_calc"]) / n  # rollouts and full evaluations per replan
+    diffs = counter["n_derivatives"] / n
+    floor = mpc.T * (calcs * t_calc + diffs * t_diff)
+    print(
+        f"  contact dynamics alone (Pinocchio): {1e3 * t_calc:.3f} ms per knot calc, {1e3 * t_diff:.3f} ms calc_diff;"
+        f" x {mpc.T} knots x ({calcs:.2f} calcs + {diffs:.2f} calc_diffs) per replan = {1e3 * floor:.1f} ms,"
+        f" floor / budget = {floor / budget:.2f}"
+    )
     return 0
 
 

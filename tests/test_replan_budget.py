@@ -1,4 +1,5 @@
-"""benchmarks/replan_budget.py: the replan time split runs and its parts add up to the replan."""
+"""benchmarks/replan_budget.py: the replan time split runs, its parts add up to the replan, and the
+contact-dynamics floor is part of it."""
 
 from __future__ import annotations
 
@@ -16,3 +17,10 @@ def test_replan_budget_runs(capsys):
     assert ms["derivatives"] > 0 and ms["backward"] > 0 and ms["line_search"] > 0 and ms["other"] >= 0
     assert abs(ms["derivatives"] + ms["backward"] + ms["line_search"] + ms["other"] - ms["total"]) < 0.5
     assert re.search(r"replan / budget = [\d.]+", out)
+    floor = re.search(r"x (\d+) knots x \(([\d.]+) calcs \+ ([\d.]+) calc_diffs\) per replan = ([\d.]+) ms", out)
+    assert floor, out
+    knots, calcs, diffs, floor_ms = int(floor[1]), float(floor[2]), float(floor[3]), float(floor[4])
+    trials = float(re.search(r"line-search trials per replan ([\d.]+)", out)[1])
+    assert knots == 10 and calcs >= trials and diffs >= 1.0
+    # the contact dynamics are part of every replan, so their floor is below the whole replan
+    assert 0.0 < floor_ms < ms["total"]

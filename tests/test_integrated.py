@@ -9,6 +9,7 @@ import pytest
 from conftest import random_state
 
 from wbc_avoid.dynamics import ContactDynamics, IntegratedActionModel, PDActuation
+from wbc_avoid.errors import InvalidInputError
 from wbc_avoid.kinematics import update_kinematics, update_kinematics_derivatives
 
 EPS = 1e-6
@@ -58,10 +59,10 @@ def fd_step(am: IntegratedActionModel, data, x: np.ndarray, u: np.ndarray):
     return dict(Fx=fx, Fu=fu, da_dx=ax, da_du=au, dforces_dx=lx, dforces_du=lu)
 
 
-@pytest.mark.parametrize("actuation", ["pd", "torque"])
+@pytest.mark.parametrize(("actuation", "theta"), [("pd", 1.0), ("pd", 0.5), ("torque", 1.0)])
 @pytest.mark.parametrize("frames", ["feet", "none"])
-def test_step_derivatives_match_central_differences(h12, actuation, frames):
-    am = IntegratedActionModel.from_robot(h12, None if frames == "feet" else (), actuation=actuation)
+def test_step_derivatives_match_central_differences(h12, actuation, theta, frames):
+    am = IntegratedActionModel.from_robot(h12, None if frames == "feet" else (), actuation=actuation, pd_theta=theta)
     data = am.create_data()
     assert data.Fx.shape == (54, 54) and data.Fu.shape == (54, 21)
     rng = np.random.default_rng(0)
@@ -80,9 +81,11 @@ def test_step_derivatives_match_central_differences(h12, actuation, frames):
     assert all(e < TOL for e in worst.values()), worst
 
 
-def test_implicit_pd_step_satisfies_the_end_of_step_equations(h12):
-    """v+ = v + dt a with M a + h = S [Kp (u - q_j+) - Kd v_j+] + J^T lambda on the ORIGINAL model."""
-    am = IntegratedActionModel.from_robot(h12)
+@pytest.mark.parametrize("theta", [1.0, 0.5, 0.75])
+def test_implicit_pd_step_satisfies_the_theta_method_equations(h12, theta):
+    """v+ = v + dt a with M a + h = S [Kp (u - q_j - θ dt v_j+) - Kd ((1 - θ) v_j + θ v_j+)] + J^T lambda
+    on the ORIGINAL model (θ = 1: Kp (u - q_j+) - Kd v_j+, the end of the step)."""
+    am = IntegratedActionModel.from_robot(h12, pd_theta=theta)
     act: PDActuation = am.actuation
     data = am.create_data()
     rng = np.random.default_rng(4)
@@ -93,7 +96,10 @@ def test_implicit_pd_step_satisfies_the_end_of_step_equations(h12):
     q1, v1 = data.xnext[: h12.nq], data.xnext[h12.nq :]
     np.testing.assert_allclose(v1, v + am.dt * a, atol=1e-12)
     np.testing.assert_allclose(q1, pin.integrate(h12.model, q, am.dt * v1), atol=1e-12)
-    tau_end = np.r_[np.zeros(6), act.kp * (u - q1[7:]) - act.kd * v1[6:]]
+    v_theta = (1.0 - theta) * v[6:] + theta * v1[6:]
+    tau_end = np.r_[np.zeros(6), act.kp * (u - q[7:] - theta * am.dt * v1[6:]) - act.kd * v_theta]
+    if theta == 1.0:  # the end-of-step law
+        np.testing.assert_allclose(tau_end[6:], act.kp * (u - q1[7:]) - act.kd * v1[6:], atol=1e-9)
     d = h12.model.createData()
     pin.computeJointJacobians(h12.model, d, q)
     jac = np.vstack([pin.getFrameJacobian(h12.model, d, f, pin.LOCAL) for f in am.dynamics.frame_ids])
@@ -111,8 +117,9 @@ def _rollout_home(am, h12, seconds: float):
     return x, data
 
 
-def test_one_second_rollout_holding_home_is_stable(h12):
-    am = IntegratedActionModel.from_robot(h12, dt=0.015)
+@pytest.mark.parametrize("theta", [1.0, 0.5])
+def test_one_second_rollout_holding_home_is_stable(h12, theta):
+    am = IntegratedActionModel.from_robot(h12, dt=0.015, pd_theta=theta)
     x, data = _rollout_home(am, h12, 1.0)
     assert np.all(np.isfinite(x))
     assert np.abs(x[h12.nq + 6 :]).max() < 0.05  # joint velocities [rad/s]
@@ -121,6 +128,12 @@ def test_one_second_rollout_holding_home_is_stable(h12):
     fz = data.forces[2] + data.forces[8]
     assert data.forces[2] > 0 and data.forces[8] > 0
     assert abs(fz - h12.total_mass * 9.81) < 0.02 * h12.total_mass * 9.81
+
+
+@pytest.mark.parametrize("theta", [0.49, 1.01, float("nan")])
+def test_pd_theta_outside_the_stable_range_is_an_error(h12, theta):
+    with pytest.raises(InvalidInputError, match="pd_theta"):
+        IntegratedActionModel.from_robot(h12, pd_theta=theta)
 
 
 def test_explicit_pd_is_unstable_at_this_step(h12):

@@ -87,6 +87,14 @@ def test_bad_input(h12):
         AvoidMPC(h12, horizon=0.3, n_knots=8, warm_start="shift")
     with pytest.raises(InvalidInputError, match="avoidance_margin"):
         AvoidMPC(h12, horizon=0.045, n_knots=None, avoidance_margin=-1.0)
+    with pytest.raises(InvalidInputError, match="pd_theta"):
+        AvoidMPC(h12, horizon=0.045, n_knots=None, pd_theta=0.25)
+
+
+def test_pd_theta_reaches_every_knot(h12):
+    mpc = AvoidMPC(h12, horizon=0.045, pd_theta=0.5)
+    assert mpc.pd_theta == 0.5
+    assert all(m.pd_theta == 0.5 and m.implicit_dt == 0.5 * m.dt for m in [*mpc.running, mpc.terminal])
 
 
 def test_never_emits_nan(h12, mpc):

@@ -255,6 +255,11 @@ class AvoidMPC:
             predicted penetration, "floor" the task code's constant (no gradient there).
         weight_overrides: cost term name -> weight (before the dt scaling of running knots), for
             any term of the knots (standing, avoidance, effort, contact, ...); unknown names raise.
+        pd_theta: where along a knot its implicit PD is evaluated, in [1/2, 1]
+            (:class:`~wbc_avoid.dynamics.IntegratedActionModel`): 1 the end of the knot
+            (backward Euler, under-predicts the servo response of light joints by 20-30 % at
+            15 ms), 1/2 the trapezoidal rule (within a few per cent of MuJoCo,
+            ``benchmarks/pd_step_fidelity.py``).
     """
 
     def __init__(
@@ -290,6 +295,7 @@ class AvoidMPC:
         tof_inside: str = "signed",
         cps_inside: str = "linear",
         effort_bounds: str = "contain",
+        pd_theta: float = 1.0,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -347,6 +353,9 @@ class AvoidMPC:
         if not (np.isfinite(effort_limit_margin) and 0.0 <= effort_limit_margin < 1.0):
             raise InvalidInputError(f"effort_limit_margin must be in [0, 1), got {effort_limit_margin}")
         self.effort_limit_weight, self.effort_limit_margin = float(effort_limit_weight), float(effort_limit_margin)
+        if not (np.isfinite(pd_theta) and 0.5 <= pd_theta <= 1.0):
+            raise InvalidInputError(f"pd_theta must be in [0.5, 1], got {pd_theta}")
+        self.pd_theta = float(pd_theta)
         self.weight_overrides = {}
         for name, value in dict(weight_overrides or {}).items():
             if isinstance(value, bool) or not (isinstance(value, numbers.Real) and np.isfinite(value) and value >= 0):
@@ -392,7 +401,7 @@ class AvoidMPC:
     """Obstacle radius [m] the avoidance terms assume (the paper's 30 cm sphere)."""
 
     def _knot(self, terminal: bool, dt: float, start: float) -> tuple[IntegratedActionModel, list]:
-        model = IntegratedActionModel.from_robot(self.robot, dt=dt, actuation="pd")
+        model = IntegratedActionModel.from_robot(self.robot, dt=dt, actuation="pd", pd_theta=self.pd_theta)
         ndx, nu = model.state.ndx, model.nu
         costs = CostSum(model.state, nu, terminal=terminal)
         # the terminal knot is the horizon's end, at or after every capture_after in [0, horizon]

@@ -6,27 +6,32 @@ Discrete step over ``dt`` (semi-implicit / symplectic Euler on the manifold)::
 
 Implicit PD
 -----------
-With PD actuation the joint torque is evaluated at the *end* of the step,
+With PD actuation the joint torque is evaluated along the step with the θ-method
+(``pd_theta``; θ = 1, the default, is the end of the step):
 
-    tau_j = Kp (u - q_j+) - Kd v_j+,   q_j+ = q_j + dt v_j+,   v_j+ = v_j + dt a_j,
+    tau_j = Kp (u - q_j - θ dt v_j+) - Kd ((1 - θ) v_j + θ v_j+),   v_j+ = v_j + dt a_j,
 
 which, substituting, is
 
-    tau_j = [Kp (u - q_j - dt v_j) - Kd v_j] - (dt Kd + dt² Kp) a_j .
+    tau_j = [Kp (u - q_j - θ dt v_j) - Kd v_j] - θ (dt Kd + dt² Kp) a_j .
 
 The last term is linear in the acceleration, so it moves to the left-hand side
 of M a + h = S tau + J^T lambda:
 
-    (M + S diag(dt Kd + dt² Kp) S^T) a + h = S tau_e + J^T lambda,
-    tau_e = Kp (u - q_j - dt v_j) - Kd v_j .
+    (M + S diag(θ (dt Kd + dt² Kp)) S^T) a + h = S tau_e + J^T lambda,
+    tau_e = Kp (u - q_j - θ dt v_j) - Kd v_j .
 
 That is exactly the (contact) forward dynamics of a copy of the model whose
-joint ``armature`` is increased by dt Kd + dt² Kp on the actuated dofs, driven
+joint ``armature`` is increased by θ (dt Kd + dt² Kp) on the actuated dofs, driven
 by the explicit torque tau_e. Pinocchio's analytical derivatives of that model
 (w.r.t. q, v, tau) chained with the diagonal derivatives of tau_e (d/dq_j =
--Kp, d/dv_j = -(dt Kp + Kd), d/du = Kp) are the exact derivatives of the
-implicit step. The step is unconditionally stable for the PD part (at the
-ankles kv dt / I is far above the explicit-Euler limit of 2). Torque
+-Kp, d/dv_j = -(θ dt Kp + Kd), d/du = Kp) are the exact derivatives of the
+implicit step. For a joint PD alone (q+ = q + dt v+) the step is unconditionally
+stable for θ >= 1/2 (at the ankles kv dt / I is far above the explicit-Euler limit
+of 2). θ = 1 (backward Euler in the PD) damps the fast servo response numerically:
+after one 15 ms knot a light joint moves at 0.7-0.8 of MuJoCo's velocity;
+θ = 1/2 (trapezoidal) is second-order accurate and matches it within a few
+per cent (``python benchmarks/pd_step_fidelity.py --theta 1 0.5``). Torque
 actuation adds no armature (plain semi-implicit Euler).
 
 Derivatives of the step (tangent spaces at x and at x+, ``pin.dIntegrate``
@@ -263,11 +268,24 @@ class IntegratedActionModel(ActionModel):
         implicit_actuation: treat the PD terms implicitly (default, required for
             stability at dt = 0.015 with the H12 gains); False gives the plain
             explicit PD torque.
+        pd_theta: where along the step the implicit PD is evaluated, in [1/2, 1] (module
+            doc): 1 the end of the step (backward Euler), 1/2 the trapezoidal rule.
     """
 
-    def __init__(self, dynamics: ContactDynamics, actuation, dt: float = 0.015, costs=None, *, implicit_actuation: bool = True) -> None:
+    def __init__(
+        self,
+        dynamics: ContactDynamics,
+        actuation,
+        dt: float = 0.015,
+        costs=None,
+        *,
+        implicit_actuation: bool = True,
+        pd_theta: float = 1.0,
+    ) -> None:
         if dt <= 0:
             raise InvalidInputError(f"dt must be positive, got {dt}")
+        if not 0.5 <= pd_theta <= 1.0:
+            raise InvalidInputError(f"pd_theta must be in [0.5, 1] (below 1/2 the PD step is not unconditionally stable), got {pd_theta}")
         if actuation.nv != dynamics.nv:
             raise InvalidInputError(f"actuation nv={actuation.nv} does not match the model's nv={dynamics.nv}")
         state = StateMultibody(dynamics.model)
@@ -276,8 +294,10 @@ class IntegratedActionModel(ActionModel):
         self.actuation = actuation
         self.costs = costs
         self.base_dynamics = dynamics
-        self.implicit_dt = self.dt if implicit_actuation else 0.0
-        extra = actuation.implicit_armature(self.implicit_dt)
+        self.pd_theta = float(pd_theta)
+        # the explicit part of the PD is evaluated at q + θ dt v (0: the continuous torque)
+        self.implicit_dt = self.pd_theta * self.dt if implicit_actuation else 0.0
+        extra = self.pd_theta * actuation.implicit_armature(self.dt) if implicit_actuation else np.zeros(actuation.nv)
         self.dynamics = dynamics.with_added_armature(extra) if np.any(extra) else dynamics
         self.nc = dynamics.nc
         # Structure used by the derivatives (fixed at construction; the model stays stateless).
@@ -297,9 +317,10 @@ class IntegratedActionModel(ActionModel):
         actuation: str = "pd",
         kp: float = 0.0,
         kd: float = 0.0,
+        pd_theta: float = 1.0,
     ) -> IntegratedActionModel:
         """Knot on a :class:`wbc_avoid.Robot`: contacts (default: both feet, references at home),
-        ``actuation`` "pd" (MuJoCo's position actuators) or "torque"."""
+        ``actuation`` "pd" (MuJoCo's position actuators) or "torque"; ``pd_theta`` see the class."""
         frames = robot.foot_frames if contact_frames is None else contact_frames
         dyn = ContactDynamics(robot.model, frames, kp=kp, kd=kd, reference_q=robot.q_home)
         if actuation == "pd":
@@ -308,7 +329,7 @@ class IntegratedActionModel(ActionModel):
             act = TorqueActuation.from_robot(robot)
         else:
             raise InvalidInputError(f"actuation must be 'pd' or 'torque', got {actuation!r}")
-        return cls(dyn, act, dt, costs)
+        return cls(dyn, act, dt, costs, pd_theta=pd_theta)
 
     def create_data(self) -> IntegratedActionData:
         return IntegratedActionData(self)

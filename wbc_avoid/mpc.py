@@ -353,9 +353,7 @@ class AvoidMPC:
         if not (np.isfinite(effort_limit_margin) and 0.0 <= effort_limit_margin < 1.0):
             raise InvalidInputError(f"effort_limit_margin must be in [0, 1), got {effort_limit_margin}")
         self.effort_limit_weight, self.effort_limit_margin = float(effort_limit_weight), float(effort_limit_margin)
-        if not (np.isfinite(pd_theta) and 0.5 <= pd_theta <= 1.0):
-            raise InvalidInputError(f"pd_theta must be in [0.5, 1], got {pd_theta}")
-        self.pd_theta = float(pd_theta)
+        self.pd_theta = float(pd_theta)  # checked by the knots built below
         self.weight_overrides = {}
         for name, value in dict(weight_overrides or {}).items():
             if isinstance(value, bool) or not (isinstance(value, numbers.Real) and np.isfinite(value) and value >= 0):

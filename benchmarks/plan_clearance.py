@@ -1,0 +1,102 @@
+"""Does each replan's plan itself still collide? The predicted clearance along every plan.
+
+Runs AvoidMPC in closed loop on one or more trajectories. After every replan it takes the plan's
+states and the obstacle positions predicted at the knot times, and computes the smallest signed
+distance (coal, every collision shape of the robot) between them over the horizon. That is
+what the plan expects, whatever its sensors read. Per trajectory it prints the episode's outcome,
+that clearance at the first replan and at the last one before the episode ends (the hit, or
+``--duration``), and how many of those replans predict a collision (clearance < 0).
+
+    python benchmarks/plan_clearance.py --config tof --trajectory 26          # ToF 0.25 m
+    python benchmarks/plan_clearance.py --config cps --range 0.15 --indices 23,26 --verbose
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+HERE = Path(__file__).resolve().parent
+
+
+def predicted_clearance(robot, clearance, cdata, pdata, xs: np.ndarray, obstacle: np.ndarray) -> tuple[float, int, str]:
+    """(smallest clearance [m], knot, shape name) between the states ``xs`` (K, nx) and the obstacle
+    centres ``obstacle`` (K, 3), knot by knot (``clearance``: a ClearanceModel, ``cdata`` its data,
+    ``pdata`` a Pinocchio data of the robot model)."""
+    model, geom = robot.model, robot.geom_model
+    best = (np.inf, -1, "")
+    for k, (x, p) in enumerate(zip(xs, obstacle, strict=True)):
+        pin.framesForwardKinematics(model, pdata, x[: robot.nq])
+        pin.updateGeometryPlacements(model, pdata, geom, cdata.geom_data)
+        clearance.calc(cdata, pdata, p)
+        i = int(np.argmin(cdata.clearance))
+        if cdata.clearance[i] < best[0]:
+            best = (float(cdata.clearance[i]), k, geom.geometryObjects[i].name)
+    return best
+
+
+def run(robot, mpc, trajectory, duration: float) -> tuple[object, list[tuple[float, float, int, str]]]:
+    """One closed-loop episode; returns (record, [(replan time [s], clearance [m], knot, shape)])."""
+    from wbc_avoid.sensors.clearance import ClearanceModel
+    from wbc_avoid.sim import EpisodeConfig, run_episode
+
+    clearance = ClearanceModel(robot, obstacle_radius=mpc.config_radius)
+    cdata, pdata = clearance.create_data(), robot.model.createData()
+    log: list[tuple[float, float, int, str]] = []
+    replan = mpc._replan
+
+    def logged_replan(observation, x):
+        replan(observation, x)
+        obstacle = mpc.obstacle_model.predict(observation, mpc.knot_times)
+        log.append((observation.time, *predicted_clearance(robot, clearance, cdata, pdata, mpc.problem.xs, obstacle)))
+
+    mpc._replan = logged_replan
+    record = run_episode(robot, mpc, trajectory, EpisodeConfig(duration=duration, record_targets=False))
+    return record, log
+
+
+def main(argv: list[str] | None = None) -> int:
+    from wbc_avoid.evaluation import episode_arguments, episode_setup, make_controller, parse_options
+    from wbc_avoid.launcher import load_trajectories
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    episode_arguments(p, sensing_range=0.25, trajectory=0, trajectories=HERE / "trajectories.json", duration=3.0)
+    p.add_argument("--indices", help="comma-separated trajectory indices (instead of --trajectory)")
+    p.add_argument("--verbose", action="store_true", help="print every replan")
+    args = p.parse_args(argv)
+    try:
+        indices = [int(i) for i in args.indices.split(",")] if args.indices else [args.trajectory]
+    except ValueError:
+        p.error(f"--indices must be comma-separated integers, got {args.indices!r}")
+    robot, _, _ = episode_setup(p, args)  # checks the options once
+    trajectories = load_trajectories(args.trajectories, robot)
+    if any(not 0 <= i < len(trajectories) for i in indices):
+        p.error(f"trajectory indices must be in [0, {len(trajectories)}), got {indices}")
+    print(f"AvoidMPC {args.config} at {args.sensing_range} m: smallest predicted clearance [m] of each replan's plan")
+    for i in indices:
+        mpc = make_controller(robot, "mpc", args.config, args.sensing_range, parse_options(args.mpc))
+        record, log = run(robot, mpc, trajectories[i], args.duration)
+        end = record.hit_time if record.hit else (record.fell_time if record.fell else args.duration)
+        before = [row for row in log if row[0] < end - 1e-9] or log[:1]
+        if args.verbose:
+            for t, c, k, shape in before:
+                print(f"  t={t:.3f} s  {c:+.4f} at knot {k} ({shape})")
+        outcome = (
+            "success"
+            if record.success
+            else (f"hit {record.hit_link} at {record.hit_time:.3f} s" if record.hit else f"fell at {record.fell_time:.3f} s")
+        )
+        colliding = sum(c < 0.0 for _, c, _, _ in before)
+        print(
+            f"trajectory {i}: {outcome}; first replan {before[0][1]:+.4f} ({before[0][3]}), last {before[-1][1]:+.4f} ({before[-1][3]});"
+            f" {colliding} of {len(before)} replans predict a collision"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -23,19 +23,18 @@ import pinocchio as pin
 HERE = Path(__file__).resolve().parent
 
 
-def predicted_clearance(robot, clearance, cdata, pdata, xs: np.ndarray, obstacle: np.ndarray) -> tuple[float, int, str]:
+def predicted_clearance(clearance, cdata, pdata, xs: np.ndarray, obstacle: np.ndarray) -> tuple[float, int, str]:
     """(smallest clearance [m], knot, shape name) between the states ``xs`` (K, nx) and the obstacle
     centres ``obstacle`` (K, 3), knot by knot (``clearance``: a ClearanceModel, ``cdata`` its data,
-    ``pdata`` a Pinocchio data of the robot model)."""
-    model, geom = robot.model, robot.geom_model
+    ``pdata`` a Pinocchio data of its model)."""
+    model = clearance.model
     best = (np.inf, -1, "")
     for k, (x, p) in enumerate(zip(xs, obstacle, strict=True)):
-        pin.framesForwardKinematics(model, pdata, x[: robot.nq])
-        pin.updateGeometryPlacements(model, pdata, geom, cdata.geom_data)
+        pin.forwardKinematics(model, pdata, x[: model.nq])  # the joint placements ClearanceModel.calc reads
         clearance.calc(cdata, pdata, p)
         i = int(np.argmin(cdata.clearance))
         if cdata.clearance[i] < best[0]:
-            best = (float(cdata.clearance[i]), k, geom.geometryObjects[i].name)
+            best = (float(cdata.clearance[i]), k, clearance.names[i])
     return best
 
 
@@ -52,7 +51,7 @@ def run(robot, mpc, trajectory, duration: float) -> tuple[object, list[tuple[flo
     def logged_replan(observation, x):
         replan(observation, x)
         obstacle = mpc.obstacle_model.predict(observation, mpc.knot_times)
-        log.append((observation.time, *predicted_clearance(robot, clearance, cdata, pdata, mpc.problem.xs, obstacle)))
+        log.append((observation.time, *predicted_clearance(clearance, cdata, pdata, mpc.problem.xs, obstacle)))
 
     mpc._replan = logged_replan
     record = run_episode(robot, mpc, trajectory, EpisodeConfig(duration=duration, record_targets=False))
@@ -60,7 +59,8 @@ def run(robot, mpc, trajectory, duration: float) -> tuple[object, list[tuple[flo
 
 
 def main(argv: list[str] | None = None) -> int:
-    from wbc_avoid.evaluation import episode_arguments, episode_setup, make_controller, parse_options
+    from wbc_avoid import load_h12
+    from wbc_avoid.evaluation import episode_arguments, episode_controller
     from wbc_avoid.launcher import load_trajectories
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -72,16 +72,16 @@ def main(argv: list[str] | None = None) -> int:
         indices = [int(i) for i in args.indices.split(",")] if args.indices else [args.trajectory]
     except ValueError:
         p.error(f"--indices must be comma-separated integers, got {args.indices!r}")
-    robot, _, _ = episode_setup(p, args)  # checks the options once
+    robot = load_h12()
     trajectories = load_trajectories(args.trajectories, robot)
     if any(not 0 <= i < len(trajectories) for i in indices):
         p.error(f"trajectory indices must be in [0, {len(trajectories)}), got {indices}")
     print(f"AvoidMPC {args.config} at {args.sensing_range} m: smallest predicted clearance [m] of each replan's plan")
     for i in indices:
-        mpc = make_controller(robot, "mpc", args.config, args.sensing_range, parse_options(args.mpc))
+        mpc = episode_controller(p, args, robot)  # a bad option is a parser error at the first one
         record, log = run(robot, mpc, trajectories[i], args.duration)
         end = record.hit_time if record.hit else (record.fell_time if record.fell else args.duration)
-        before = [row for row in log if row[0] < end - 1e-9] or log[:1]
+        before = [row for row in log if row[0] < end - 1e-9]  # the first replan is at t = 0
         if args.verbose:
             for t, c, k, shape in before:
                 print(f"  t={t:.3f} s  {c:+.4f} at knot {k} ({shape})")

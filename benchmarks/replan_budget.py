@@ -40,7 +40,7 @@ def _timed(counter: dict, key: str, fn):
 def dynamics_floor(mpc, repeats: int = 20) -> tuple[float, float]:
     """Seconds per knot of the contact dynamics ``calc`` and ``calc_diff`` (Pinocchio only) at the
     plan's states and the actuation torques of its controls, best of ``repeats`` passes over the
-    horizon. Uses copies of the knots' dynamics datas, so the plan is untouched."""
+    horizon. Uses fresh dynamics datas, so the plan's datas are untouched."""
     problem = mpc.problem
     xs, us, nq = problem.xs, problem.us, problem.state.nq
     points = []

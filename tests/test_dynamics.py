@@ -146,6 +146,7 @@ def test_pd_actuation_reads_the_mujoco_position_actuators(h12):
     np.testing.assert_allclose(act.u_ub, h12.model.upperPositionLimit[7:])
     dt = 0.015
     np.testing.assert_allclose(act.implicit_armature(dt), np.r_[np.zeros(6), dt * act.kd + dt * dt * act.kp])
+    np.testing.assert_allclose(act.implicit_armature(dt, 0.5), 0.5 * act.implicit_armature(dt))
     # The torque is MuJoCo's (below the force limits) and ignores the limits.
     rng = np.random.default_rng(3)
     q, v = random_state(h12, rng)

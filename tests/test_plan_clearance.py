@@ -23,13 +23,13 @@ def test_predicted_clearance_finds_the_colliding_knot_and_shape(h12, bench):
     xs = np.tile(x, (3, 1))
     far = np.array([10.0, 0.0, 1.0])
     pelvis = h12.q_home[:3].copy()  # the obstacle centre at the pelvis origin: a deep collision
-    c, k, shape = bench.predicted_clearance(h12, model, cdata, pdata, xs, np.array([far, pelvis, far]))
+    c, k, shape = bench.predicted_clearance(model, cdata, pdata, xs, np.array([far, pelvis, far]))
     assert k == 1 and shape == "pelvis_box" and c < -0.1
-    c_far, _, _ = bench.predicted_clearance(h12, model, cdata, pdata, xs, np.array([far, far, far]))
+    c_far, _, _ = bench.predicted_clearance(model, cdata, pdata, xs, np.array([far, far, far]))
     assert c_far > 9.0
     # 0.5 m straight ahead of the pelvis at its height, the obstacle (radius 0.15 m) misses by more than 0.1 m
     ahead = pelvis + np.array([0.5, 0.0, 0.0])
-    c_ahead, _, _ = bench.predicted_clearance(h12, model, cdata, pdata, xs[:1], ahead[None])
+    c_ahead, _, _ = bench.predicted_clearance(model, cdata, pdata, xs[:1], ahead[None])
     assert 0.1 < c_ahead < 0.35
 
 
@@ -43,7 +43,8 @@ def test_main_prints_one_summary_per_trajectory(bench, capsys):
     assert len(re.findall(r"^  t=", out, re.M)) >= 2  # --verbose: every replan
 
 
-@pytest.mark.parametrize("indices", ["1,x", "100000"])
-def test_main_rejects_bad_indices(bench, indices):
+@pytest.mark.parametrize("argv", [["--indices", "1,x"], ["--indices", "100000"], ["--mpc", "max_iter"], ["--config", "sonar"]])
+def test_main_rejects_bad_arguments(bench, argv, capsys):
     with pytest.raises(SystemExit):
-        bench.main(["--indices", indices])
+        bench.main(argv)
+    assert "error:" in capsys.readouterr().err

@@ -21,6 +21,7 @@ def test_replan_budget_runs(capsys):
     assert floor, out
     knots, calcs, diffs, floor_ms = int(floor[1]), float(floor[2]), float(floor[3]), float(floor[4])
     trials = float(re.search(r"line-search trials per replan ([\d.]+)", out)[1])
-    assert knots == 10 and calcs >= trials and diffs >= 1.0
+    # every replan re-evaluates the warm start once (problem.calc) besides its trials
+    assert knots == 10 and calcs - trials > 0.98 and diffs >= 1.0
     # the contact dynamics are part of every replan, so their floor is below the whole replan
     assert 0.0 < floor_ms < ms["total"]

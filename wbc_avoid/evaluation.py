@@ -32,6 +32,7 @@ __all__ = [
     "EpisodeKey",
     "action_magnitude",
     "episode_arguments",
+    "episode_controller",
     "episode_setup",
     "load_results",
     "parse_options",
@@ -331,16 +332,21 @@ def episode_arguments(
     parser.add_argument("--mpc", action="append", default=[], metavar="KEY=VALUE", help="AvoidMPC option (JSON value)")
 
 
+def episode_controller(parser: argparse.ArgumentParser, args: argparse.Namespace, robot: Robot) -> Controller:
+    """AvoidMPC of :func:`episode_arguments`' options on ``robot`` (:func:`make_controller`); a bad
+    ``--mpc`` item, sensor set or range is a parser error."""
+    try:
+        return make_controller(robot, "mpc", args.config, args.sensing_range, parse_options(args.mpc))
+    except InvalidInputError as exc:
+        parser.error(str(exc))
+
+
 def episode_setup(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[Robot, Trajectory, Controller]:
-    """(robot, trajectory, AvoidMPC) of :func:`episode_arguments`' options (:func:`make_controller`);
-    a bad ``--mpc`` item, sensor set or range is a parser error."""
+    """(robot, trajectory, AvoidMPC) of :func:`episode_arguments`' options (:func:`episode_controller`)."""
     from .launcher import load_trajectories
 
     robot = load_h12()
-    try:
-        controller = make_controller(robot, "mpc", args.config, args.sensing_range, parse_options(args.mpc))
-    except InvalidInputError as exc:
-        parser.error(str(exc))
+    controller = episode_controller(parser, args, robot)
     return robot, load_trajectories(args.trajectories, robot)[args.trajectory], controller
 
 

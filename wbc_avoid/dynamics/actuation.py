@@ -17,12 +17,12 @@ smooth models: MuJoCo saturates the actuator force at ``forcerange``, so the
 model and the simulator differ whenever a joint torque reaches its limit;
 keep it away from the limits with a cost or a constraint.
 
-``calc(data, q, v, u, dt=0.0)`` takes the implicit horizon ``dt`` of the
-discrete step (see :mod:`wbc_avoid.dynamics.integrated`): the PD torque is then
-evaluated at the explicitly predicted joint state, tau_j = Kp (u - q_j - dt v_j)
-- Kd v_j, the rest of the implicit terms being an added armature
-(:meth:`PDActuation.implicit_armature`). ``dt = 0`` gives the continuous-time
-torque.
+``calc(data, q, v, u, dt=0.0)`` takes the implicit horizon of the discrete step
+(θ times the knot's step with the θ-method, see :mod:`wbc_avoid.dynamics.integrated`):
+the PD torque is then evaluated at the explicitly predicted joint state,
+tau_j = Kp (u - q_j - dt v_j) - Kd v_j, the rest of the implicit terms being an
+added armature (:meth:`PDActuation.implicit_armature` of the knot's step and θ).
+``dt = 0`` gives the continuous-time torque.
 """
 
 from __future__ import annotations
@@ -58,8 +58,9 @@ class _JointActuation:
     def create_data(self) -> ActuationData:
         return ActuationData(self.nv, self.nu)
 
-    def implicit_armature(self, dt: float) -> np.ndarray:
-        """Joint-space inertia (nv) added by treating the actuation implicitly over ``dt`` (zero here)."""
+    def implicit_armature(self, dt: float, theta: float = 1.0) -> np.ndarray:
+        """Joint-space inertia (nv) added by treating the actuation implicitly over ``dt`` with the
+        θ-method at ``theta`` (zero here)."""
         return np.zeros(self.nv)
 
 
@@ -145,10 +146,11 @@ class PDActuation(_JointActuation):
         ub = np.where(limited, mj.actuator_ctrlrange[act, 1], np.inf)
         return cls(kp, kd, robot.effort_limit, lb, ub)
 
-    def implicit_armature(self, dt: float) -> np.ndarray:
-        """dt Kd + dt² Kp on the actuated dofs: the inertia the implicit PD adds (see integrated.py)."""
+    def implicit_armature(self, dt: float, theta: float = 1.0) -> np.ndarray:
+        """θ (dt Kd + dt² Kp) on the actuated dofs: the inertia the implicit PD adds over a step of
+        ``dt`` evaluated at ``theta`` along it (see integrated.py); pairs with ``calc(..., theta dt)``."""
         out = np.zeros(self.nv)
-        out[6:] = dt * self.kd + dt * dt * self.kp
+        out[6:] = theta * (dt * self.kd + dt * dt * self.kp)
         return out
 
     def calc(self, data: ActuationData, q: np.ndarray, v: np.ndarray, u: np.ndarray, dt: float = 0.0) -> np.ndarray:

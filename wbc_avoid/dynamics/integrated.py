@@ -297,7 +297,7 @@ class IntegratedActionModel(ActionModel):
         self.pd_theta = float(pd_theta)
         # the explicit part of the PD is evaluated at q + θ dt v (0: the continuous torque)
         self.implicit_dt = self.pd_theta * self.dt if implicit_actuation else 0.0
-        extra = self.pd_theta * actuation.implicit_armature(self.dt) if implicit_actuation else np.zeros(actuation.nv)
+        extra = actuation.implicit_armature(self.dt, self.pd_theta if implicit_actuation else 0.0)
         self.dynamics = dynamics.with_added_armature(extra) if np.any(extra) else dynamics
         self.nc = dynamics.nc
         # Structure used by the derivatives (fixed at construction; the model stays stateless).

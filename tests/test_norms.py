@@ -294,3 +294,58 @@ def test_gradient_at_zero_for_concave_radial_norms() -> None:
                 assert g[0] == 0.0 and g[1] > 0.0
             value, g, H = norm.evaluate(np.zeros(n))
             assert value == 0.0 and not g.any() and np.all(np.isfinite(H))
+
+
+# ---------------------------------------------------------------- row kernels
+@pytest.mark.parametrize("norm", [n for n, _ in NORMS] + [Norm(K.NULL)], ids=repr)
+@pytest.mark.parametrize("n", [1, 3, 12])
+def test_row_kernels_match_the_vector_kernels(norm, n):
+    """values_rows / derivatives_rows on a stack of residuals equal the per-vector value and
+    derivatives_into row by row, including zero rows, tiny and large entries."""
+    from wbc_avoid.costs.norms import derivatives_rows, values_rows
+
+    if norm.kind == K.NULL and n != 1:
+        pytest.skip("NULL takes dimension 1")
+    rng = np.random.default_rng(7 + n)
+    R = rng.normal(scale=0.5, size=(9, n))  # noqa: N806
+    R[0] = 0.0
+    R[1] *= 1e-9
+    R[2] *= 300.0
+    if n > 1:
+        R[3, 0] = 0.0
+    m = R.shape[0]
+    v, G, Hd, U, beta = np.zeros(m), np.zeros((m, n)), np.zeros((m, n)), np.zeros((m, n)), np.full(m, np.nan)  # noqa: N806
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow or invalid-value warnings
+        values_rows(norm, R, v)
+        derivatives_rows(norm, R, G, Hd, U, beta)
+    for i in range(m):
+        g, hd, u = np.zeros(n), np.zeros(n), np.zeros(n)
+        b = norm.derivatives_into(R[i].copy(), g, hd, u)
+        scale = 1.0 + abs(norm.value(R[i]))
+        assert abs(v[i] - norm.value(R[i])) <= 1e-12 * scale, (i, v[i], norm.value(R[i]))
+        np.testing.assert_allclose(G[i], g, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(Hd[i], hd, rtol=1e-11, atol=1e-14)
+        assert beta[i] == pytest.approx(b, rel=1e-11, abs=1e-14)
+        if b != 0.0:
+            np.testing.assert_allclose(U[i], u, rtol=1e-12, atol=1e-14)
+
+
+def test_row_kernels_write_into_strided_views():
+    """The kernels take non-contiguous views (the horizon batch passes column blocks of stacked arrays)."""
+    from wbc_avoid.costs.norms import derivatives_rows, values_rows
+
+    norm = Norm(K.SMOOTH_ABS2, 0.2, 4.0)
+    rng = np.random.default_rng(3)
+    big = rng.normal(size=(5, 10))
+    R = big[:, 2:6]  # noqa: N806
+    out = np.zeros((5, 3))[:, 1]
+    values_rows(norm, R, out)
+    np.testing.assert_allclose(out, [norm.value(r) for r in R], rtol=1e-13)
+    G, Hd = np.zeros((5, 9))[:, 1:5], np.zeros((5, 9))[:, 5:9]  # noqa: N806
+    derivatives_rows(norm, R, G, Hd, np.zeros((5, 4)), np.zeros(5))
+    for i in range(5):
+        g, hd = np.zeros(4), np.zeros(4)
+        norm.derivatives_into(R[i].copy(), g, hd, np.zeros(4))
+        np.testing.assert_allclose(G[i], g, rtol=1e-13)
+        np.testing.assert_allclose(Hd[i], hd, rtol=1e-13)

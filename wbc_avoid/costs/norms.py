@@ -480,3 +480,136 @@ _DERIVS = {
     NormKind.RECTIFY: _d_rectify,
 }
 _RANK_ONE = frozenset((NormKind.L2, NormKind.L22))
+
+
+# ------------------------------------------------------------- many residuals at once
+# The same norms on every row of an (m, n) array (m residuals of one term, e.g. one per knot of a
+# horizon): one numpy call per operation instead of one Python call per residual. Same formulas
+# as the per-vector kernels above (the scalar shortcuts aside), so the same numbers up to rounding.
+def _rows_sq(R: np.ndarray) -> np.ndarray:  # noqa: N803
+    return np.einsum("ij,ij->i", R, R)
+
+
+def values_rows(norm: Norm, R: np.ndarray, out: np.ndarray) -> np.ndarray:  # noqa: N803
+    """Norm value of every row of ``R`` (m x n) into ``out`` (m); returns ``out``."""
+    kind, p, q = norm.kind, norm.p, norm.q
+    if kind is NormKind.QUADRATIC:
+        np.einsum("ij,ij->i", R, R, out=out)
+        out *= 0.5
+    elif kind is NormKind.NULL:
+        if R.shape[1] != 1:
+            raise CostConfigError(f"norm NULL takes a residual of dimension 1, got {R.shape[1]}")
+        out[:] = R[:, 0]
+    elif kind is NormKind.L2:
+        c = _rows_sq(R)
+        np.divide(c, np.sqrt(c + p * p) + p, out=out)
+    elif kind is NormKind.L22:
+        out[:] = _radial_value(np.sqrt(_rows_sq(R)), p, q)
+    elif kind is NormKind.COSH:
+        x = np.divide(R, 2.0 * p)
+        np.clip(x, -_HALF_COSH_MAX, _HALF_COSH_MAX, out=x)
+        np.sinh(x, out=x)
+        np.einsum("ij,ij->i", x, x, out=out)
+        out *= 2.0 * p * p
+    elif kind is NormKind.POWER_LOSS:
+        np.sum(np.abs(R) ** p, axis=1, out=out)
+    elif kind is NormKind.SMOOTH_ABS:
+        rr = R * R
+        np.sum(rr / (np.sqrt(rr + p * p) + p), axis=1, out=out)
+    elif kind is NormKind.SMOOTH_ABS2:
+        np.sum(_radial_value(np.abs(R), p, q), axis=1, out=out)
+    elif kind is NormKind.RECTIFY:
+        if p <= 0.0:
+            np.sum(np.maximum(R, 0.0), axis=1, out=out)
+        else:
+            x = R / p
+            np.sum(np.maximum(x, 0.0) + np.log1p(np.exp(-np.abs(x))), axis=1, out=out)
+            out *= p
+    else:  # pragma: no cover - every NormKind is handled above
+        raise CostConfigError(f"norm {kind!r} has no row kernel")
+    return out
+
+
+def derivatives_rows(norm: Norm, R: np.ndarray, G: np.ndarray, Hd: np.ndarray, U: np.ndarray, beta: np.ndarray) -> None:  # noqa: N803
+    """Gradient and structured Hessian of every row of ``R`` (m x n), as :meth:`Norm.derivatives_into`
+    row by row: ``G``, ``Hd`` (m x n) get the gradients and the Hessians' diagonal parts, ``beta`` (m)
+    the rank-one coefficients (0 for the diagonal norms, whose ``U`` is not written) and ``U`` (m x n)
+    the unit directions ``r / |r|`` of L2 / L22 (zero rows at r = 0)."""
+    kind, p, q = norm.kind, norm.p, norm.q
+    if kind is NormKind.QUADRATIC:
+        G[:] = R
+        Hd.fill(1.0)
+        beta.fill(0.0)
+        return
+    if kind is NormKind.L2:
+        s = np.sqrt(_rows_sq(R) + p * p)[:, None]
+        np.divide(R, s, out=G)
+        Hd[:] = 1.0 / s
+        U[:] = G
+        np.divide(-1.0, s[:, 0], out=beta)
+        return
+    if kind is NormKind.L22:
+        s = np.sqrt(_rows_sq(R))
+        sh = np.maximum(s, SINGULAR_HESSIAN_FLOOR) if q < 2.0 else s
+        th = _root_sum(sh, p, q)
+        ratio = sh / th
+        Hd[:] = (ratio ** (q - 2.0) / th)[:, None]
+        beta[:] = ((q - 2.0) * (p / th) ** q * ratio ** (q - 2.0) - ratio ** (2.0 * q - 2.0)) / th
+        pos = s > 0.0
+        safe = np.where(pos, s, 1.0)
+        np.divide(R, safe[:, None], out=U)
+        U[~pos] = 0.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gs = np.where(pos, (s / _root_sum(safe, p, q)) ** (q - 1.0), 0.0)
+        np.multiply(U, gs[:, None], out=G)
+        return
+    beta.fill(0.0)
+    if kind is NormKind.NULL:
+        G.fill(0.0)
+        G[:, 0] = 1.0
+        Hd.fill(0.0)
+    elif kind is NormKind.COSH:
+        x = np.divide(R, p, out=Hd)  # Hd as scratch
+        np.clip(x, -_COSH_MAX, _COSH_MAX, out=x)
+        np.sinh(x, out=G)
+        G *= p
+        np.cosh(x, out=Hd)
+    elif kind is NormKind.POWER_LOSS:
+        a = np.abs(R)
+        nz = a > 0.0
+        G.fill(0.0)
+        G[nz] = p * a[nz] ** (p - 1.0) * np.sign(R[nz])
+        ah = np.maximum(a, SINGULAR_HESSIAN_FLOOR) if p < 2.0 else a
+        np.multiply(p * (p - 1.0), ah ** (p - 2.0), out=Hd)
+    elif kind is NormKind.SMOOTH_ABS:
+        pp = p * p
+        s = np.sqrt(R * R + pp)
+        np.divide(R, s, out=G)
+        np.divide(pp, s * s * s, out=Hd)
+    elif kind is NormKind.SMOOTH_ABS2:
+        a = np.abs(R)
+        if q < 1.0:
+            with np.errstate(divide="ignore"):
+                gm = (a / _root_sum(a, p, q)) ** (q - 1.0)
+            gm[a == 0.0] = 0.0
+        else:
+            gm = (a / _root_sum(a, p, q)) ** (q - 1.0)
+        np.copysign(gm, R, out=G)
+        if q >= 1.0:
+            G *= a > 0.0
+        ah = np.maximum(a, SINGULAR_HESSIAN_FLOOR) if q < 2.0 else a
+        th = _root_sum(ah, p, q)
+        np.multiply((q - 1.0) * (p / th) ** q, (ah / th) ** (q - 2.0), out=Hd)
+        Hd /= th
+    elif kind is NormKind.RECTIFY:
+        if p <= 0.0:
+            np.greater(R, 0.0, out=G, casting="unsafe")
+            Hd.fill(0.0)
+        else:
+            x = R / p
+            e = np.exp(-np.abs(x))
+            one_e = 1.0 + e
+            np.divide(np.where(x >= 0.0, 1.0, e), one_e, out=G)
+            np.divide(e, one_e * one_e * p, out=Hd)
+    else:  # pragma: no cover
+        raise CostConfigError(f"norm {kind!r} has no row kernel")

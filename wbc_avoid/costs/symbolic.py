@@ -282,6 +282,16 @@ class _FusedData:
         self._buffer.set_res(0, memoryview(self.r))
         self._buffer.set_res(1, memoryview(self.nz))
 
+    def bind(self, r: np.ndarray, Rx: np.ndarray) -> None:  # noqa: N803
+        """Use ``r`` (nr, C-contiguous) and ``Rx`` (nr x ndx) as the group's buffers (contents kept):
+        CasADi then writes the fused residuals straight into ``r`` (a horizon batch's stacked rows)."""
+        if r.shape != self.r.shape or Rx.shape != self.Rx.shape or not r.flags.c_contiguous:
+            raise ValueError(f"fused buffers of shapes {self.r.shape}, {self.Rx.shape} expected, got {r.shape}, {Rx.shape}")
+        r[...] = self.r
+        Rx[...] = self.Rx
+        self.r, self.Rx = r, Rx
+        self._buffer.set_res(0, memoryview(r))
+
 
 class SymbolicResidual(Residual):
     """A residual ``r = expression(phi, params, u)`` over kinematic features.

@@ -511,20 +511,23 @@ class _KnotBatch:
 
     Supported: exact :class:`IntegratedActionModel` knots (no subclass) on the same state with a
     free-flyer + 1-dof joints model, the same number of contacts, :class:`TorqueActuation` or
-    :class:`PDActuation`, costs a :class:`~wbc_avoid.costs.cost_sum.CostSumBatch` accepts, and
+    :class:`PDActuation`, costs a :class:`~wbc_avoid.costs.cost_sum.CostSumBatch` or (any norm,
+    symbolic residuals, terms switched per knot) a :class:`~wbc_avoid.costs.horizon.HorizonCostBatch` accepts, and
     datas bound to the problem's stacked arrays. :meth:`calc_diff` returns False (the caller then
     uses the per-knot path) when the costs' structure changed, or a knot's ``costs`` was replaced;
     :meth:`calc_costs` returns None then.
     """
 
     lxu_zero = True
-    """After a successful :meth:`calc_diff` the Lxu and Lux blocks of ``L`` are zero: the costs a
-    :class:`~wbc_avoid.costs.cost_sum.CostSumBatch` accepts have no residual of both x and u, it never
-    writes those blocks and clears all of ``L`` after another writer (so the problem need not
-    mirror Lxu into Lux)."""
+    """After a successful :meth:`calc_diff` the Lxu and Lux blocks of ``L`` are zero: true with a
+    :class:`~wbc_avoid.costs.cost_sum.CostSumBatch` (its costs have no residual of both x and u, it
+    never writes those blocks and clears all of ``L`` after another writer, so the problem need not
+    mirror Lxu into Lux); an instance takes its cost batch's value (False for a
+    :class:`~wbc_avoid.costs.horizon.HorizonCostBatch`, the general case the MPC's knots use)."""
 
     def __init__(self, models, datas, F, L, cost_batch) -> None:  # noqa: N803
         self.models, self.datas, self.F, self.L, self.cost_batch = models, datas, F, L, cost_batch
+        self.lxu_zero = getattr(cost_batch, "lxu_zero", True)
         self._costs = [m.costs for m in models]  # the cost objects the batch was built on
         self._pin_datas = [d.pin_data for d in datas]
         self._pin_models = [m.state.model for m in models]
@@ -559,6 +562,7 @@ class _KnotBatch:
     @classmethod
     def create(cls, models, datas, F, L) -> _KnotBatch | None:  # noqa: N803
         from ..costs.cost_sum import CostSumBatch
+        from ..costs.horizon import HorizonCostBatch
 
         if len(models) < 2 or any(type(m) is not IntegratedActionModel for m in models):
             return None
@@ -578,7 +582,8 @@ class _KnotBatch:
                 or not np.shares_memory(d.Lxx, L)
             ):
                 return None
-        cost_batch = CostSumBatch.create([m.costs for m in models], [d.costs for d in datas], L)
+        costs, cdatas = [m.costs for m in models], [d.costs for d in datas]
+        cost_batch = CostSumBatch.create(costs, cdatas, L) or HorizonCostBatch.create(costs, cdatas, L)
         if cost_batch is None:
             return None
         return cls(list(models), list(datas), F, L, cost_batch)

@@ -1,0 +1,113 @@
+"""HorizonCostBatch: the MPC's costs over the horizon at once equal the per-knot path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from wbc_avoid import AvoidMPC
+from wbc_avoid.costs import Norm, NormKind
+from wbc_avoid.costs.horizon import HorizonCostBatch
+from wbc_avoid.sim import Observation
+
+
+def _planned(h12, sensors: str) -> AvoidMPC:
+    """An MPC that has planned against an obstacle in range at some knots only."""
+    mpc = AvoidMPC(h12, sensors=sensors, sensing_range=0.25)
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([1.8, 0.1, 1.2]), np.array([-5.0, 0.0, 1.0]))
+    mpc.reset(obs)
+    mpc.act(obs)
+    return mpc
+
+
+def _perturbed(p, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    xs, us = p.xs.copy(), p.us.copy()
+    xs[:, 7:] += rng.normal(scale=0.05, size=xs[:, 7:].shape)
+    us += rng.normal(scale=0.05, size=us.shape)
+    return xs, us
+
+
+def _evaluate(p, xs, us, batched: bool):
+    p.use_batch = batched
+    p._invalidate()
+    cost = p.calc(xs, us)
+    values = [dict(d.costs.values) for d in p.running_datas]
+    p.calc_diff()
+    return cost, p.costs.copy(), values, p.L.copy(), p.F.copy()
+
+
+def _assert_same(a, b):
+    cost_a, costs_a, values_a, L_a, F_a = a  # noqa: N806
+    cost_b, costs_b, values_b, L_b, F_b = b  # noqa: N806
+    assert cost_b == pytest.approx(cost_a, rel=1e-12)
+    np.testing.assert_allclose(costs_b, costs_a, rtol=1e-12, atol=1e-12)
+    for va, vb in zip(values_a, values_b, strict=True):
+        assert va.keys() == vb.keys()
+        for name in va:
+            assert vb[name] == pytest.approx(va[name], rel=1e-11, abs=1e-12), name
+    scale = np.abs(L_a).max()
+    np.testing.assert_allclose(L_b, L_a, rtol=0, atol=1e-13 * scale)
+    np.testing.assert_array_equal(F_b, F_a)
+
+
+@pytest.mark.parametrize("sensors", ["cps", "tof", "cps+tof", "cps_unnormalized"])
+def test_mpc_costs_match_the_per_knot_path(h12, sensors):
+    mpc = _planned(h12, sensors)
+    p = mpc.problem
+    assert isinstance(p._batch.cost_batch, HorizonCostBatch)  # the MPC takes the batched path
+    on = [c.terms[names[0]].active for c, names in zip(mpc._costs, mpc._avoid_names, strict=True)]
+    assert 0 < sum(on) < len(on)  # avoidance on at some knots, off at others
+    xs, us = _perturbed(p)
+    per_knot = _evaluate(p, xs, us, False)
+    batched = _evaluate(p, xs, us, True)
+    assert np.abs(per_knot[3][:, 1:, 1:][:, :54, 54:]).max() > 0  # Lxu is not trivially zero
+    _assert_same(per_knot, batched)
+
+
+def test_edits_between_calls(h12):
+    """Weights, norm parameters and activity edited in place are picked up; a norm that needs a
+    rank-one row it has no room for sends the problem to the per-knot path, with the same numbers."""
+    mpc = _planned(h12, "cps")
+    p = mpc.problem
+    xs, us = _perturbed(p, 1)
+    _evaluate(p, xs, us, True)
+    c5 = mpc._costs[5]
+    c5.set_weight("posture", 3.0)
+    c5["control"].norm.p = 0.7  # in place (shared by the knots)
+    name = mpc._avoid_names[5][0]
+    was = c5[name].active
+    c5.set_active(name, not was)
+    _assert_same(_evaluate(p, xs, us, False), _evaluate(p, xs, us, True))
+    c5.set_active(name, was)  # back on: rows zeroed while off are evaluated again
+    _assert_same(_evaluate(p, xs, us, False), _evaluate(p, xs, us, True))
+    for m in p.running_models:
+        m.costs["effort"].norm = Norm(NormKind.L2, 0.1)  # rank-one: no row was planned for it
+    assert not p._batch.cost_batch.prepare()
+    _assert_same(_evaluate(p, xs, us, False), _evaluate(p, xs, us, True))
+
+
+def test_terms_switched_off_cost_exactly_zero(h12):
+    mpc = _planned(h12, "cps")
+    p = mpc.problem
+    xs, us = _perturbed(p, 2)
+    for c, names in zip(mpc._costs, mpc._avoid_names, strict=True):
+        for name in names:
+            c.set_active(name, False)
+    _evaluate(p, xs, us, True)
+    for d, names in zip(p.running_datas, mpc._avoid_names[: p.T], strict=True):
+        for name in names:
+            assert d.costs.values[name] == 0.0
+            assert d.costs.terms[name].cost == 0.0
+
+
+def test_not_built_for_unfit_costs(h12):
+    """A terminal sum or knots with different terms get no batch (None)."""
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25)
+    p = mpc.problem
+    assert HorizonCostBatch.create([mpc.terminal.costs], [p.terminal_data.costs], p.L) is None
+    costs = [m.costs for m in p.running_models[:2]]
+    cdatas = [d.costs for d in p.running_datas[:2]]
+    assert HorizonCostBatch.create(costs, cdatas, p.L) is not None
+    costs[1].remove("posture")
+    assert HorizonCostBatch.create(costs, [costs[0].create_data(), costs[1].create_data()], p.L) is None

@@ -297,15 +297,15 @@ def test_gradient_at_zero_for_concave_radial_norms() -> None:
 
 
 # ---------------------------------------------------------------- row kernels
-@pytest.mark.parametrize("norm", [n for n, _ in NORMS] + [Norm(K.NULL)], ids=repr)
-@pytest.mark.parametrize("n", [1, 3, 12])
+ROW_CASES = [(norm, n) for norm, _ in NORMS for n in (1, 3, 12)] + [(Norm(K.NULL), 1)]
+
+
+@pytest.mark.parametrize(("norm", "n"), ROW_CASES, ids=[f"{norm!r}-{n}" for norm, n in ROW_CASES])
 def test_row_kernels_match_the_vector_kernels(norm, n):
     """values_rows / derivatives_rows on a stack of residuals equal the per-vector value and
     derivatives_into row by row, including zero rows, tiny and large entries."""
     from wbc_avoid.costs.norms import derivatives_rows, values_rows
 
-    if norm.kind == K.NULL and n != 1:
-        pytest.skip("NULL takes dimension 1")
     rng = np.random.default_rng(7 + n)
     R = rng.normal(scale=0.5, size=(9, n))  # noqa: N806
     R[0] = 0.0

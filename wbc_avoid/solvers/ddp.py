@@ -762,10 +762,22 @@ class SolverBoxFDDP(SolverFDDP):
 
     def _box_step(self, t: int, Q: np.ndarray, Quu_r: np.ndarray, Gt: np.ndarray) -> None:  # noqa: N803
         p, z = self.problem, self._z
-        if dpotrf(Quu_r, lower=0, clean=0)[1] != 0:
+        chol, info = dpotrf(Quu_r, lower=0, clean=0)
+        if info != 0:
             raise _NotPositiveDefinite
         u = p.us[t]
-        x, free, fac = box_qp(Quu_r, Q[z:, 0], p.u_lb[t] - u, p.u_ub[t] - u, Gt[:, 0])
+        lb, ub = p.u_lb[t] - u, p.u_ub[t] - u
+        # The unconstrained minimiser, when it lies in the box, is the box QP's solution (the QP is
+        # strictly convex), with every control free and this factor: no projected-Newton iterations.
+        x = dpotrs(chol, Q[z:, 0], lower=0)[0]
+        x *= -1.0
+        if (x >= lb).all() and (x <= ub).all():
+            Gt[:, 0] = x
+            self._free[t] = 1.0
+            Gt[:, 1:] = dpotrs(chol, Q[z:, 1:z], lower=0)[0]
+            Gt[:, 1:] *= -1.0
+            return
+        x, free, fac = box_qp(Quu_r, Q[z:, 0], lb, ub, Gt[:, 0])
         Gt[:] = 0.0
         Gt[:, 0] = x
         self._free[t] = free

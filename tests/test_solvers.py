@@ -416,6 +416,30 @@ def test_boxfddp_matches_bound_constrained_qp():
     assert clamped.any() and np.all(sol.K[clamped] == 0.0)  # no feedback through a clamped control
 
 
+def test_boxfddp_interior_steps_skip_the_box_qp(monkeypatch):
+    """Where a knot's unconstrained Newton step lies inside its box, the box solver takes it without
+    the projected-Newton QP: with loose bounds it returns the unconstrained optimum and the DDP gains
+    (no control clamped), calling box_qp only while the iterate's steps leave the box."""
+    import wbc_avoid.solvers.ddp as ddp
+
+    p = lq_problem(seed=2, u_bound=100.0)
+    xs_free, us_free, _ = kkt_solution(p)
+    calls = []
+    real = ddp.box_qp
+    monkeypatch.setattr(ddp, "box_qp", lambda *a, **k: calls.append(1) or real(*a, **k))
+    sol = SolverBoxFDDP(p).solve(max_iter=10)
+    assert sol.converged
+    assert not calls  # every step of this LQ problem is interior
+    np.testing.assert_allclose(sol.us, us_free, atol=1e-8)
+    np.testing.assert_allclose(sol.xs, xs_free, atol=1e-8)
+    ref = SolverFDDP(lq_problem(seed=2)).solve(max_iter=10)
+    np.testing.assert_allclose(sol.K, ref.K, rtol=1e-9, atol=1e-10)
+    # a box the free optimum leaves: the QP runs (and gives the BVLS solution, test above)
+    p = lq_problem(seed=2, u_bound=0.4)
+    SolverBoxFDDP(p).solve(max_iter=10)
+    assert calls
+
+
 @pytest.mark.parametrize("criterion", ["decrement", "gradient", "expected"])
 def test_stop_criteria_box_lq(criterion):
     p = lq_problem(seed=2, u_bound=0.4)

@@ -594,3 +594,20 @@ def test_kinematic_needs_follow_a_frame_change(h12, state) -> None:
     assert c.kinematic_needs() == ("position", (h12.frame_id("right_foot"),))
     with pytest.raises(CostConfigError):
         res.frame_id = "no_such_frame"
+
+
+def test_only_changes_count_as_edits() -> None:
+    """Setting a term's weight or activity to its current value is no edit (the batches keep their
+    plan: the MPC sets every knot's avoidance activity at every replan); a change is one."""
+    from wbc_avoid.costs import cost_sum
+
+    term = CostTerm("t", ControlResidual(2, ndx=6), Norm(NormKind.QUADRATIC), 2.0)
+    before = cost_sum._edits[0]
+    term.weight = 2.0
+    term.active = True
+    assert cost_sum._edits[0] == before
+    term.weight = 3.0
+    assert cost_sum._edits[0] == before + 1
+    term.active = False
+    assert cost_sum._edits[0] == before + 2
+    assert term.weight == 3.0 and term.active is False

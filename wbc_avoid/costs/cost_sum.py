@@ -125,8 +125,9 @@ class CostTerm:
             raise CostConfigError(f"cost term {self.name!r}: weight must be a number, got {value!r}") from None
         if not math.isfinite(value) or value < 0.0:
             raise CostConfigError(f"cost term {self.name!r}: weight must be finite and >= 0, got {value}")
-        self._weight = value
-        _edited()
+        if getattr(self, "_weight", None) != value:  # an unchanged value is no edit (batches keep their plan)
+            self._weight = value
+            _edited()
 
     @property
     def active(self) -> bool:
@@ -135,8 +136,10 @@ class CostTerm:
 
     @active.setter
     def active(self, value: bool) -> None:
-        self._active = bool(value)
-        _edited()
+        value = bool(value)
+        if getattr(self, "_active", None) is not value:
+            self._active = value
+            _edited()
 
     def __repr__(self) -> str:
         return f"CostTerm({self.name!r}, {self.residual!r}, {self.norm!r}, weight={self._weight}, active={self._active})"

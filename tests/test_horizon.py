@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 
 from wbc_avoid import AvoidMPC
-from wbc_avoid.costs import Norm, NormKind
+from wbc_avoid.costs import ControlResidual, CostTerm, Norm, NormKind, Residual
 from wbc_avoid.costs.horizon import HorizonCostBatch
+from wbc_avoid.costs.residuals import ResidualData
 from wbc_avoid.sim import Observation
+from wbc_avoid.solvers import ShootingProblem
 
 
 def _planned(h12, sensors: str) -> AvoidMPC:
@@ -111,3 +113,48 @@ def test_not_built_for_unfit_costs(h12):
     assert HorizonCostBatch.create(costs, cdatas, p.L) is not None
     costs[1].remove("posture")
     assert HorizonCostBatch.create(costs, [costs[0].create_data(), costs[1].create_data()], p.L) is None
+
+
+class _PairData(ResidualData):
+    """A residual data type the batch cannot bind (it is copied after each call)."""
+
+
+class _Pair(Residual):
+    """r = (u_0 q_7 + u_1, v_3 - u_2²): a residual of both x and u with its own data type (replacing ``r``)."""
+
+    uses_u = True
+    kinematics = "none"
+
+    def __init__(self, nq: int, ndx: int, nu: int) -> None:
+        super().__init__(2, ndx, nu)
+        self.nq, self.nv = nq, ndx // 2
+
+    def create_data(self):
+        return _PairData(self.nr, self.ndx, self.nu)
+
+    def calc(self, rdata, x, u, pin_data):
+        rdata.r = np.array([u[0] * x[7] + u[1], x[self.nq + 3] - u[2] ** 2])  # a new array every call
+
+    def calc_diff(self, rdata, x, u, pin_data):
+        rdata.Rx[:] = 0.0
+        rdata.Ru[:] = 0.0
+        rdata.Rx[0, 6] = u[0]  # q_7 is the first joint: tangent index 6
+        rdata.Ru[0, 0], rdata.Ru[0, 1] = x[7], 1.0
+        rdata.Rx[1, self.nv + 3] = 1.0
+        rdata.Ru[1, 2] = -2.0 * u[2]
+
+
+def test_rank_one_norms_in_every_block_and_unbound_data(h12):
+    """L2 / L22 rows of x-and-u and u-only terms, and a data type that is copied rather than bound."""
+    mpc = _planned(h12, "cps")
+    st = mpc.running[0].state
+    for m in mpc.running:
+        m.costs.add(CostTerm("pair", _Pair(st.nq, st.ndx, m.nu), Norm(NormKind.L2, 0.3), 4.0))
+        m.costs.add(CostTerm("control_l22", ControlResidual(m.nu, h12.u_home, ndx=st.ndx), Norm(NormKind.L22, 0.1, 4.0), 0.5))
+    p = ShootingProblem(mpc.problem.x0, mpc.running, mpc.terminal)
+    batch = p._batch.cost_batch
+    assert isinstance(batch, HorizonCostBatch)
+    j = batch._names.index("pair")
+    assert all(batch._copy[k][j] for k in range(p.T))
+    xs, us = _perturbed(mpc.problem, 3)
+    _assert_same(_evaluate(p, xs, us, False), _evaluate(p, xs, us, True))

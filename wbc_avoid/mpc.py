@@ -197,7 +197,9 @@ class AvoidMPC:
             nothing and the warm start keeps its dynamic consistency. "clip": the plain bounds;
             the solver clips the warm start into them, which opens gaps wherever the last dodge
             left them (seen up to 1.7 rad/s in joint velocity), and on seed-0 trajectory 1 every
-            line-search trial of several consecutive replans was then rejected.
+            line-search trial of several consecutive replans was then rejected. "none": the joint
+            ranges only (the box then does not depend on the warm start; pair it with
+            ``effort_limit_weight``, a penalty on the PD torque at the planned states).
         obstacle_model: predictor of the obstacle (default ballistic).
         smooth: smooth variants of the avoidance terms.
         effort_weight: weight of an actuator-effort term ``(Kp (u - q_j) - Kd v_j) / tau_max``
@@ -384,8 +386,8 @@ class AvoidMPC:
         self._joint_lb = np.array(self.problem.u_lb[0])
         self._joint_ub = np.array(self.problem.u_ub[0])
         self.bounded = bounded
-        if effort_bounds not in ("contain", "clip"):
-            raise InvalidInputError(f"effort_bounds must be 'contain' or 'clip', got {effort_bounds!r}")
+        if effort_bounds not in ("contain", "clip", "none"):
+            raise InvalidInputError(f"effort_bounds must be 'contain', 'clip' or 'none', got {effort_bounds!r}")
         self.effort_bounds = effort_bounds
         self.stats_ = MPCStats()
         self._plan: tuple[np.ndarray, ...] | None = None
@@ -542,6 +544,10 @@ class AvoidMPC:
         state (intersected with the joint ranges) keeps plans inside what the actuators deliver.
         With ``effort_bounds="contain"`` the box is widened to hold the warm-start controls.
         """
+        if self.effort_bounds == "none":
+            self.problem.u_lb[:] = self._joint_lb
+            self.problem.u_ub[:] = self._joint_ub
+            return
         nq = self.robot.nq
         q = self.problem.xs[:-1, 7:nq]
         v = self.problem.xs[:-1, nq + 6 :]

@@ -320,3 +320,29 @@ def test_effort_bounds_hold_the_warm_start(h12, mode):
         assert sum(outside) > 0  # the dodge leaves the bounds of the next warm start: what 'contain' avoids
     with pytest.raises(InvalidInputError, match="effort_bounds"):
         AvoidMPC(h12, effort_bounds="widen")
+
+
+def test_effort_bounds_none_keeps_the_joint_ranges(h12):
+    """'none': every replan's box is the joint ranges, whatever the warm start (the effort limits are
+    then the effort_limit term's business)."""
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, effort_bounds="none", effort_limit_weight=100.0)
+    boxes = []
+    solve = mpc.solver.solve
+
+    def checked(*args, **kwargs):
+        boxes.append((mpc.problem.u_lb.copy(), mpc.problem.u_ub.copy()))
+        return solve(*args, **kwargs)
+
+    mpc.solver.solve = checked
+    run_episode(h12, mpc, torso_shot(h12, (2.5, 0.0, 1.2)), EpisodeConfig(duration=0.1))
+    assert len(boxes) >= 5
+    lb, ub = np.array(h12.model.lowerPositionLimit[7:]), np.array(h12.model.upperPositionLimit[7:])
+    for lo, hi in boxes:
+        np.testing.assert_array_equal(lo, np.broadcast_to(mpc._joint_lb, lo.shape))
+        np.testing.assert_array_equal(hi, np.broadcast_to(mpc._joint_ub, hi.shape))
+    assert np.all(mpc._joint_lb >= lb - 1e-12) and np.all(mpc._joint_ub <= ub + 1e-12)
+    assert "effort_limit" in mpc.running[0].costs
+    default = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.045)
+    default.reset(Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3)))
+    default._effort_bounds()
+    assert np.any(default.problem.u_ub < default._joint_ub)  # the default box is tighter: the effort limits

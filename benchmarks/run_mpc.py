@@ -7,7 +7,7 @@
 
 Results are appended per episode to OUT/results.csv (an interrupted run resumes);
 OUT/summary.md holds the success table beside the paper's figures, OUT/*.png the
-plots. AvoidMPC runs at ~0.03-0.04x real time per worker (issue 5), so the
+plots. AvoidMPC runs at ~0.1x real time per worker (issue 5), so the
 default run stops after the first 10 trajectories (a few minutes on 2 cores);
 ``--limit 100`` (or ``--full``) evaluates the whole set. ``--controller hold``
 evaluates the PD loop at home (every aimed obstacle hits).
@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         trajectories = trajectories[: args.limit]
     controller = args.controller
     if controller == "mpc" and len(trajectories) < 100:
-        print(f"AvoidMPC on the first {len(trajectories)} trajectories (~0.03x real time per worker, issue 5); --limit 100 for all.")
+        print(f"AvoidMPC on the first {len(trajectories)} trajectories (~0.1x real time per worker, issue 5); --limit 100 for all.")
     # Validate every grid cell's controller before any simulation starts.
     for config in args.config:
         for rng in args.ranges:

@@ -700,6 +700,21 @@ def _fused_kind(res: Residual) -> str | None:
 _F_COM, _F_FRAME = "com", "frame_translation"
 
 
+def _knot_costs(V, W, C, tot, cdatas, names, tdatas) -> list[float]:  # noqa: N803
+    """Weighted costs ``C = W V`` (T knots x terms) and each knot's total in the per-knot order of the sum
+    into ``tot``; every cost data gets its ``cost`` and its per-term values pending (copied on first
+    read, :meth:`CostSumData._resolve`: V, C keep them until the next call). Returns the totals."""
+    np.multiply(W, V, out=C)
+    tot[:] = C[:, 0]
+    for j in range(1, C.shape[1]):
+        tot += C[:, j]
+    tl = tot.tolist()
+    for k, (cd, c, tds) in enumerate(zip(cdatas, tl, tdatas, strict=True)):
+        cd.cost = c
+        cd._pending = (V, C, k, names, tds)
+    return tl
+
+
 class CostSumBatch:
     """Gauss–Newton derivatives of the costs of T knots at once, written into stacked arrays.
 
@@ -875,18 +890,7 @@ class CostSumBatch:
         for j, R in enumerate(self._Rs):  # noqa: N806
             np.einsum("ij,ij->i", R, R, out=V[:, j])
         V *= 0.5
-        np.multiply(W, V, out=C)
-        tot[:] = C[:, 0]
-        for j in range(1, C.shape[1]):  # the per-knot order of the sum
-            tot += C[:, j]
-        tl = tot.tolist()
-        # the per-term values are copied on first read (CostSumData._resolve): V, C keep them
-        # until the next finish_calc, which leaves every knot's pending again
-        names = self._names
-        for k, (cd, c, tds) in enumerate(zip(self.cdatas, tl, self._tdatas, strict=True)):
-            cd.cost = c
-            cd._pending = (V, C, k, names, tds)
-        return tl
+        return _knot_costs(V, W, C, tot, self.cdatas, self._names, self._tdatas)
 
     def calc_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:
         """Every term's residual ``calc`` at every knot (``xs[k]``, ``us[k]``, ``pin_datas[k]``, after the

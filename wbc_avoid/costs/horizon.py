@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cost_sum import CostSum, CostSumData, _bindable, _edits
+from .cost_sum import CostSum, CostSumData, _bindable, _edits, _knot_costs
 from .norms import derivatives_rows, values_rows
 
 __all__ = ["HorizonCostBatch"]
@@ -365,16 +365,7 @@ class HorizonCostBatch:
         for j, norm in enumerate(self._norms):
             values_rows(norm, R[:, self._cols[j]], V[:, j])
         V *= A
-        np.multiply(W, V, out=C)
-        tot[:] = C[:, 0]
-        for j in range(1, C.shape[1]):  # the per-knot order of the sum
-            tot += C[:, j]
-        tl = tot.tolist()
-        names = self._names
-        for k, (cd, c, tds) in enumerate(zip(self.cdatas, tl, self._tdatas, strict=True)):
-            cd.cost = c
-            cd._pending = (V, C, k, names, tds)
-        return tl
+        return _knot_costs(V, W, C, tot, self.cdatas, self._names, self._tdatas)
 
     def mark_dirty(self) -> None:
         """Another writer (the per-knot path) fills the knots' L blocks now: nothing to do, :meth:`finish`

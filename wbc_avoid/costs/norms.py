@@ -426,6 +426,12 @@ def _d_smooth_abs2(r, p, q, g, hd, u):
             th = _root_sum_scalar(ah, p, q)
             hd[i] = (q - 1.0) * (p / th) ** q * (ah / th) ** (q - 2.0) / th
         return 0.0
+    _smooth_abs2_entries(r, p, q, g, hd)
+    return 0.0
+
+
+def _smooth_abs2_entries(r, p: float, q: float, g, hd) -> None:
+    """Gradient and Hessian diagonal of smooth abs 2 entry by entry, for arrays of any shape."""
     a = np.abs(r)
     if q < 1.0:
         with np.errstate(divide="ignore"):
@@ -436,11 +442,10 @@ def _d_smooth_abs2(r, p, q, g, hd, u):
     np.copysign(gm, r, out=g)
     if q >= 1.0:
         g *= a > 0.0  # sign(0) = 0
-    ah = np.maximum(a, SINGULAR_HESSIAN_FLOOR) if floor else a
+    ah = np.maximum(a, SINGULAR_HESSIAN_FLOOR) if q < 2.0 else a
     th = _root_sum(ah, p, q)
     np.multiply((q - 1.0) * (p / th) ** q, (ah / th) ** (q - 2.0), out=hd)
     hd /= th
-    return 0.0
 
 
 def _d_rectify(r, p, q, g, hd, u):
@@ -575,32 +580,14 @@ def derivatives_rows(norm: Norm, R: np.ndarray, G: np.ndarray, Hd: np.ndarray, U
         G *= p
         np.cosh(x, out=Hd)
     elif kind is NormKind.POWER_LOSS:
-        a = np.abs(R)
-        nz = a > 0.0
-        G.fill(0.0)
-        G[nz] = p * a[nz] ** (p - 1.0) * np.sign(R[nz])
-        ah = np.maximum(a, SINGULAR_HESSIAN_FLOOR) if p < 2.0 else a
-        np.multiply(p * (p - 1.0), ah ** (p - 2.0), out=Hd)
+        _d_power(R, p, q, G, Hd, U)  # entry by entry: any shape
     elif kind is NormKind.SMOOTH_ABS:
         pp = p * p
         s = np.sqrt(R * R + pp)
         np.divide(R, s, out=G)
         np.divide(pp, s * s * s, out=Hd)
     elif kind is NormKind.SMOOTH_ABS2:
-        a = np.abs(R)
-        if q < 1.0:
-            with np.errstate(divide="ignore"):
-                gm = (a / _root_sum(a, p, q)) ** (q - 1.0)
-            gm[a == 0.0] = 0.0
-        else:
-            gm = (a / _root_sum(a, p, q)) ** (q - 1.0)
-        np.copysign(gm, R, out=G)
-        if q >= 1.0:
-            G *= a > 0.0
-        ah = np.maximum(a, SINGULAR_HESSIAN_FLOOR) if q < 2.0 else a
-        th = _root_sum(ah, p, q)
-        np.multiply((q - 1.0) * (p / th) ** q, (ah / th) ** (q - 2.0), out=Hd)
-        Hd /= th
+        _smooth_abs2_entries(R, p, q, G, Hd)
     elif kind is NormKind.RECTIFY:
         if p <= 0.0:
             np.greater(R, 0.0, out=G, casting="unsafe")

@@ -90,17 +90,25 @@ def test_edits_between_calls(h12):
 
 
 def test_terms_switched_off_cost_exactly_zero(h12):
+    """Terms switched off at every knot after being evaluated cost exactly 0 and read a value of 0,
+    also the contact wrench cone, whose rectify norm is not 0 at r = 0; the rest is the per-knot sum."""
     mpc = _planned(h12, "cps")
     p = mpc.problem
     xs, us = _perturbed(p, 2)
-    for c, names in zip(mpc._costs, mpc._avoid_names, strict=True):
-        for name in names:
-            c.set_active(name, False)
-    _evaluate(p, xs, us, True)
-    for d, names in zip(p.running_datas, mpc._avoid_names[: p.T], strict=True):
-        for name in names:
+    _evaluate(p, xs, us, True)  # every term evaluated once (its rows hold values)
+    off = ["contact_wrench_cone"]
+    for m, names in zip(p.running_models, mpc._avoid_names, strict=False):
+        for name in [*names, *off]:
+            m.costs.set_active(name, False)
+    batched = _evaluate(p, xs, us, True)
+    for d, names in zip(p.running_datas, mpc._avoid_names, strict=False):
+        for name in [*names, *off]:
             assert d.costs.values[name] == 0.0
             assert d.costs.terms[name].cost == 0.0
+            assert d.costs.terms[name].value == 0.0
+    per_knot = _evaluate(p, xs, us, False)
+    assert batched[0] == pytest.approx(per_knot[0], rel=1e-12)
+    np.testing.assert_allclose(batched[3], per_knot[3], rtol=0, atol=1e-13 * np.abs(per_knot[3]).max())
 
 
 def test_not_built_for_unfit_costs(h12):

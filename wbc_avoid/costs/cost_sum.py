@@ -700,6 +700,19 @@ def _fused_kind(res: Residual) -> str | None:
 _F_COM, _F_FRAME = "com", "frame_translation"
 
 
+def _terms_as_planned(c: CostSum, cdata: CostSumData, residuals: tuple, tdatas: tuple) -> list[CostTerm] | None:
+    """A knot's terms when the sum still holds exactly the planned residuals and term datas, in
+    order (a batch's structure check), else None."""
+    terms = list(c._terms.values())
+    if len(terms) != len(residuals):
+        return None
+    held = cdata.terms
+    for t, res, td in zip(terms, residuals, tdatas, strict=True):
+        if t._residual is not res or held.get(t._name) is not td:
+            return None
+    return terms
+
+
 def _knot_costs(V, W, C, tot, cdatas, names, tdatas) -> list[float]:  # noqa: N803
     """Weighted costs ``C = W V`` (T knots x terms) and each knot's total in the per-knot order of the sum
     into ``tot``; every cost data gets its ``cost`` and its per-term values pending (copied on first
@@ -862,20 +875,15 @@ class CostSumBatch:
         return ok
 
     def _check(self) -> bool:
-        W, names = self.W, self._names  # noqa: N806
-        nt = len(names)
+        W = self.W  # noqa: N806
         norms = {}
         for k, c in enumerate(self.costs):
-            terms = c._terms
-            if len(terms) != nt:
+            terms = _terms_as_planned(c, self.cdatas[k], self._residuals[k], self._tdatas[k])
+            if terms is None:
                 return False
-            res_k, tdatas = self._residuals[k], self.cdatas[k].terms
-            for j, t in enumerate(terms.values()):
+            for j, t in enumerate(terms):
                 norm = t._norm
-                if t._residual is not res_k[j] or not t._active or norm.kind is not _QUADRATIC:
-                    return False
-                td = tdatas.get(t._name)
-                if td is None or td.residual is not t._residual or td is not self._tdatas[k][j]:
+                if not t._active or norm.kind is not _QUADRATIC:
                     return False
                 W[k, j] = t._weight
                 norms[id(norm)] = norm

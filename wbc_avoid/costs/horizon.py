@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cost_sum import CostSum, CostSumData, _bindable, _edits, _knot_costs
+from .cost_sum import CostSum, CostSumData, _bindable, _edits, _knot_costs, _terms_as_planned
 from .norms import derivatives_rows, values_rows
 
 __all__ = ["HorizonCostBatch"]
@@ -90,40 +90,33 @@ class HorizonCostBatch:
         # ---- column layout of R: fused group blocks (every member row, fused order), then the
         # other terms by block x | xu | u; the rows of XR / UR follow it, rank-one rows after
         # each block's term rows.
-        groups: list[int] = []  # term index of the first member of each fused group (knot 0)
-        for j in range(nt):
-            if fused_of[j] is not None and fused_of[j][0] not in [fused_of[g][0] for g in groups]:
-                groups.append(j)
+        # terms of each fused group (knot 0's pattern, equal at every knot), by first appearance;
+        # fused members use x only (a fusable residual does not use u)
+        members: dict[int, list[int]] = {}
+        for j, f in enumerate(fused_of):
+            if f is not None:
+                members.setdefault(f[0], []).append(j)
+        self._group_terms = list(members.values())
         cols = [slice(0, 0)] * nt
         group_cols = []
         c = 0
-        for g in groups:
-            fused = self._residuals[0][g]._fused()
-            group_cols.append(slice(c, c + fused.nr))
-            for j in range(nt):
-                if fused_of[j] is not None and fused_of[j][0] == fused_of[g][0]:
-                    rows = self._residuals[0][j]._fused_rows
-                    cols[j] = slice(c + rows.start, c + rows.stop)
-            c += fused.nr
-        n_fused_cols = c
-        order = {_X: [], _XU: [], _U: []}
-        for j in range(nt):
-            if fused_of[j] is None:
-                order[blocks[j]].append(j)
+        for terms_g in self._group_terms:
+            nr = fused_of[terms_g[0]][3]
+            group_cols.append(slice(c, c + nr))
+            for j in terms_g:
+                cols[j] = slice(c + fused_of[j][1], c + fused_of[j][2])
+            c += nr
+        rows_in = {_X: c, _XU: 0, _U: 0}  # residual rows per block (a fused block counts whole)
         for b in (_X, _XU, _U):
-            for j in order[b]:
-                cols[j] = slice(c, c + sizes[j])
-                c += sizes[j]
+            for j in range(nt):
+                if fused_of[j] is None and blocks[j] == b:
+                    cols[j] = slice(c, c + sizes[j])
+                    c += sizes[j]
+                    rows_in[b] += sizes[j]
         ncols = c
-        x_terms = [j for j in range(nt) if blocks[j] == _X]
-        xu_terms = [j for j in range(nt) if blocks[j] == _XU]
-        u_terms = [j for j in range(nt) if blocks[j] == _U]
-        n_x = n_fused_cols + sum(sizes[j] for j in order[_X])
-        n_xr = sum(self._rank[j] for j in x_terms)
-        n_xu = sum(sizes[j] for j in xu_terms)
-        n_xur = sum(self._rank[j] for j in xu_terms)
-        n_u = sum(sizes[j] for j in u_terms)
-        n_ur = sum(self._rank[j] for j in u_terms)
+        rank_in = {b: sum(self._rank[j] for j in range(nt) if blocks[j] == b) for b in (_X, _XU, _U)}
+        n_x, n_xu, n_u = rows_in[_X], rows_in[_XU], rows_in[_U]
+        n_xr, n_xur, n_ur = rank_in[_X], rank_in[_XU], rank_in[_U]
         # row space: [x rows][x rank rows][xu rows][xu rank rows][u rows][u rank rows]
         shift = {_X: 0, _XU: n_xr, _U: n_xr + n_xur}
         self._rows = [slice(cols[j].start + shift[blocks[j]], cols[j].stop + shift[blocks[j]]) for j in range(nt)]
@@ -145,7 +138,6 @@ class HorizonCostBatch:
                 self._row_term[rank_pos[j]] = j
         self._cols = cols
         self._group_cols = group_cols
-        self._group_terms = [[j for j in range(nt) if fused_of[j] is not None and fused_of[j][0] == fused_of[g][0]] for g in groups]
         self._grouped = frozenset(j for g in self._group_terms for j in g)  # terms evaluated with their group
         self._blocks = blocks
 
@@ -251,27 +243,24 @@ class HorizonCostBatch:
         return self._ok
 
     def _check(self) -> bool:
-        W, A, names = self.W, self._A, self._names  # noqa: N806
-        nt = len(names)
+        W, A = self.W, self._A  # noqa: N806
+        nt = len(self._names)
         distinct = {}
         for k, c in enumerate(self.costs):
-            terms = c._terms
-            if len(terms) != nt:
+            terms = _terms_as_planned(c, self.cdatas[k], self._residuals[k], self._tdatas[k])
+            if terms is None:
                 return False
-            res_k, tdatas = self._residuals[k], self.cdatas[k].terms
-            for j, t in enumerate(terms.values()):
+            for j, t in enumerate(terms):
                 norm = t._norm
                 if k == 0:
                     if norm.rank_one != self._rank[j]:
                         return False  # a rank-one norm needs its row
                     self._norms[j] = norm
                     self._norm_params[j] = (norm.kind, norm.p, norm.q)
-                if t._residual is not res_k[j] or (norm.kind, norm.p, norm.q) != self._norm_params[j]:
+                if (norm.kind, norm.p, norm.q) != self._norm_params[j]:
                     return False
                 distinct[id(norm)] = (norm, j)
-                if tdatas.get(t._name) is not self._tdatas[k][j] or t._name != names[j]:
-                    return False
-                if (self._copy[k][j] is False) and self._rdatas[k][j].r.base is None:
+                if not self._copy[k][j] and self._rdatas[k][j].r.base is None:
                     return False  # a residual replaced its r buffer
                 active = t._active
                 W[k, j] = t._weight if active else 0.0

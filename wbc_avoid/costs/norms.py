@@ -373,13 +373,17 @@ def _d_cosh(r, p, q, g, hd, u):
             g[i] = p * math.sinh(x)
             hd[i] = math.cosh(x)
         return 0.0
+    _cosh_entries(r, p, g, hd)
+    return 0.0
+
+
+def _cosh_entries(r, p: float, g, hd) -> None:
+    """Gradient and Hessian diagonal of cosh entry by entry, for arrays of any shape."""
     x = np.divide(r, p, out=hd)  # hd as scratch
-    np.minimum(x, _COSH_MAX, out=x)
-    np.maximum(x, -_COSH_MAX, out=x)
+    np.clip(x, -_COSH_MAX, _COSH_MAX, out=x)
     np.sinh(x, out=g)
     g *= p
     np.cosh(x, out=hd)
-    return 0.0
 
 
 def _d_power(r, p, q, g, hd, u):
@@ -400,14 +404,20 @@ def _d_smooth_abs(r, p, q, g, hd, u):
             g[i] = ri / s
             hd[i] = pp / (s * s * s)
         return 0.0
-    s = np.multiply(r, r, out=hd)
+    _smooth_abs_entries(r, p, g, hd)
+    return 0.0
+
+
+def _smooth_abs_entries(r, p: float, g, hd) -> None:
+    """Gradient and Hessian diagonal of smooth abs entry by entry, for arrays of any shape."""
+    pp = p * p
+    s = np.multiply(r, r, out=hd)  # hd as scratch
     s += pp
     np.sqrt(s, out=s)
     np.divide(r, s, out=g)
     s3 = s * s
     s3 *= s
     np.divide(pp, s3, out=hd)
-    return 0.0
 
 
 def _d_smooth_abs2(r, p, q, g, hd, u):
@@ -574,29 +584,14 @@ def derivatives_rows(norm: Norm, R: np.ndarray, G: np.ndarray, Hd: np.ndarray, U
         G[:, 0] = 1.0
         Hd.fill(0.0)
     elif kind is NormKind.COSH:
-        x = np.divide(R, p, out=Hd)  # Hd as scratch
-        np.clip(x, -_COSH_MAX, _COSH_MAX, out=x)
-        np.sinh(x, out=G)
-        G *= p
-        np.cosh(x, out=Hd)
+        _cosh_entries(R, p, G, Hd)
     elif kind is NormKind.POWER_LOSS:
-        _d_power(R, p, q, G, Hd, U)  # entry by entry: any shape
+        _d_power(R, p, q, G, Hd, U)  # entry by entry: any shape, as rectify's
     elif kind is NormKind.SMOOTH_ABS:
-        pp = p * p
-        s = np.sqrt(R * R + pp)
-        np.divide(R, s, out=G)
-        np.divide(pp, s * s * s, out=Hd)
+        _smooth_abs_entries(R, p, G, Hd)
     elif kind is NormKind.SMOOTH_ABS2:
         _smooth_abs2_entries(R, p, q, G, Hd)
     elif kind is NormKind.RECTIFY:
-        if p <= 0.0:
-            np.greater(R, 0.0, out=G, casting="unsafe")
-            Hd.fill(0.0)
-        else:
-            x = R / p
-            e = np.exp(-np.abs(x))
-            one_e = 1.0 + e
-            np.divide(np.where(x >= 0.0, 1.0, e), one_e, out=G)
-            np.divide(e, one_e * one_e * p, out=Hd)
+        _d_rectify(R, p, q, G, Hd, U)  # entry by entry: any shape
     else:  # pragma: no cover
         raise CostConfigError(f"norm {kind!r} has no row kernel")

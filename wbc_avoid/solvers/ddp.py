@@ -335,24 +335,30 @@ class SolverFDDP:
             Q += L[t]
             Quu = Q[z:, z:]  # noqa: N806
             Gt = KK[t]  # noqa: N806
-            if box and self._bounded[t]:
-                np.add(Quu, muI, out=Quu_r)
+            bounded = box and self._bounded[t]
+            if bounded:
+                x0 = Gt[:, 0].copy()  # the box QP's warm start: this knot's last step
+                H = np.add(Quu, muI, out=Quu_r)  # noqa: N806
+            else:
+                H = Quu if reg == 0.0 else np.add(Quu, muI, out=Quu_r)  # noqa: N806
+            # The unconstrained step. Quu_r = UᵀU; W = U⁻ᵀ [Qu | Qux], G = -U⁻¹ W (two small GEMMs
+            # beat a multi-rhs dpotrs here). dpotrf factors a copy: without regularisation Quu itself.
+            c, info = dpotrf(H, lower=0, clean=1)
+            if info != 0:
+                return self._not_pd(t, Q)
+            Ui, info = dtrtri(c, lower=0)  # noqa: N806
+            if info != 0:
+                return self._not_pd(t, Q)
+            np.matmul(Ui.T, Q[z:, :z], out=W)
+            np.negative(Ui, out=Ui)
+            np.matmul(Ui, W, out=Gt)
+            if bounded:
+                # Inside the box it is also the box QP's solution (a strictly convex QP): every
+                # control free, the DDP gains. Outside, the QP by projected Newton.
                 try:
-                    self._box_step(t, Q, Quu_r, Gt)
+                    self._box_step(t, Q, Quu_r, Gt, x0)
                 except _NotPositiveDefinite:
                     return self._not_pd(t, Q)
-            else:
-                # Quu_r = UᵀU; W = U⁻ᵀ [Qu | Qux], G = -U⁻¹ W (two small GEMMs beat a multi-rhs dpotrs here).
-                # dpotrf factors a copy: without regularisation Quu itself.
-                c, info = dpotrf(Quu if reg == 0.0 else np.add(Quu, muI, out=Quu_r), lower=0, clean=1)
-                if info != 0:
-                    return self._not_pd(t, Q)
-                Ui, info = dtrtri(c, lower=0)  # noqa: N806
-                if info != 0:
-                    return self._not_pd(t, Q)
-                np.matmul(Ui.T, Q[z:, :z], out=W)
-                np.negative(Ui, out=Ui)
-                np.matmul(Ui, W, out=Gt)
             Qu[t] = Q[z:, 0]
             # V = sym(Qzz + Gᵀ Quu G + 2 Qzu G) = Qzz + Qzu G + Gᵀ Quz + Gᵀ Quu G (symmetrised):
             # Y = (Quu G)ᵀ + 2 Qzu, then one product Y G.
@@ -373,7 +379,7 @@ class SolverFDDP:
             raise SolverError(f"non-finite Q-function at knot {t} in the backward pass (NaN/Inf in the model derivatives)")
         return t
 
-    def _box_step(self, t: int, Q: np.ndarray, Quu_r: np.ndarray, Gt: np.ndarray) -> None:  # noqa: N803
+    def _box_step(self, t: int, Q: np.ndarray, Quu_r: np.ndarray, Gt: np.ndarray, x0: np.ndarray) -> None:  # noqa: N803
         raise NotImplementedError  # pragma: no cover (SolverBoxFDDP)
 
     def stopping_criterion(self, expected: tuple[float, float] | None = None) -> float:
@@ -760,24 +766,17 @@ class SolverBoxFDDP(SolverFDDP):
         np.clip(p.us, p.u_lb, p.u_ub, out=p.us)
         p._invalidate()
 
-    def _box_step(self, t: int, Q: np.ndarray, Quu_r: np.ndarray, Gt: np.ndarray) -> None:  # noqa: N803
+    def _box_step(self, t: int, Q: np.ndarray, Quu_r: np.ndarray, Gt: np.ndarray, x0: np.ndarray) -> None:  # noqa: N803
+        """Knot t's step and gains ``Gt`` within its control box, given the unconstrained ones in ``Gt``
+        (``x0``: the box QP's warm start)."""
         p, z = self.problem, self._z
-        chol, info = dpotrf(Quu_r, lower=0, clean=0)
-        if info != 0:
-            raise _NotPositiveDefinite
         u = p.us[t]
         lb, ub = p.u_lb[t] - u, p.u_ub[t] - u
-        # The unconstrained minimiser, when it lies in the box, is the box QP's solution (the QP is
-        # strictly convex), with every control free and this factor: no projected-Newton iterations.
-        x = dpotrs(chol, Q[z:, 0], lower=0)[0]
-        x *= -1.0
+        x = Gt[:, 0]
         if (x >= lb).all() and (x <= ub).all():
-            Gt[:, 0] = x
             self._free[t] = 1.0
-            Gt[:, 1:] = dpotrs(chol, Q[z:, 1:z], lower=0)[0]
-            Gt[:, 1:] *= -1.0
             return
-        x, free, fac = box_qp(Quu_r, Q[z:, 0], lb, ub, Gt[:, 0])
+        x, free, fac = box_qp(Quu_r, Q[z:, 0], lb, ub, x0)
         Gt[:] = 0.0
         Gt[:, 0] = x
         self._free[t] = free

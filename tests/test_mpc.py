@@ -346,3 +346,27 @@ def test_effort_bounds_none_keeps_the_joint_ranges(h12):
     default.reset(Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3)))
     default._effort_bounds()
     assert np.any(default.problem.u_ub < default._joint_ub)  # the default box is tighter: the effort limits
+
+
+def test_clearance_oracle_term(h12):
+    """The optional clearance term sits with the avoidance terms, sees the predicted obstacle of its own
+    knot, and costs where the predicted sphere comes within the margin of the body (not before)."""
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, clearance_weight=10.0, clearance_margin=0.05)
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([0.8, 0.0, 1.2]), np.array([-5.0, 0.0, 0.0]))
+    mpc.reset(obs)
+    mpc.act(obs)
+    predicted = mpc.obstacle_model.predict(obs, mpc.knot_times)
+    for terms, p_obs in zip(mpc.avoidance, predicted, strict=True):
+        (term,) = [t for t in terms if t.name == "clearance"]
+        np.testing.assert_array_equal(term.residual.obstacle, p_obs)
+    assert all("clearance" in names for names in mpc._avoid_names)
+    p = mpc.problem
+    p.calc()
+    values = np.array([d.costs.values["clearance"] for d in p.running_datas])
+    assert values[0] < 1e-6  # the sphere starts ~0.5 m clear of the torso
+    assert values.max() > 0.1  # and passes through it within the horizon
+    default = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.045)
+    assert "clearance" not in default.running[0].costs
+    for bad in ({"clearance_weight": -1.0}, {"clearance_margin": float("nan")}):
+        with pytest.raises(InvalidInputError, match=next(iter(bad))):
+            AvoidMPC(h12, horizon=0.045, **bad)

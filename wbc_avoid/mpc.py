@@ -34,6 +34,7 @@ from .costs import CostSum, CostTerm, Norm, NormKind
 from .costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle
 from .costs.contact_costs import contact_terms
 from .costs.features import JointPositions, JointVelocities
+from .costs.safety import ClearanceResidual
 from .costs.standing import standing_terms
 from .costs.symbolic import SymbolicResidual
 from .dynamics import IntegratedActionModel
@@ -257,6 +258,12 @@ class AvoidMPC:
             predicted penetration, "floor" the task code's constant (no gradient there).
         weight_overrides: cost term name -> weight (before the dt scaling of running knots), for
             any term of the knots (standing, avoidance, effort, contact, ...); unknown names raise.
+        clearance_weight: weight of a ``clearance`` term, ``clearance_margin - clearance`` [m] of
+            every collision shape of the robot against the predicted obstacle sphere (coal; rectify
+            norm), at the knots where the avoidance terms are on. Not in the paper, and not a skin
+            reading: it sees the obstacle's true geometry against the whole body, so it is an
+            oracle for diagnosis (how well the solver dodges when the cost sees every collision),
+            not a sensor configuration. 0 (default) leaves it out.
         pd_theta: where along a knot its implicit PD is evaluated, in [1/2, 1]
             (:class:`~wbc_avoid.dynamics.IntegratedActionModel`): 1 the end of the knot
             (backward Euler, under-predicts the servo response of light joints by 20-30 % at
@@ -298,6 +305,8 @@ class AvoidMPC:
         cps_inside: str = "linear",
         effort_bounds: str = "contain",
         pd_theta: float = 1.0,
+        clearance_weight: float = 0.0,
+        clearance_margin: float = 0.05,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -356,6 +365,11 @@ class AvoidMPC:
             raise InvalidInputError(f"effort_limit_margin must be in [0, 1), got {effort_limit_margin}")
         self.effort_limit_weight, self.effort_limit_margin = float(effort_limit_weight), float(effort_limit_margin)
         self.pd_theta = float(pd_theta)  # checked by the knots built below
+        if not (np.isfinite(clearance_weight) and clearance_weight >= 0):
+            raise InvalidInputError(f"clearance_weight must be >= 0, got {clearance_weight}")
+        if not (np.isfinite(clearance_margin) and clearance_margin >= 0):
+            raise InvalidInputError(f"clearance_margin must be a distance >= 0 in m, got {clearance_margin}")
+        self.clearance_weight, self.clearance_margin = float(clearance_weight), float(clearance_margin)
         self.weight_overrides = {}
         for name, value in dict(weight_overrides or {}).items():
             if isinstance(value, bool) or not (isinstance(value, numbers.Real) and np.isfinite(value) and value >= 0):
@@ -421,6 +435,9 @@ class AvoidMPC:
             for term in contact_terms(self.robot, ndx, nu, weight=self.contact_weight, p=self.contact_smoothing):
                 costs.add(term)
         avoid = avoidance_terms(self.robot, self.config, ndx, nu, obstacle_radius=self.config_radius)
+        if self.clearance_weight > 0:
+            residual = ClearanceResidual(self.robot, nu, d_safe=self.clearance_margin, obstacle_radius=self.config_radius)
+            avoid.append(CostTerm("clearance", residual, Norm(NormKind.RECTIFY, p=0.01), self.clearance_weight))
         for term in avoid:
             costs.add(term)
         for name, value in self.weight_overrides.items():
@@ -507,6 +524,9 @@ class AvoidMPC:
         obstacle = self.obstacle_model.predict(observation, self.knot_times)
         for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
             set_obstacle(terms, p_obs)
+            for term in terms:
+                if isinstance(term.residual, ClearanceResidual):
+                    term.residual.set_obstacle(p_obs)
         self._select_avoidance(obstacle)
         start = time.perf_counter()
         iterations = self.max_iter if self._plan is not None else max(self.max_iter, self.warmup_iter)

@@ -342,10 +342,26 @@ def test_effort_bounds_none_keeps_the_joint_ranges(h12):
         np.testing.assert_array_equal(hi, np.broadcast_to(mpc._joint_ub, hi.shape))
     assert np.all(mpc._joint_lb >= lb - 1e-12) and np.all(mpc._joint_ub <= ub + 1e-12)
     assert "effort_limit" in mpc.running[0].costs
-    default = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.045)
-    default.reset(Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3)))
-    default._effort_bounds()
-    assert np.any(default.problem.u_ub < default._joint_ub)  # the default box is tighter: the effort limits
+    boxed = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.045, effort_bounds="contain")
+    boxed.reset(Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3)))
+    boxed._effort_bounds()
+    assert np.any(boxed.problem.u_ub < boxed._joint_ub)  # the effort box is tighter: the effort limits
+
+
+@pytest.mark.parametrize("sensors", ["cps", "tof", "cps+tof", "cps_unnormalized"])
+def test_effort_bounds_default_per_sensor_set(h12, sensors):
+    """The default box: joint ranges plus the effort-limit penalty for the normalised sets, the
+    warm-start effort box without the penalty for the unnormalized form; explicit values win."""
+    mpc = AvoidMPC(h12, sensors=sensors, horizon=0.045)
+    unnormalized = sensors == "cps_unnormalized"
+    assert mpc.effort_bounds == ("contain" if unnormalized else "none")
+    assert ("effort_limit" in mpc.running[0].costs) is not unnormalized
+    if not unnormalized:
+        assert mpc.running[0].costs.terms["effort_limit"].weight == 100.0
+    off = AvoidMPC(h12, sensors=sensors, horizon=0.045, effort_bounds="none", effort_limit_weight=0.0)
+    assert off.effort_bounds == "none" and "effort_limit" not in off.running[0].costs
+    boxed = AvoidMPC(h12, sensors=sensors, horizon=0.045, effort_bounds="contain")
+    assert boxed.effort_bounds == "contain" and "effort_limit" not in boxed.running[0].costs
 
 
 def test_clearance_oracle_term(h12):

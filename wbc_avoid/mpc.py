@@ -31,7 +31,7 @@ import numpy as np
 import pinocchio as pin
 
 from .costs import CostSum, CostTerm, Norm, NormKind
-from .costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle
+from .costs.avoidance import SENSOR_SETS, AvoidanceConfig, avoidance_terms, set_obstacle
 from .costs.contact_costs import contact_terms
 from .costs.features import JointPositions, JointVelocities
 from .costs.safety import ClearanceResidual
@@ -86,7 +86,10 @@ class MPCStats:
         }
 
 
-SENSOR_SETS = ("cps", "tof", "cps+tof", "cps_unnormalized")
+EFFORT_BOUNDS = {"cps": "none", "tof": "none", "cps+tof": "none", "cps_unnormalized": "contain"}
+"""Default ``effort_bounds`` per sensor set (measured on both trajectory sets: issue-5 notes)."""
+EFFORT_LIMIT_WEIGHT = 100.0
+"""Default ``effort_limit_weight`` where the effort box is off (``effort_bounds="none"``)."""
 
 
 def knot_durations(horizon: float, dt: float, n_knots: int | None = None) -> np.ndarray:
@@ -193,14 +196,20 @@ class AvoidMPC:
         weights: "paper" (Table V) or "code" (the reference task file).
         bounded: keep the position targets inside the joint ranges and the effort bounds (box-FDDP;
             see :meth:`_effort_bounds`).
-        effort_bounds: how a replan's effort bounds treat the warm start. "contain" (default):
-            widened where needed to hold the shifted plan's controls, so the box-FDDP clips
-            nothing and the warm start keeps its dynamic consistency. "clip": the plain bounds;
-            the solver clips the warm start into them, which opens gaps wherever the last dodge
-            left them (seen up to 1.7 rad/s in joint velocity), and on seed-0 trajectory 1 every
-            line-search trial of several consecutive replans was then rejected. "none": the joint
-            ranges only (the box then does not depend on the warm start; pair it with
-            ``effort_limit_weight``, a penalty on the PD torque at the planned states).
+        effort_bounds: the effort part of the box. None (default): :data:`EFFORT_BOUNDS`, "none"
+            for the normalised sensor sets and "contain" for ``cps_unnormalized``. "none": the
+            joint ranges only, with the torque limits left to the ``effort_limit`` term. A box
+            bounded at each replan's warm-start states keeps a replan's targets within tau_max / Kp
+            of the last plan's (0.2 rad at the hips), so CPS plans that predicted a collision kept
+            predicting it; without it CPS 0.15 m dodged 61 % / 54 % against 54 % / 50 % on the two
+            trajectory sets, ToF 0.25 m 21 % / 17 % against 25 % / 11 %, while the unnormalized
+            form got worse (1 / 42 against 7 / 42 on seed 1). "contain": the effort box
+            q + (Kd v ± tau_max) / Kp at the warm start's states, widened where needed to hold the
+            shifted plan's controls, so the box-FDDP clips nothing and the warm start keeps its
+            dynamic consistency. "clip": the plain effort box; the solver clips the warm start into
+            it, which opens gaps wherever the last dodge left them (seen up to 1.7 rad/s in joint
+            velocity), and on seed-0 trajectory 1 every line-search trial of several consecutive
+            replans was then rejected.
         obstacle_model: predictor of the obstacle (default ballistic).
         smooth: smooth variants of the avoidance terms.
         effort_weight: weight of an actuator-effort term ``(Kp (u - q_j) - Kd v_j) / tau_max``
@@ -246,9 +255,10 @@ class AvoidMPC:
             opt-in.
         effort_limit_weight: weight of an ``effort_limit`` term, ``±tau / tau_max - (1 -
             effort_limit_margin)`` per joint with the rectify norm (MuJoCo clips the PD torque at
-            the limit, the knot model does not). Not in the paper; 0 (default) leaves it out. At
-            1000 it did as the capture-point term (4 / 11 / 2 in the first 17 seed-0 trajectories
-            vs 5 / 7 / 5).
+            the limit, the knot model does not). Not in the paper. None (default):
+            :data:`EFFORT_LIMIT_WEIGHT` where ``effort_bounds`` resolves to "none", else 0 (left
+            out). With the effort box on, 1000 did as the capture-point term (4 / 11 / 2 in the first
+            17 seed-0 trajectories vs 5 / 7 / 5).
         tof_inside: what a ToF sensor inside the predicted obstacle reads
             (:class:`~wbc_avoid.costs.avoidance.AvoidanceConfig`): "signed" (default) its signed
             surface distance, "none" no hit (the task code: a predicted collision then costs
@@ -298,12 +308,12 @@ class AvoidMPC:
         capture_weight: float = 0.0,
         capture_margin: float = 0.03,
         capture_after: float = 0.0,
-        effort_limit_weight: float = 0.0,
+        effort_limit_weight: float | None = None,
         effort_limit_margin: float = 0.1,
         weight_overrides: dict[str, float] | None = None,
         tof_inside: str = "signed",
         cps_inside: str = "linear",
-        effort_bounds: str = "contain",
+        effort_bounds: str | None = None,
         pd_theta: float = 1.0,
         clearance_weight: float = 0.0,
         clearance_margin: float = 0.05,
@@ -317,6 +327,10 @@ class AvoidMPC:
                 raise InvalidInputError(f"{name} must be positive, got {value}")
         if max_iter < 1:
             raise InvalidInputError(f"max_iter must be >= 1, got {max_iter}")
+        if effort_bounds is None:
+            effort_bounds = EFFORT_BOUNDS[sensors]
+        if effort_limit_weight is None:
+            effort_limit_weight = EFFORT_LIMIT_WEIGHT if effort_bounds == "none" else 0.0
         self.robot = robot
         self.sensors, self.sensing_range = sensors, float(sensing_range)
         self.dt, self.horizon = float(dt), float(horizon)

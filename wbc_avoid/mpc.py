@@ -538,9 +538,6 @@ class AvoidMPC:
         obstacle = self.obstacle_model.predict(observation, self.knot_times)
         for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
             set_obstacle(terms, p_obs)
-            for term in terms:
-                if isinstance(term.residual, ClearanceResidual):
-                    term.residual.set_obstacle(p_obs)
         self._select_avoidance(obstacle)
         start = time.perf_counter()
         iterations = self.max_iter if self._plan is not None else max(self.max_iter, self.warmup_iter)

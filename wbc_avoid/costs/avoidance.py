@@ -89,6 +89,7 @@ from . import CostConfigError
 from .cost_sum import CostTerm
 from .features import CenterOfMass, Feature, FeatureGroup
 from .norms import Norm, NormKind
+from .safety import ClearanceResidual
 from .skin_features import (
     FAR_AWAY,
     CPSDistances,
@@ -272,11 +273,15 @@ class ObstacleResidual(SymbolicResidual):
         np.matmul(rdata._Jt[idx].T, rdata._Phi[idx, :nv], out=rdata.Rx[:, :nv])
 
 
+_OBSTACLE_RESIDUALS = (ObstacleResidual, ClearanceResidual)
+
+
 def set_obstacle(terms: Iterable[CostTerm], p_obs: np.ndarray) -> None:
-    """Set the predicted obstacle centre [m] on every avoidance term of a knot (others are skipped)."""
+    """Set the predicted obstacle centre [m] on every term of a knot that reads it (the avoidance
+    terms and the clearance oracle, :class:`~wbc_avoid.costs.safety.ClearanceResidual`); others are skipped."""
     for term in terms:
         res = term.residual
-        if isinstance(res, ObstacleResidual):
+        if isinstance(res, _OBSTACLE_RESIDUALS):
             res.set_obstacle(p_obs)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
 import numpy as np
@@ -9,9 +10,9 @@ import pytest
 from conftest import load_benchmark
 
 from wbc_avoid import InvalidInputError
-from wbc_avoid.evaluation import action_magnitude, load_results, make_controller, parse_options, run_grid
+from wbc_avoid.evaluation import FIELDS, LEGACY_FIELDS, action_magnitude, load_results, make_controller, parse_options, run_grid
 from wbc_avoid.launcher import sample_trajectories
-from wbc_avoid.report import summary_markdown, write_figures
+from wbc_avoid.report import hit_shapes, summary_markdown, write_figures
 from wbc_avoid.sim import EpisodeConfig
 
 SHORT = EpisodeConfig(duration=0.6)
@@ -33,6 +34,27 @@ def test_resume_gives_exactly_one_record_per_episode(h12, tmp_path):
     assert len(load_results(out)) == 4
     again = _grid(h12, out, trajectories)  # nothing left to run: nothing appended
     assert len(again) == 4 and len(load_results(out)) == 4
+
+
+def test_legacy_results_file_resumes_in_the_current_format(h12, tmp_path):
+    """A results file written before hit_geom was recorded reads with it empty and is upgraded before appending."""
+    trajectories = sample_trajectories(h12, 3, seed=0)
+    out = tmp_path / "results.csv"
+    rows = _grid(h12, out, trajectories[:2])
+    assert all(r["hit"] == "1" and r["hit_geom"] for r in rows)  # hold: every launch hits, on a named shape
+    with out.open("w", newline="") as f:  # the same rows as an older version wrote them
+        writer = csv.DictWriter(f, LEGACY_FIELDS, extrasaction="ignore", lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+    old = load_results(out)
+    assert [r["hit_geom"] for r in old] == ["", ""] and [r["hit_time"] for r in old] == [r["hit_time"] for r in rows]
+    assert out.read_text().splitlines()[0] == ",".join(LEGACY_FIELDS)  # reading alone changes nothing
+    rows3 = _grid(h12, out, trajectories)
+    assert out.read_text().splitlines()[0] == ",".join(FIELDS)
+    assert sorted(int(r["trajectory"]) for r in rows3) == [0, 1, 2] and len(load_results(out)) == 3
+    assert [r["hit_geom"] == "" for r in sorted(rows3, key=lambda r: int(r["trajectory"]))] == [True, True, False]
+    counts = hit_shapes(rows3)[("cps", 0.25)]
+    assert sum(counts.values()) == 3 and rows[0]["hit_link"] in counts  # legacy hits count under their link
 
 
 def test_records_are_deterministic(h12, tmp_path):
@@ -63,6 +85,8 @@ def test_summary_and_figures(h12, tmp_path):
     rows = _grid(h12, tmp_path / "r.csv", sample_trajectories(h12, 2, seed=1))
     md = summary_markdown(rows, "hold")
     assert "| cps | 0.25 | 2 |" in md and "31% at 0.25 m" in md
+    shapes = hit_shapes(rows)[("cps", 0.25)]  # hold: both launches hit
+    assert sum(shapes.values()) == 2 and all(f"{name} {n}" in md for name, n in shapes.items())
     paths = write_figures(rows, tmp_path / "fig")
     assert all(p.is_file() and p.stat().st_size > 1000 for p in paths)
 

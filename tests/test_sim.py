@@ -31,6 +31,7 @@ def test_obstacle_at_torso_hits_and_names_the_link(h12):
     record = run_episode(h12, HoldHome(h12), trajectory)
     assert record.hit and not record.success
     assert record.hit_link == "torso_link"
+    assert record.hit_geom == "torso_box"  # the front of the torso box, not the link's head sphere
     assert record.hit_time == pytest.approx(trajectory.flight_time, abs=0.08)
     assert record.min_clearance <= 0.0
     assert record.survival_time == record.hit_time

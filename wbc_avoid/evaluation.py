@@ -56,6 +56,7 @@ FIELDS = (
     "hit",
     "hit_time",
     "hit_link",
+    "hit_geom",
     "fell",
     "fell_time",
     "min_clearance",
@@ -66,6 +67,8 @@ FIELDS = (
     "controller_stats",
     "action_magnitude",
 )
+LEGACY_FIELDS = tuple(f for f in FIELDS if f != "hit_geom")
+"""Header of results files written before ``hit_geom`` was recorded (read with it empty)."""
 ACTION_STEPS = 220
 
 
@@ -143,6 +146,7 @@ def _row(key: EpisodeKey, record: EpisodeRecord, initial: np.ndarray) -> dict[st
         "hit": str(int(record.hit)),
         "hit_time": "" if record.hit_time is None else f"{record.hit_time:.3f}",
         "hit_link": record.hit_link or "",
+        "hit_geom": record.hit_geom or "",
         "fell": str(int(record.fell)),
         "fell_time": "" if record.fell_time is None else f"{record.fell_time:.3f}",
         "min_clearance": f"{record.min_clearance:.6g}",
@@ -160,7 +164,11 @@ def _key_of(row: dict[str, str]) -> EpisodeKey:
 
 
 def load_results(path: str | Path, repair: bool = False) -> list[dict[str, str]]:
-    """Rows of a results CSV. A torn last line is dropped (and removed from the file with ``repair``)."""
+    """Rows of a results CSV. A torn last line is dropped (and removed from the file with ``repair``).
+
+    A file written before ``hit_geom`` was recorded (:data:`LEGACY_FIELDS`) reads with it empty; with
+    ``repair`` it is rewritten in the current format, so that new rows append to a consistent file.
+    """
     path = Path(path)
     if not path.is_file():
         return []
@@ -168,16 +176,23 @@ def load_results(path: str | Path, repair: bool = False) -> list[dict[str, str]]
     lines = text.splitlines(keepends=True)
     if not lines:
         return []
-    if tuple(next(csv.reader([lines[0]]))) != FIELDS:
+    header = tuple(next(csv.reader([lines[0]])))
+    if header not in (FIELDS, LEGACY_FIELDS):
         raise InvalidInputError(f"{path} is not a wbc_avoid results file (header differs)")
     rows, good = [], [lines[0]]
     for line in lines[1:]:
         parsed = next(csv.reader([line]), [])
-        if not line.endswith("\n") or len(parsed) != len(FIELDS):
+        if not line.endswith("\n") or len(parsed) != len(header):
             break  # torn write: this and anything after it is re-run
-        rows.append(dict(zip(FIELDS, parsed, strict=True)))
+        rows.append({"hit_geom": ""} | dict(zip(header, parsed, strict=True)))
         good.append(line)
-    if repair and len(good) != len(lines):
+    if repair and header != FIELDS:  # a legacy file: rewritten in the current format before any append
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, FIELDS, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+        path.write_text(buffer.getvalue())
+    elif repair and len(good) != len(lines):
         path.write_text("".join(good))
     return rows
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from .evaluation import PAPER_ACTION_MAGNITUDE, PAPER_MPC_SUCCESS
 
-__all__ = ["summarize", "summary_markdown", "write_figures"]
+__all__ = ["hit_shapes", "summarize", "summary_markdown", "write_figures"]
 
 
 def summarize(rows: list[dict[str, str]]) -> dict[tuple[str, float], dict[str, float]]:
@@ -56,7 +56,28 @@ def summary_markdown(rows: list[dict[str, str]], controller: str) -> str:
         paper = PAPER_ACTION_MAGNITUDE.get(config)
         paper_txt = f"{paper[0]:.3f} ({paper[1]:.3f})" if paper else "-"
         lines.append(f"| {config} | {rng:g} | {s['action_mean']:.3f} ({s['action_std']:.3f}) | {paper_txt} |")
+    lines += _hit_shape_lines(rows)
     return "\n".join(lines) + "\n"
+
+
+def hit_shapes(rows: list[dict[str, str]]) -> dict[tuple[str, float], dict[str, int]]:
+    """Per (config, range): the number of hits per collision shape first touched (most first);
+    hits recorded before shapes were (an empty ``hit_geom``) count under their link name."""
+    out: dict[tuple[str, float], dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    for r in rows:
+        if int(r["hit"]):
+            out[(r["config"], float(r["sensing_range"]))][r.get("hit_geom") or r["hit_link"]] += 1
+    return {k: dict(sorted(v.items(), key=lambda kv: (-kv[1], kv[0]))) for k, v in sorted(out.items())}
+
+
+def _hit_shape_lines(rows: list[dict[str, str]]) -> list[str]:
+    shapes = hit_shapes(rows)
+    if not shapes:
+        return []
+    lines = ["", "Hits by the collision shape first touched:", "", "| config | range [m] | shapes (hits) |", "| --- | --- | --- |"]
+    for (config, rng), counts in shapes.items():
+        lines.append(f"| {config} | {rng:g} | " + ", ".join(f"{name} {n}" for name, n in counts.items()) + " |")
+    return lines
 
 
 def write_figures(rows: list[dict[str, str]], out_dir: str | Path) -> list[Path]:

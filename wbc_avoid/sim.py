@@ -73,7 +73,11 @@ class EpisodeConfig:
 
 @dataclass
 class EpisodeRecord:
-    """Outcome of one episode; ``targets`` holds the 21 position targets of every 0.002 s step."""
+    """Outcome of one episode; ``targets`` holds the 21 position targets of every 0.002 s step.
+
+    A hit names the robot body (``hit_link``) and the collision shape (``hit_geom``, e.g. the
+    torso link's ``head_sphere``, which carries no skin) of the first obstacle contact.
+    """
 
     trajectory: int
     success: bool
@@ -88,6 +92,7 @@ class EpisodeRecord:
     wall_time: float
     controller_stats: dict = field(default_factory=dict)
     targets: np.ndarray | None = field(default=None, repr=False)
+    hit_geom: str | None = None
 
     @property
     def real_time_factor(self) -> float:
@@ -152,7 +157,7 @@ def run_episode(
 
     n_steps = int(round(config.duration / mj.opt.timestep))
     targets = np.zeros((n_steps, robot.nu)) if config.record_targets else None
-    hit_time = hit_link = fell_time = None
+    hit_time = hit_link = hit_geom = fell_time = None
     min_clearance = np.inf
     fromto = np.zeros(6)
     adr = robot.mj_root_qpos
@@ -183,6 +188,7 @@ def run_episode(
                 other = g2 if g1 == scene.obstacle_geom else g1
                 if scene.is_robot_geom[other]:
                     hit_time, hit_link = float(d.time), mj.body(int(mj.geom_bodyid[other])).name
+                    hit_geom = mj.geom(other).name
             if fell_time is None and scene.floor in (g1, g2):
                 other = g2 if g1 == scene.floor else g1
                 if scene.is_robot_geom[other] and other not in scene.sole_geoms:
@@ -201,6 +207,7 @@ def run_episode(
         hit=hit_time is not None,
         hit_time=hit_time,
         hit_link=hit_link,
+        hit_geom=hit_geom,
         fell=fell_time is not None,
         fell_time=fell_time,
         min_clearance=float(min_clearance),

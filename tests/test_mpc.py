@@ -386,3 +386,58 @@ def test_clearance_oracle_term(h12):
     for bad in ({"clearance_weight": -1.0}, {"clearance_margin": float("nan")}):
         with pytest.raises(InvalidInputError, match=next(iter(bad))):
             AvoidMPC(h12, horizon=0.045, **bad)
+
+
+def test_dodge_seeds_keep_the_lowest_cost_start(h12):
+    """At the replan where an obstacle first comes within reach the plan is the cheapest of the warm
+    start and each seed (the docstring's example: seed-0 trajectory 13, where the start from home keeps
+    a torso collision and the crouch seed dodges); later replans with the obstacle in reach do not
+    restart, and a new obstacle after replans without one does."""
+    from conftest import BENCHMARKS, load_benchmark
+
+    from wbc_avoid.launcher import load_trajectories
+    from wbc_avoid.sensors.clearance import ClearanceModel
+
+    trajectory = load_trajectories(BENCHMARKS / "trajectories.json", h12)[13]
+    p_obs, v_obs = trajectory.state_at(0.0)
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), p_obs, v_obs)
+    seeded = AvoidMPC(h12, sensors="cps", sensing_range=0.15, dodge_seeds=["crouch"], dodge_iter=30)
+    plain = AvoidMPC(h12, sensors="cps", sensing_range=0.15, warmup_iter=30)  # the warm start alone, as many iterations
+    clearance = load_benchmark("plan_clearance").predicted_clearance
+    model = ClearanceModel(h12, obstacle_radius=0.15)
+    cleared = []
+    for mpc in (seeded, plain):
+        mpc.reset(obs)
+        mpc.act(obs)
+        predicted = mpc.obstacle_model.predict(obs, mpc.knot_times)
+        cleared.append(clearance(model, model.create_data(), h12.model.createData(), mpc.problem.xs, predicted)[0])
+    assert seeded.stats()["dodge_starts"] == {"crouch": 1}
+    assert seeded.stats_.costs[0] < 0.6 * plain.stats_.costs[0]  # 1095 against 2649 (docstring)
+    assert cleared[0] > 0.05 and cleared[1] < 0.0  # the crouch plan dodges, the plan from home collides
+    assert seeded.stats_.iterations >= 2 * 20  # both starts were solved (and counted)
+    x1 = seeded.problem.xs[1]
+    later = Observation(seeded.replan_period, x1[: h12.nq].copy(), x1[h12.nq :].copy(), *trajectory.state_at(seeded.replan_period))
+    seeded.act(later)
+    assert seeded.stats()["dodge_starts"] == {"crouch": 1}
+    far = Observation(2 * seeded.replan_period, later.q, later.v, np.array([0.0, 50.0, 1.0]), np.zeros(3))
+    seeded.act(far)  # the obstacle gone: no avoidance term on
+    near = Observation(3 * seeded.replan_period, later.q, later.v, p_obs, v_obs)
+    seeded.act(near)  # a new obstacle: the starts again
+    assert sum(seeded.stats()["dodge_starts"].values()) == 2
+
+
+def test_dodge_seed_bad_input(h12):
+    for bad, match in (
+        ("crouch", "list of seeds"),
+        (["jump"], "unknown dodge seed"),
+        ([{"left_knee": 0.5}], "unknown actuated joint"),
+        ([{"left_knee_joint": float("nan")}], "finite angle"),
+        ([{"left_knee_joint": 5.0}], "joint range of \\['left_knee_joint'\\]"),
+        (["crouch", "crouch"], "listed twice"),
+    ):
+        with pytest.raises(InvalidInputError, match=match):
+            AvoidMPC(h12, horizon=0.045, dodge_seeds=bad)
+    for bad in (0, 1.5, True):
+        with pytest.raises(InvalidInputError, match="dodge_iter"):
+            AvoidMPC(h12, horizon=0.045, dodge_iter=bad)
+    assert AvoidMPC(h12, horizon=0.045, dodge_seeds=[{"torso_joint": 0.3}]).dodge_seeds["seed 0"][12] == 0.3

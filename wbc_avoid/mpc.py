@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numbers
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -42,7 +43,7 @@ from .errors import InvalidInputError, SolverError
 from .launcher import ballistic
 from .robot import Robot
 from .sim import Observation
-from .solvers import ShootingProblem, SolverBoxFDDP, SolverFDDP
+from .solvers import ShootingProblem, Solution, SolverBoxFDDP, SolverFDDP
 
 __all__ = ["AvoidMPC", "BallisticObstacle", "MPCStats", "ObstacleModel"]
 
@@ -72,6 +73,7 @@ class MPCStats:
     max_solve_time: float = 0.0
     last_error: str = ""
     costs: list[float] = field(default_factory=list)
+    dodge_starts: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return {
@@ -83,6 +85,7 @@ class MPCStats:
             "max_solve_time": round(self.max_solve_time, 6),
             "mean_iterations": round(self.iterations / self.replans, 3) if self.replans else 0.0,
             "last_error": self.last_error,
+            "dodge_starts": dict(self.dodge_starts),
         }
 
 
@@ -90,6 +93,17 @@ EFFORT_BOUNDS = {"cps": "none", "tof": "none", "cps+tof": "none", "cps_unnormali
 """Default ``effort_bounds`` per sensor set (measured on both trajectory sets: issue-5 notes)."""
 EFFORT_LIMIT_WEIGHT = 100.0
 """Default ``effort_limit_weight`` where the effort box is off (``effort_bounds="none"``)."""
+
+DODGE_SEEDS: dict[str, dict[str, float]] = {
+    # knees bent, hips and ankles flexed by half as much: the pelvis drops about 0.1 m with the torso upright
+    "crouch": {
+        "left_hip_pitch_joint": -0.4, "right_hip_pitch_joint": -0.4,
+        "left_knee_joint": 0.8, "right_knee_joint": 0.8,
+        "left_ankle_pitch_joint": -0.4, "right_ankle_pitch_joint": -0.4,
+    },
+}  # fmt: skip
+"""Named dodge seeds for ``AvoidMPC(dodge_seeds=...)``: offsets [rad] of joint position targets
+from ``home``, by joint name (joints not named keep their home target)."""
 
 
 def knot_durations(horizon: float, dt: float, n_knots: int | None = None) -> np.ndarray:
@@ -274,6 +288,19 @@ class AvoidMPC:
             reading: it sees the obstacle's true geometry against the whole body, so it is an
             oracle for diagnosis (how well the solver dodges when the cost sees every collision),
             not a sensor configuration. 0 (default) leaves it out.
+        dodge_seeds: more starting points for the replan at which an obstacle first comes within
+            reach (the first replan that switches an avoidance term on after one that had none on;
+            with one launch at t = 0, the episode's first plan). Each seed is a target offset from
+            ``home`` (a name of :data:`DODGE_SEEDS` or a mapping joint name -> offset [rad]) held
+            over the horizon and rolled out from the observed state. That replan solves from its
+            warm start and from each seed, ``dodge_iter`` iterations each (a ``time_budget`` is
+            shared between them), and keeps the lowest-cost plan; ``stats()["dodge_starts"]``
+            counts the starts kept. Why: the solver is local, and from home it can stay in the basin
+            of a collision. On seed-0 trajectory 13 (CPS 0.15 m), after 30 iterations of the first
+            plan, the start from home keeps a torso collision (-2.0 cm, cost 2649) and the
+            "crouch" seed finds a dodge of lower cost (+10.5 cm, 1095). Not in the paper; () (default)
+            leaves the first plan as it was.
+        dodge_iter: solver iterations of each start at such a replan (>= 1).
         pd_theta: where along a knot its implicit PD is evaluated, in [1/2, 1]
             (:class:`~wbc_avoid.dynamics.IntegratedActionModel`): 1 the end of the knot
             (backward Euler, under-predicts the servo response of light joints by 20-30 % at
@@ -317,6 +344,8 @@ class AvoidMPC:
         pd_theta: float = 1.0,
         clearance_weight: float = 0.0,
         clearance_margin: float = 0.05,
+        dodge_seeds: Sequence[str | Mapping[str, float]] = (),
+        dodge_iter: int = 30,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -417,6 +446,11 @@ class AvoidMPC:
         if effort_bounds not in ("contain", "clip", "none"):
             raise InvalidInputError(f"effort_bounds must be 'contain', 'clip' or 'none', got {effort_bounds!r}")
         self.effort_bounds = effort_bounds
+        self.dodge_seeds = self._dodge_offsets(dodge_seeds)
+        if isinstance(dodge_iter, bool) or not (isinstance(dodge_iter, numbers.Integral) and dodge_iter >= 1):
+            raise InvalidInputError(f"dodge_iter must be an integer >= 1, got {dodge_iter!r}")
+        self.dodge_iter = int(dodge_iter)
+        self._avoid_was_on = False
         self.stats_ = MPCStats()
         self._plan: tuple[np.ndarray, ...] | None = None
         self._alphas = self.solver.alphas  # the full line-search schedule
@@ -427,6 +461,37 @@ class AvoidMPC:
     # ------------------------------------------------------------------ building
     config_radius = 0.15
     """Obstacle radius [m] the avoidance terms assume (the paper's 30 cm sphere)."""
+
+    def _dodge_offsets(self, seeds) -> dict[str, np.ndarray]:
+        """Seed name -> offset (nu,) of the targets from home, checked against the joint ranges."""
+        if isinstance(seeds, str | Mapping):
+            raise InvalidInputError(f"dodge_seeds must be a list of seeds (names or mappings), got {seeds!r}")
+        names = list(self.robot.joint_names)
+        out: dict[str, np.ndarray] = {}
+        for k, seed in enumerate(seeds):
+            if isinstance(seed, str):
+                if seed not in DODGE_SEEDS:
+                    raise InvalidInputError(f"unknown dodge seed {seed!r}; named seeds: {sorted(DODGE_SEEDS)}")
+                name, joints = seed, DODGE_SEEDS[seed]
+            elif isinstance(seed, Mapping):
+                name, joints = f"seed {k}", seed
+            else:
+                raise InvalidInputError(f"a dodge seed is a name or a mapping joint -> offset [rad], got {seed!r}")
+            if name in out:
+                raise InvalidInputError(f"dodge seed {name!r} is listed twice")
+            offset = np.zeros(len(names))
+            for joint, value in joints.items():
+                if joint not in names:
+                    raise InvalidInputError(f"dodge seed {name!r}: unknown actuated joint {joint!r}")
+                if isinstance(value, bool) or not (isinstance(value, numbers.Real) and np.isfinite(value)):
+                    raise InvalidInputError(f"dodge seed {name!r}: offset of {joint} must be a finite angle in rad, got {value!r}")
+                offset[names.index(joint)] = float(value)
+            target = self.u_home + offset
+            outside = [names[i] for i in np.flatnonzero((target < self._joint_lb) | (target > self._joint_ub))]
+            if outside:
+                raise InvalidInputError(f"dodge seed {name!r}: home + offset leaves the joint range of {outside}")
+            out[name] = offset
+        return out
 
     def _knot(self, terminal: bool, dt: float, start: float) -> tuple[IntegratedActionModel, list]:
         model = IntegratedActionModel.from_robot(self.robot, dt=dt, actuation="pd", pd_theta=self.pd_theta)
@@ -473,6 +538,7 @@ class AvoidMPC:
         self.stats_ = MPCStats()
         self._plan = None
         self._last_step = 0.0
+        self._avoid_was_on = False
         x = np.r_[observation.q, observation.v]
         self.problem.set_x0(x)
         self.problem.xs[:] = x
@@ -514,15 +580,17 @@ class AvoidMPC:
             xs[k, nq:] = (1.0 - a) * x0[nq:] + a * x1[nq:]
         return xs, us
 
-    def _select_avoidance(self, obstacle: np.ndarray) -> None:
-        """Switch the avoidance terms on only at knots where the obstacle can be in range (see ``avoidance_margin``)."""
-        if self.avoidance_margin is None:
-            return
+    def _select_avoidance(self, obstacle: np.ndarray) -> bool:
+        """Switch the avoidance terms on only at knots where the obstacle can be in range (see
+        ``avoidance_margin``); True when some knot is (with ``avoidance_margin`` None: within reach
+        of the warm start's base, every term staying on)."""
         base = self.problem.xs[:, :3]
-        near = np.linalg.norm(obstacle - base, axis=1) <= self._reach + self.avoidance_margin
-        for costs, names, on in zip(self._costs, self._avoid_names, near, strict=True):
-            for name in names:
-                costs.set_active(name, bool(on))
+        near = np.linalg.norm(obstacle - base, axis=1) <= self._reach + (self.avoidance_margin or 0.0)
+        if self.avoidance_margin is not None:
+            for costs, names, on in zip(self._costs, self._avoid_names, near, strict=True):
+                for name in names:
+                    costs.set_active(name, bool(on))
+        return bool(near.any())
 
     def _replan(self, observation: Observation, x: np.ndarray) -> None:
         self.problem.set_x0(x)  # invalidates the problem's evaluations: the warm start below writes xs/us in place
@@ -538,14 +606,18 @@ class AvoidMPC:
         obstacle = self.obstacle_model.predict(observation, self.knot_times)
         for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
             set_obstacle(terms, p_obs)
-        self._select_avoidance(obstacle)
+        on = self._select_avoidance(obstacle)
+        fresh, self._avoid_was_on = on and not self._avoid_was_on, on
         start = time.perf_counter()
         iterations = self.max_iter if self._plan is not None else max(self.max_iter, self.warmup_iter)
         if self.adaptive_line_search:
             first = 1.0 if self._plan is None or self._last_step <= 0.0 else min(1.0, 2.0 * self._last_step)
             self.solver.alphas = tuple(a for a in self._alphas if a <= first + 1e-12) or self._alphas[-1:]
         try:
-            solution = self.solver.solve(max_iter=iterations, time_budget=self.time_budget)
+            if fresh and self.dodge_seeds:
+                solution = self._solve_from_starts(obstacle)
+            else:
+                solution = self.solver.solve(max_iter=iterations, time_budget=self.time_budget)
             if not (np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))):
                 raise SolverError("non-finite plan")
         except SolverError as exc:
@@ -566,6 +638,50 @@ class AvoidMPC:
         self.stats_.costs.append(solution.cost)
         self._plan = (solution.xs.copy(), solution.us.copy(), solution.K.copy(), self.problem.u_lb.copy(), self.problem.u_ub.copy())
         self._plan_time = observation.time
+
+    def _solve_from_starts(self, obstacle: np.ndarray) -> Solution:
+        """The lowest-cost plan from the warm start and from each dodge seed (see ``dodge_seeds``).
+
+        Each start gets its own effort box and avoidance gating (both read the start's states),
+        ``dodge_iter`` iterations and an equal share of ``time_budget``. The iterations of the
+        starts not kept are counted in the statistics here; a start whose solve fails is skipped.
+        Leaves the kept plan, its box and its gating in the problem."""
+        p = self.problem
+        warm_xs, warm_us = p.xs.copy(), p.us.copy()
+        budget = None if self.time_budget is None else self.time_budget / (1 + len(self.dodge_seeds))
+        best: tuple[Solution, str, np.ndarray, np.ndarray] | None = None
+        errors = []
+        for name, offset in (("warm start", None), *self.dodge_seeds.items()):
+            if offset is None:
+                p.xs[:], p.us[:] = warm_xs, warm_us
+            else:
+                p.us[:] = self.u_home + offset
+                p.rollout(p.us, out=p.xs)
+            if self.bounded:
+                self._effort_bounds()
+            self._select_avoidance(obstacle)
+            try:
+                solution = self.solver.solve(max_iter=self.dodge_iter, time_budget=budget)
+            except SolverError as exc:
+                errors.append(f"{name}: {exc}")
+                continue
+            ok = np.isfinite(solution.cost) and np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))
+            if not ok:
+                errors.append(f"{name}: non-finite plan")
+            elif best is None or solution.cost < best[0].cost:
+                if best is not None:
+                    self.stats_.iterations += best[0].iterations
+                best = (solution, name, p.u_lb.copy(), p.u_ub.copy())
+                continue
+            self.stats_.iterations += solution.iterations
+        if best is None:
+            raise SolverError("every start of the dodge replan failed: " + "; ".join(errors)[:180])
+        solution, name, lb, ub = best
+        p.xs[:], p.us[:] = solution.xs, solution.us
+        p.u_lb[:], p.u_ub[:] = lb, ub
+        self._select_avoidance(obstacle)
+        self.stats_.dodge_starts[name] = self.stats_.dodge_starts.get(name, 0) + 1
+        return solution
 
     def _effort_bounds(self) -> None:
         """Targets whose PD torque stays within the effort limits along the warm start.

@@ -298,8 +298,12 @@ class AvoidMPC:
             counts the starts kept. Why: the solver is local, and from home it can stay in the basin
             of a collision. On seed-0 trajectory 13 (CPS 0.15 m), after 30 iterations of the first
             plan, the start from home keeps a torso collision (-2.0 cm, cost 2649) and the
-            "crouch" seed finds a dodge of lower cost (+10.5 cm, 1095). Not in the paper; () (default)
-            leaves the first plan as it was.
+            "crouch" seed finds a dodge of lower cost (+10.5 cm, 1095). But the cost reads only
+            the skin: in closed loop (CPS 0.15 m) the crouch seed gave 6 wins and 3 losses on the
+            first 40 seed-0 trajectories and 0 wins and 5 losses on the first 31 of seed 1, where
+            crouches that take the torso sites out of the path bring the head sphere (no skin)
+            into it (``benchmarks/RESULTS.md``). Not in the paper; () (default) leaves the first
+            plan as it was.
         dodge_iter: solver iterations of each start at such a replan (>= 1).
         pd_theta: where along a knot its implicit PD is evaluated, in [1/2, 1]
             (:class:`~wbc_avoid.dynamics.IntegratedActionModel`): 1 the end of the knot

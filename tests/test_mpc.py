@@ -426,6 +426,30 @@ def test_dodge_seeds_keep_the_lowest_cost_start(h12):
     assert sum(seeded.stats()["dodge_starts"].values()) == 2
 
 
+def test_failed_dodge_replan_is_retried(h12):
+    """A solver failure at the obstacle's first replan keeps the last plan and the next replan starts the seeds again."""
+    from wbc_avoid.errors import SolverError
+
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, dodge_seeds=[{"torso_joint": 0.3}], dodge_iter=2)
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([0.8, 0.0, 1.2]), np.array([-5.0, 0.0, 0.0]))
+    mpc.reset(obs)
+    solve = mpc.solver.solve
+    calls = []
+
+    def failing(*args, **kwargs):
+        calls.append(1)
+        raise SolverError("injected")
+
+    mpc.solver.solve = failing
+    targets = mpc.act(obs)
+    assert mpc.stats()["failures"] == 1 and mpc.stats()["dodge_starts"] == {} and len(calls) == 2  # both starts tried
+    np.testing.assert_array_equal(targets, mpc.u_home)  # no plan yet: home targets
+    mpc.solver.solve = solve
+    obs.time = mpc.replan_period
+    mpc.act(obs)
+    assert sum(mpc.stats()["dodge_starts"].values()) == 1
+
+
 def test_dodge_seed_bad_input(h12):
     for bad, match in (
         ("crouch", "list of seeds"),

@@ -630,6 +630,8 @@ class AvoidMPC:
             # Restart the next replan from home targets; keep applying the last good plan meanwhile.
             self.problem.xs[:] = x
             self.problem.us[:] = self.u_home
+            if fresh:
+                self._avoid_was_on = False  # the obstacle's first plan failed: the next replan is its first again
             return
         finally:
             elapsed = time.perf_counter() - start

@@ -31,15 +31,14 @@ HERE = Path(__file__).resolve().parent
 def first_contacts(robot, trajectories, step: float = 0.0005, horizon: float = 1.5) -> dict[int, tuple[str | None, float | None]]:
     """Trajectory index -> (collision shape first touched, nearest CPS site's surface distance [m] then);
     (None, None) for a launch that misses the robot frozen at home within ``horizon`` [s]."""
+    from wbc_avoid.sim import Scene
+
     mj = robot.mj_model
     d = mujoco.MjData(mj)
     d.qpos[:] = robot.q_to_mujoco(robot.q_home, d.qpos.copy())
-    obstacle = mj.geom("obstacle").id
+    scene = Scene(robot)
+    obstacle, adr, shapes = scene.obstacle_geom, scene.obstacle_qpos, [int(g) for g in scene.robot_geoms]
     radius = float(mj.geom_size[obstacle, 0])
-    body = mj.geom_bodyid[obstacle]
-    adr = int(mj.jnt_qposadr[mj.body_jntadr[body]])
-    robot_bodies = {b for b in range(mj.nbody) if b not in (0, body)}
-    shapes = [g for g in range(mj.ngeom) if mj.geom_bodyid[g] in robot_bodies and mj.geom_contype[g] | mj.geom_conaffinity[g]]
     sites = np.array([robot.mj_site_id(name) for name in robot.cps_sites])
     fromto = np.zeros(6)
     out = {}
@@ -60,6 +59,7 @@ def first_contacts(robot, trajectories, step: float = 0.0005, horizon: float = 1
 def main(argv: list[str] | None = None) -> int:
     from wbc_avoid.evaluation import load_results
     from wbc_avoid.launcher import load_trajectories
+    from wbc_avoid.report import hit_shapes
     from wbc_avoid.robot import load_h12
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -95,8 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"  {config} at {args.sensing_range:g} m, {len(rs)} episodes: {len(hits)} hits, {len(blind_hits)} of them blind launches"
                 f" ({len(blind_run)} blind launches run: {sum(int(r['success']) for r in rs if int(r['trajectory']) in blind)} successes)"
             )
-            shapes = Counter(r["hit_geom"] or r["hit_link"] for r in rs if int(r["hit"]))
-            print("    hits by shape: " + ", ".join(f"{name} {n}" for name, n in shapes.most_common()))
+            shapes = hit_shapes(rs).get((config, args.sensing_range), {})
+            print("    hits by shape: " + ", ".join(f"{name} {n}" for name, n in shapes.items()))
     return 0
 
 

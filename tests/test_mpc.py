@@ -8,7 +8,7 @@ import pytest
 
 from wbc_avoid import InvalidInputError
 from wbc_avoid.evaluation import action_magnitude
-from wbc_avoid.launcher import GRAVITY, Trajectory
+from wbc_avoid.launcher import Trajectory, aimed_trajectory
 from wbc_avoid.mpc import AvoidMPC, BallisticObstacle, knot_durations, skin_reach
 from wbc_avoid.sim import EpisodeConfig, Observation, run_episode
 
@@ -23,11 +23,8 @@ def torso_shot(robot, start, miss=(0.0, 0.0, 0.0)) -> Trajectory:
     """A 5 m/s ballistic shot from ``start`` [m] at the torso site (at home) shifted by ``miss`` [m]."""
     data = robot.model.createData()
     pin.framesForwardKinematics(robot.model, data, robot.q_home)
-    start = np.asarray(start, dtype=float)
     target = data.oMf[robot.frame_id("cps_torso_link_04")].translation + np.asarray(miss, dtype=float)
-    flight = float(np.linalg.norm(target - start) / 5.0)
-    velocity = (target - start) / flight - 0.5 * GRAVITY * flight
-    return Trajectory(0, "cps_torso_link_04", tuple(start), tuple(velocity), 5.0, flight)
+    return aimed_trajectory(start, target, 5.0, target_site="cps_torso_link_04")
 
 
 def miss_trajectory(robot) -> Trajectory:

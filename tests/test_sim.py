@@ -7,7 +7,7 @@ import pinocchio as pin
 import pytest
 
 from wbc_avoid import InvalidInputError
-from wbc_avoid.launcher import GRAVITY, Trajectory
+from wbc_avoid.launcher import Trajectory, aimed_trajectory
 from wbc_avoid.sim import EpisodeConfig, HoldHome, run_episode
 
 
@@ -15,9 +15,7 @@ def aimed_at(robot, site: str, start: np.ndarray, speed: float = 5.0, miss: np.n
     data = robot.model.createData()
     pin.framesForwardKinematics(robot.model, data, robot.q_home)
     target = data.oMf[robot.frame_id(site)].translation + (0 if miss is None else miss)
-    flight = float(np.linalg.norm(target - start) / speed)
-    velocity = (target - start) / flight - 0.5 * GRAVITY * flight
-    return Trajectory(0, site, tuple(start), tuple(velocity), speed, flight)
+    return aimed_trajectory(start, target, speed, target_site=site)
 
 
 def test_no_obstacle_hold_home_stands(h12):

@@ -10,14 +10,8 @@ import pytest
 from conftest import load_benchmark
 
 from wbc_avoid.evaluation import make_controller, run_grid
-from wbc_avoid.launcher import GRAVITY, Trajectory, load_trajectories
+from wbc_avoid.launcher import aimed_trajectory, load_trajectories
 from wbc_avoid.sim import EpisodeConfig
-
-
-def _aimed(robot, target: np.ndarray, start: np.ndarray, index: int, speed: float = 5.0) -> Trajectory:
-    flight = float(np.linalg.norm(target - start) / speed)
-    velocity = (target - start) / flight - 0.5 * GRAVITY * flight
-    return Trajectory(index, "none", tuple(start), tuple(velocity), speed, flight)
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +26,8 @@ def test_head_shot_is_blind_and_torso_shot_is_not(h12, bench):
     head = torso.act(np.array([0.02, 0.0, 0.6]))  # the head sphere's centre (generate.py), no skin on it
     chest = data.oMf[h12.frame_id("cps_torso_link_04")].translation  # front of the torso box
     start = np.array([2.5, 0.0, 0.0])
-    shots = [_aimed(h12, head, start + [0, 0, head[2]], 0), _aimed(h12, chest, start + [0, 0, chest[2]], 1)]
-    miss = _aimed(h12, chest + [0.0, 1.5, 0.0], start + [0, 0, chest[2]], 2)
+    shots = [aimed_trajectory(start + [0, 0, head[2]], head, 5.0, 0), aimed_trajectory(start + [0, 0, chest[2]], chest, 5.0, 1)]
+    miss = aimed_trajectory(start + [0, 0, chest[2]], chest + [0.0, 1.5, 0.0], 5.0, 2)
     out = bench.first_contacts(h12, [*shots, miss])
     (g_head, s_head), (g_chest, s_chest) = out[0], out[1]
     assert g_head == "head_sphere" and s_head > 0.15  # no CPS site within 0.15 m when it touches

@@ -20,7 +20,16 @@ import numpy as np
 from .errors import InvalidInputError
 from .robot import Robot
 
-__all__ = ["GRAVITY", "ballistic", "LauncherConfig", "Trajectory", "load_trajectories", "sample_trajectories", "save_trajectories"]
+__all__ = [
+    "GRAVITY",
+    "LauncherConfig",
+    "Trajectory",
+    "aimed_trajectory",
+    "ballistic",
+    "load_trajectories",
+    "sample_trajectories",
+    "save_trajectories",
+]
 
 GRAVITY = np.array([0.0, 0.0, -9.81])  # [m/s^2]
 
@@ -88,21 +97,28 @@ def sample_trajectories(robot: Robot, n: int, seed: int, config: LauncherConfig 
             continue  # below (or in) the floor: draw again
         target_name = names[int(rng.integers(len(names)))]
         speed = rng.uniform(config.min_speed, config.max_speed)
-        delta = sites[target_name] - start
-        flight = float(np.linalg.norm(delta) / speed)
-        velocity = delta / flight - 0.5 * GRAVITY * flight
-        out.append(
-            Trajectory(
-                index=len(out),
-                target_site=target_name,
-                position=tuple(float(x) for x in start),
-                velocity=tuple(float(x) for x in velocity),
-                speed=float(speed),
-                flight_time=flight,
-                launch_time=config.launch_time,
-            )
-        )
+        out.append(aimed_trajectory(start, sites[target_name], speed, len(out), target_name, config.launch_time))
     return out
+
+
+def aimed_trajectory(
+    start: np.ndarray, target: np.ndarray, speed: float, index: int = 0, target_site: str = "", launch_time: float = 0.0
+) -> Trajectory:
+    """The ballistic launch from ``start`` [m] that reaches ``target`` [m] after ``distance / speed`` [s]
+    of flight (``speed`` [m/s]); ``target_site`` names what it is aimed at."""
+    start, target = np.asarray(start, dtype=float), np.asarray(target, dtype=float)
+    delta = target - start
+    flight = float(np.linalg.norm(delta) / speed)
+    velocity = delta / flight - 0.5 * GRAVITY * flight
+    return Trajectory(
+        index=int(index),
+        target_site=target_site,
+        position=tuple(float(x) for x in start),
+        velocity=tuple(float(x) for x in velocity),
+        speed=float(speed),
+        flight_time=flight,
+        launch_time=float(launch_time),
+    )
 
 
 def save_trajectories(path: str | Path, trajectories: Sequence[Trajectory], meta: dict | None = None) -> None:

@@ -649,14 +649,15 @@ class AvoidMPC:
         """The lowest-cost plan from the warm start and from each dodge seed (see ``dodge_seeds``).
 
         Each start gets its own effort box and avoidance gating (both read the start's states),
-        ``dodge_iter`` iterations and an equal share of ``time_budget``. The iterations of the
-        starts not kept are counted in the statistics here; a start whose solve fails is skipped.
-        Leaves the kept plan, its box and its gating in the problem."""
+        ``dodge_iter`` iterations and an equal share of ``time_budget``; a start whose solve fails
+        is skipped. The iterations of the starts not kept are counted here (the caller counts the
+        kept one's). Leaves the kept plan and its box in the problem (the plan stores the box; the
+        next replan gates the avoidance terms again)."""
         p = self.problem
         warm_xs, warm_us = p.xs.copy(), p.us.copy()
         budget = None if self.time_budget is None else self.time_budget / (1 + len(self.dodge_seeds))
-        best: tuple[Solution, str, np.ndarray, np.ndarray] | None = None
-        errors = []
+        kept: tuple[Solution, str, np.ndarray, np.ndarray] | None = None
+        spent, errors = 0, []
         for name, offset in (("warm start", None), *self.dodge_seeds.items()):
             if offset is None:
                 p.xs[:], p.us[:] = warm_xs, warm_us
@@ -671,21 +672,17 @@ class AvoidMPC:
             except SolverError as exc:
                 errors.append(f"{name}: {exc}")
                 continue
-            ok = np.isfinite(solution.cost) and np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))
-            if not ok:
+            spent += solution.iterations
+            if not (np.isfinite(solution.cost) and np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))):
                 errors.append(f"{name}: non-finite plan")
-            elif best is None or solution.cost < best[0].cost:
-                if best is not None:
-                    self.stats_.iterations += best[0].iterations
-                best = (solution, name, p.u_lb.copy(), p.u_ub.copy())
-                continue
-            self.stats_.iterations += solution.iterations
-        if best is None:
+            elif kept is None or solution.cost < kept[0].cost:
+                kept = (solution, name, p.u_lb.copy(), p.u_ub.copy())
+        if kept is None:
             raise SolverError("every start of the dodge replan failed: " + "; ".join(errors)[:180])
-        solution, name, lb, ub = best
+        solution, name, lb, ub = kept
         p.xs[:], p.us[:] = solution.xs, solution.us
         p.u_lb[:], p.u_ub[:] = lb, ub
-        self._select_avoidance(obstacle)
+        self.stats_.iterations += spent - solution.iterations
         self.stats_.dodge_starts[name] = self.stats_.dodge_starts.get(name, 0) + 1
         return solution
 

@@ -21,7 +21,7 @@ from .errors import InvalidInputError
 from .launcher import Trajectory
 from .robot import Robot
 
-__all__ = ["Controller", "EpisodeConfig", "EpisodeRecord", "HoldHome", "Observation", "run_episode"]
+__all__ = ["Controller", "EpisodeConfig", "EpisodeRecord", "HoldHome", "Observation", "Scene", "run_episode"]
 
 
 @dataclass
@@ -100,8 +100,9 @@ class EpisodeRecord:
         return self.steps * 0.002 / self.wall_time if self.wall_time > 0 else float("inf")
 
 
-class _Scene:
-    """Indices of the scene's obstacle, floor and robot geoms."""
+class Scene:
+    """Indices of the scene's obstacle (body, geom, qpos and dof addresses), floor and robot geoms
+    (every collision shape of the robot's bodies; the soles among them)."""
 
     def __init__(self, robot: Robot) -> None:
         mj = robot.mj_model
@@ -125,7 +126,7 @@ def _descends(mj: mujoco.MjModel, body: int, root: int) -> bool:
     return False
 
 
-def _observe(robot: Robot, scene: _Scene, d: mujoco.MjData) -> Observation:
+def _observe(robot: Robot, scene: Scene, d: mujoco.MjData) -> Observation:
     a, b = scene.obstacle_qpos, scene.obstacle_dof
     return Observation(
         time=float(d.time),
@@ -145,7 +146,7 @@ def run_episode(
     """Simulate one episode from the home keyframe; ``trajectory=None`` keeps the obstacle parked."""
     config = config or EpisodeConfig()
     mj = robot.mj_model
-    scene = _Scene(robot)
+    scene = Scene(robot)
     d = mujoco.MjData(mj)
     mujoco.mj_resetDataKeyframe(mj, d, mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_KEY, "home"))
     d.ctrl[robot.mj_actuators] = robot.u_home
@@ -219,7 +220,7 @@ def run_episode(
     )
 
 
-def _launch(d: mujoco.MjData, scene: _Scene, trajectory: Trajectory) -> None:
+def _launch(d: mujoco.MjData, scene: Scene, trajectory: Trajectory) -> None:
     a, b = scene.obstacle_qpos, scene.obstacle_dof
     d.qpos[a : a + 7] = np.r_[trajectory.position, 1.0, 0.0, 0.0, 0.0]
     d.qvel[b : b + 6] = np.r_[trajectory.velocity, 0.0, 0.0, 0.0]

@@ -230,6 +230,7 @@ def main() -> None:
 
     t_kin = best(kin_only) / 2
     print(f"kinematics update alone (subtracted below): {t_kin:.1f} us")
+
     def split(calc, diff) -> tuple[float, float]:
         """Per-point time [us] of calc and of calc_diff after it (kinematics subtracted)."""
 

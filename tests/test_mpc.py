@@ -40,13 +40,17 @@ def test_stands_without_obstacle(h12, mpc):
 
 
 def test_wide_miss_needs_no_avoidance(h12, mpc):
-    quiet = run_episode(h12, mpc, None, EpisodeConfig(duration=1.0))
     missed = run_episode(h12, mpc, miss_trajectory(h12), EpisodeConfig(duration=1.0))
     assert missed.success and missed.min_clearance > 0.5
-    # Out of sensing range the avoidance terms are zero: the targets match the no-obstacle run.
-    np.testing.assert_allclose(missed.targets, quiet.targets, atol=1e-9)
     magnitude = action_magnitude(missed.targets, h12.u_home)
     assert magnitude[10:].max() < 0.05
+    # Out of sensing range the avoidance terms are zero: with the same iterations at every replan
+    # (the default gives the replans with the obstacle within reach more) the targets match the
+    # no-obstacle run.
+    same_iterations = AvoidMPC(h12, sensors="cps", sensing_range=0.25, standing_iter=None)
+    quiet = run_episode(h12, same_iterations, None, EpisodeConfig(duration=1.0))
+    missed = run_episode(h12, same_iterations, miss_trajectory(h12), EpisodeConfig(duration=1.0))
+    np.testing.assert_allclose(missed.targets, quiet.targets, atol=1e-9)
 
 
 def test_deterministic(h12, mpc):
@@ -86,6 +90,9 @@ def test_bad_input(h12):
         AvoidMPC(h12, horizon=0.045, n_knots=None, avoidance_margin=-1.0)
     with pytest.raises(InvalidInputError, match="pd_theta"):
         AvoidMPC(h12, horizon=0.045, n_knots=None, pd_theta=0.25)
+    for bad in (0, 1.5, True, -1):
+        with pytest.raises(InvalidInputError, match="standing_iter"):
+            AvoidMPC(h12, horizon=0.045, n_knots=None, standing_iter=bad)
 
 
 def test_pd_theta_reaches_every_knot(h12):
@@ -445,6 +452,30 @@ def test_failed_dodge_replan_is_retried(h12):
     obs.time = mpc.replan_period
     mpc.act(obs)
     assert sum(mpc.stats()["dodge_starts"].values()) == 1
+
+
+def test_standing_iter_only_where_no_avoidance_term_is_on(h12):
+    """``standing_iter`` iterations at the replans without an avoidance term on, ``max_iter`` at the others."""
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3)
+    assert mpc.standing_iter == 1 and AvoidMPC(h12, horizon=0.045, standing_iter=None).standing_iter == 2
+    solve = mpc.solver.solve
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append((kwargs["max_iter"], mpc._avoid_was_on))  # the replan's gating, decided before the solve
+        return solve(*args, **kwargs)
+
+    mpc.solver.solve = counted
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3))
+    mpc.reset(obs)
+    for k in range(3):  # a still obstacle 5 m away: out of reach
+        obs.time = k * mpc.replan_period
+        mpc.act(obs)
+    obs.obstacle_position, obs.obstacle_velocity = np.array([1.0, 0.0, 1.2]), np.array([-5.0, 0.0, 0.0])  # now a torso shot
+    for k in range(3, 5):
+        obs.time = k * mpc.replan_period
+        mpc.act(obs)
+    assert calls == [(3, False), (1, False), (1, False), (2, True), (2, True)]
 
 
 def test_dodge_seed_bad_input(h12):

@@ -206,6 +206,13 @@ class AvoidMPC:
         replan_rate: [Hz]; between replans u_ff + K dx is applied.
         max_iter: solver iterations per replan (2: with 1 the plans near the obstacle stay
             under-converged; see ``contact_weight``).
+        standing_iter: solver iterations of a replan at which no avoidance term is on (no knot
+            has the predicted obstacle within reach, see ``avoidance_margin``), after the first
+            plan; None: ``max_iter``. Default 1: such a replan solves the standing problem from the
+            last plan shifted, and one iteration there cut the wall time of CPS 0.15 m episodes by
+            27 % (seed-0 trajectories 0 and 1, both dodged either way) with the same outcomes on
+            the first 31 seed-1 trajectories and 23 / 15 / 2 successes / hits / falls against
+            24 / 14 / 2 on the first 40 of seed 0 (issue-5 notes).
         time_budget: wall-clock seconds per replan (None: no budget).
         weights: "paper" (Table V) or "code" (the reference task file).
         bounded: keep the position targets inside the joint ranges and the effort bounds (box-FDDP;
@@ -322,6 +329,7 @@ class AvoidMPC:
         n_knots: int | None = None,
         replan_rate: float = 50.0,
         max_iter: int = 2,
+        standing_iter: int | None = 1,
         time_budget: float | None = None,
         weights: str = "paper",
         bounded: bool = True,
@@ -360,6 +368,8 @@ class AvoidMPC:
                 raise InvalidInputError(f"{name} must be positive, got {value}")
         if max_iter < 1:
             raise InvalidInputError(f"max_iter must be >= 1, got {max_iter}")
+        if standing_iter is not None and (isinstance(standing_iter, bool) or int(standing_iter) != standing_iter or standing_iter < 1):
+            raise InvalidInputError(f"standing_iter must be an integer >= 1 or None, got {standing_iter!r}")
         if effort_bounds is None:
             effort_bounds = EFFORT_BOUNDS[sensors]
         if effort_limit_weight is None:
@@ -382,6 +392,7 @@ class AvoidMPC:
         self.adaptive_line_search = bool(adaptive_line_search)
         self.replan_period = 1.0 / replan_rate
         self.max_iter, self.time_budget = int(max_iter), time_budget
+        self.standing_iter = self.max_iter if standing_iter is None else int(standing_iter)
         self.obstacle_model = obstacle_model or BallisticObstacle()
         self.config = AvoidanceConfig(
             sensors=sensors, sensing_range=sensing_range, weights=weights, smooth=smooth, tof_inside=tof_inside, cps_inside=cps_inside
@@ -613,7 +624,10 @@ class AvoidMPC:
         on = self._select_avoidance(obstacle)
         fresh, self._avoid_was_on = on and not self._avoid_was_on, on
         start = time.perf_counter()
-        iterations = self.max_iter if self._plan is not None else max(self.max_iter, self.warmup_iter)
+        if self._plan is None:
+            iterations = max(self.max_iter, self.warmup_iter)
+        else:
+            iterations = self.max_iter if on else self.standing_iter
         if self.adaptive_line_search:
             first = 1.0 if self._plan is None or self._last_step <= 0.0 else min(1.0, 2.0 * self._last_step)
             self.solver.alphas = tuple(a for a in self._alphas if a <= first + 1e-12) or self._alphas[-1:]

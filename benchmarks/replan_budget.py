@@ -11,6 +11,11 @@ when the absolute times move.
 
     python benchmarks/replan_budget.py                       # CPS 0.25 m, trajectory 0, 0.6 s
     python benchmarks/replan_budget.py --config tof --range 0.25 --mpc max_iter=1
+    python benchmarks/replan_budget.py --range 0.15 --duration 3 --against standing_iter=null
+
+``--against KEY=VALUE`` then runs the whole episode again with those options changed ("B") and
+with the options as given ("A"), in interleaved rounds in this process, and prints the ratio of
+their wall times: a speed ratio measured in one run, so it holds under load.
 """
 
 from __future__ import annotations
@@ -62,14 +67,23 @@ def dynamics_floor(mpc, repeats: int = 20) -> tuple[float, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from wbc_avoid.evaluation import episode_arguments, episode_setup
+    from wbc_avoid import InvalidInputError
+    from wbc_avoid.evaluation import episode_arguments, episode_setup, parse_options
     from wbc_avoid.sim import EpisodeConfig, run_episode
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     excluded = " (the first replan is excluded)"
     episode_arguments(p, sensing_range=0.25, trajectory=0, trajectories=HERE / "trajectories.json", duration=0.6, duration_help=excluded)
+    p.add_argument("--against", action="append", default=[], metavar="KEY=VALUE", help="compare with these AvoidMPC options changed")
+    p.add_argument("--rounds", type=int, default=2, help="--against: interleaved rounds of each episode (default 2)")
     args = p.parse_args(argv)
+    if args.rounds < 1:
+        p.error(f"--rounds must be >= 1, got {args.rounds}")
     robot, trajectory, mpc = episode_setup(p, args)
+    try:
+        against = parse_options(args.mpc) | parse_options(args.against)
+    except InvalidInputError as exc:
+        p.error(str(exc))
     parts = ("derivatives", "backward", "line_search", "replan")
     counter = dict.fromkeys((*parts, "calc"), 0.0) | {f"n_{k}": 0 for k in (*parts, "calc")}
     mpc.problem.calc = _timed(counter, "calc", mpc.problem.calc)  # counted: a full evaluation of every knot
@@ -123,7 +137,36 @@ def main(argv: list[str] | None = None) -> int:
         f" x {mpc.T} knots x ({calcs:.2f} calcs + {diffs:.2f} calc_diffs) per replan = {1e3 * floor:.1f} ms,"
         f" floor / budget = {floor / budget:.2f}"
     )
+    if args.against:
+        compare(robot, trajectory, args, parse_options(args.mpc), against)
     return 0
+
+
+def compare(robot, trajectory, args, options_a: dict, options_b: dict) -> None:
+    """Whole episodes with options A and B, interleaved ``args.rounds`` times: their wall-time ratio."""
+    from wbc_avoid.evaluation import make_controller
+    from wbc_avoid.sim import EpisodeConfig, run_episode
+
+    walls: dict[str, list[float]] = {"A": [], "B": []}
+    last = {}
+    for _ in range(args.rounds):
+        for name, options in (("A", options_a), ("B", options_b)):
+            mpc = make_controller(robot, "mpc", args.config, args.sensing_range, options)
+            t = time.perf_counter()
+            record = run_episode(robot, mpc, trajectory, EpisodeConfig(duration=args.duration, record_targets=False))
+            walls[name].append(time.perf_counter() - t)
+            last[name] = (record, mpc.stats())
+    ratio = float(np.median(np.divide(walls["B"], walls["A"])))
+    rounds = f"{args.rounds} interleaved round{'s' if args.rounds > 1 else ''}"
+    print(f"  against {' '.join(args.against)} (B; A: the options as given), {args.duration:g} s episodes, {rounds}:")
+    for name in ("A", "B"):
+        record, stats = last[name]
+        outcome = "success" if record.success else "hit" if record.hit else "fell" if record.fell else "failed"
+        print(
+            f"    {name}: wall {np.median(walls[name]):.1f} s, {stats['mean_iterations']:.2f} iterations per replan"
+            f" (the first plan's included), {outcome}"
+        )
+    print(f"    wall B / A = {ratio:.2f} (median of the rounds' ratios)")
 
 
 if __name__ == "__main__":

@@ -25,3 +25,15 @@ def test_replan_budget_runs(capsys):
     assert knots == 10 and calcs - trials > 0.98 and diffs >= 1.0
     # the contact dynamics are part of every replan, so their floor is below the whole replan
     assert 0.0 < floor_ms < ms["total"]
+
+
+def test_against_prints_a_ratio_of_one_run(capsys):
+    module = load_benchmark("replan_budget")
+    options = ["--duration", "0.07", "--mpc", "horizon=0.15", "--mpc", "warmup_iter=2"]
+    assert module.main([*options, "--against", "max_iter=1", "--against", "standing_iter=null", "--rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    a = re.search(r"A: wall [\d.]+ s, ([\d.]+) iterations per replan", out)
+    b = re.search(r"B: wall [\d.]+ s, ([\d.]+) iterations per replan", out)
+    assert a and b, out
+    assert float(b[1]) < float(a[1])  # B: one iteration at every replan, A: two where the obstacle is within reach
+    assert re.search(r"wall B / A = [\d.]+", out)

@@ -44,12 +44,10 @@ def test_wide_miss_needs_no_avoidance(h12, mpc):
     assert missed.success and missed.min_clearance > 0.5
     magnitude = action_magnitude(missed.targets, h12.u_home)
     assert magnitude[10:].max() < 0.05
-    # Out of sensing range the avoidance terms are zero: with the same iterations at every replan
-    # (the default gives the replans with the obstacle within reach more) the targets match the
-    # no-obstacle run.
-    same_iterations = AvoidMPC(h12, sensors="cps", sensing_range=0.25, standing_iter=None)
-    quiet = run_episode(h12, same_iterations, None, EpisodeConfig(duration=1.0))
-    missed = run_episode(h12, same_iterations, miss_trajectory(h12), EpisodeConfig(duration=1.0))
+    # Out of sensing range the avoidance terms are zero: the targets match the no-obstacle run
+    # (both iterate max_iter times at every replan; with standing_iter=1 the replans with the
+    # obstacle within reach would iterate more than the no-obstacle run's, and the targets differ).
+    quiet = run_episode(h12, mpc, None, EpisodeConfig(duration=1.0))
     np.testing.assert_allclose(missed.targets, quiet.targets, atol=1e-9)
 
 
@@ -456,8 +454,8 @@ def test_failed_dodge_replan_is_retried(h12):
 
 def test_standing_iter_only_where_no_avoidance_term_is_on(h12):
     """``standing_iter`` iterations at the replans without an avoidance term on, ``max_iter`` at the others."""
-    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3)
-    assert mpc.standing_iter == 1 and AvoidMPC(h12, horizon=0.045, standing_iter=None).standing_iter == 2
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3, standing_iter=1)
+    assert mpc.standing_iter == 1 and AvoidMPC(h12, horizon=0.045).standing_iter == 2  # default: max_iter
     solve = mpc.solver.solve
     calls = []
 

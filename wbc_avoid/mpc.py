@@ -208,11 +208,12 @@ class AvoidMPC:
             under-converged; see ``contact_weight``).
         standing_iter: solver iterations of a replan at which no avoidance term is on (no knot
             has the predicted obstacle within reach, see ``avoidance_margin``), after the first
-            plan; None: ``max_iter``. Default 1: such a replan solves the standing problem from the
-            last plan shifted, and one iteration there cut the wall time of CPS 0.15 m episodes by
-            27 % (seed-0 trajectories 0 and 1, both dodged either way) with the same outcomes on
-            the first 31 seed-1 trajectories and 23 / 15 / 2 successes / hits / falls against
-            24 / 14 / 2 on the first 40 of seed 0 (issue-5 notes).
+            plan. None (default): ``max_iter``. Such a replan solves the standing problem from the
+            last plan shifted; 1 cut the wall time of CPS 0.15 m episodes to 0.73-0.74
+            (``benchmarks/replan_budget.py --against``), with the same outcomes on the first 31
+            seed-1 trajectories and 23 / 15 / 2 successes / hits / falls against 24 / 14 / 2 on the
+            first 40 of seed 0. Not the default until every sensor set is measured with it
+            (``benchmarks/RESULTS.md``).
         time_budget: wall-clock seconds per replan (None: no budget).
         weights: "paper" (Table V) or "code" (the reference task file).
         bounded: keep the position targets inside the joint ranges and the effort bounds (box-FDDP;
@@ -329,7 +330,7 @@ class AvoidMPC:
         n_knots: int | None = None,
         replan_rate: float = 50.0,
         max_iter: int = 2,
-        standing_iter: int | None = 1,
+        standing_iter: int | None = None,
         time_budget: float | None = None,
         weights: str = "paper",
         bounded: bool = True,

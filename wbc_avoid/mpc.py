@@ -209,11 +209,11 @@ class AvoidMPC:
         standing_iter: solver iterations of a replan at which no avoidance term is on (no knot
             has the predicted obstacle within reach, see ``avoidance_margin``), after the first
             plan. None (default): ``max_iter``. Such a replan solves the standing problem from the
-            last plan shifted; 1 cut the wall time of CPS 0.15 m episodes to 0.73-0.74
-            (``benchmarks/replan_budget.py --against``), with the same outcomes on the first 31
-            seed-1 trajectories and 23 / 15 / 2 successes / hits / falls against 24 / 14 / 2 on the
-            first 40 of seed 0. Not the default until every sensor set is measured with it
-            (``benchmarks/RESULTS.md``).
+            last plan shifted; 1 cut the wall time of dodged CPS 0.15 m episodes to 0.64-0.74
+            (``benchmarks/replan_budget.py --against``) and gave 58 % / 55 % on the two 100-trajectory
+            sets against the default's 61 % / 54 %, but the unnormalized form fell 8 times more on
+            both (23 % / 14 % against 28 % / 18 %): its recoveries after a dodge need the second
+            iteration (``benchmarks/RESULTS.md``, session 11).
         time_budget: wall-clock seconds per replan (None: no budget).
         weights: "paper" (Table V) or "code" (the reference task file).
         bounded: keep the position targets inside the joint ranges and the effort bounds (box-FDDP;

@@ -476,6 +476,30 @@ def test_standing_iter_only_where_no_avoidance_term_is_on(h12):
     assert calls == [(3, False), (1, False), (1, False), (2, True), (2, True)]
 
 
+def test_standing_tol_keeps_max_iter_until_the_last_replan_converged(h12):
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3))
+    counts = {}
+    for tol in (0.0, 1e12):
+        mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3, standing_iter=1, standing_tol=tol)
+        solve, calls = mpc.solver.solve, []
+
+        def counted(*args, solve=solve, calls=calls, **kwargs):
+            calls.append(kwargs["max_iter"])
+            return solve(*args, **kwargs)
+
+        mpc.solver.solve = counted
+        obs.time = 0.0
+        mpc.reset(obs)
+        for k in range(3):  # out of reach at every replan
+            obs.time = k * mpc.replan_period
+            mpc.act(obs)
+        assert mpc._last_stop > 0.0  # FDDP's criterion after two iterations from home is not exactly 0
+        counts[tol] = calls
+    assert counts == {0.0: [3, 2, 2], 1e12: [3, 1, 1]}
+    with pytest.raises(InvalidInputError, match="standing_tol"):
+        AvoidMPC(h12, horizon=0.045, standing_tol=-1.0)
+
+
 def test_dodge_seed_bad_input(h12):
     for bad, match in (
         ("crouch", "list of seeds"),

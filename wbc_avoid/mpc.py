@@ -214,6 +214,9 @@ class AvoidMPC:
             sets against the default's 61 % / 54 %, but the unnormalized form fell 8 times more on
             both (23 % / 14 % against 28 % / 18 %): its recoveries after a dodge need the second
             iteration (``benchmarks/RESULTS.md``, session 11).
+        standing_tol: with ``standing_iter``, give such a replan ``standing_iter`` iterations only
+            when the last replan's stopping criterion (FDDP's, :attr:`Solution.stop`) was at most
+            this; None (default): always. A robot recovering from a dodge keeps ``max_iter``.
         time_budget: wall-clock seconds per replan (None: no budget).
         weights: "paper" (Table V) or "code" (the reference task file).
         bounded: keep the position targets inside the joint ranges and the effort bounds (box-FDDP;
@@ -331,6 +334,7 @@ class AvoidMPC:
         replan_rate: float = 50.0,
         max_iter: int = 2,
         standing_iter: int | None = None,
+        standing_tol: float | None = None,
         time_budget: float | None = None,
         weights: str = "paper",
         bounded: bool = True,
@@ -394,6 +398,10 @@ class AvoidMPC:
         self.replan_period = 1.0 / replan_rate
         self.max_iter, self.time_budget = int(max_iter), time_budget
         self.standing_iter = self.max_iter if standing_iter is None else int(standing_iter)
+        if standing_tol is not None and not (np.isfinite(standing_tol) and standing_tol >= 0):
+            raise InvalidInputError(f"standing_tol must be >= 0 or None, got {standing_tol!r}")
+        self.standing_tol = None if standing_tol is None else float(standing_tol)
+        self._last_stop = np.inf
         self.obstacle_model = obstacle_model or BallisticObstacle()
         self.config = AvoidanceConfig(
             sensors=sensors, sensing_range=sensing_range, weights=weights, smooth=smooth, tof_inside=tof_inside, cps_inside=cps_inside
@@ -554,6 +562,7 @@ class AvoidMPC:
         self.stats_ = MPCStats()
         self._plan = None
         self._last_step = 0.0
+        self._last_stop = np.inf
         self._avoid_was_on = False
         x = np.r_[observation.q, observation.v]
         self.problem.set_x0(x)
@@ -628,7 +637,8 @@ class AvoidMPC:
         if self._plan is None:
             iterations = max(self.max_iter, self.warmup_iter)
         else:
-            iterations = self.max_iter if on else self.standing_iter
+            settled = self.standing_tol is None or self._last_stop <= self.standing_tol
+            iterations = self.standing_iter if not on and settled else self.max_iter
         if self.adaptive_line_search:
             first = 1.0 if self._plan is None or self._last_step <= 0.0 else min(1.0, 2.0 * self._last_step)
             self.solver.alphas = tuple(a for a in self._alphas if a <= first + 1e-12) or self._alphas[-1:]
@@ -647,6 +657,7 @@ class AvoidMPC:
             self.problem.us[:] = self.u_home
             if fresh:
                 self._avoid_was_on = False  # the obstacle's first plan failed: the next replan is its first again
+            self._last_stop = np.inf  # not settled: the next replan iterates max_iter times
             return
         finally:
             elapsed = time.perf_counter() - start
@@ -656,6 +667,7 @@ class AvoidMPC:
         self.stats_.iterations += solution.iterations
         steps = [h.step for h in solution.history if h.step > 0.0]
         self._last_step = steps[-1] if steps else 0.0
+        self._last_stop = solution.stop
         self.stats_.costs.append(solution.cost)
         self._plan = (solution.xs.copy(), solution.us.copy(), solution.K.copy(), self.problem.u_lb.copy(), self.problem.u_ub.copy())
         self._plan_time = observation.time

@@ -43,7 +43,7 @@ def compare(path: Path, fresh: list[Trajectory], meta: dict, tol: float) -> tupl
     for a, b in zip(stored, fresh, strict=True):
         if (a.index, a.target_site) != (b.index, b.target_site):
             return False, f"trajectory {b.index}: target {a.target_site!r} against {b.target_site!r}"
-        diff = max(float(np.max(np.abs(np.subtract(_numbers(a), _numbers(b))))), 0.0)
+        diff = float(np.max(np.abs(np.subtract(_numbers(a), _numbers(b)))))
         if not diff <= tol:  # also catches NaN
             return False, f"trajectory {b.index}: numbers differ by {diff:.3g} (> {tol:g})"
         worst = max(worst, diff)

@@ -81,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--rounds must be >= 1, got {args.rounds}")
     robot, trajectory, mpc = episode_setup(p, args)
     try:
-        against = parse_options(args.mpc) | parse_options(args.against)
+        options = parse_options(args.mpc)
+        against = options | parse_options(args.against)
     except InvalidInputError as exc:
         p.error(str(exc))
     parts = ("derivatives", "backward", "line_search", "replan")
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         f" floor / budget = {floor / budget:.2f}"
     )
     if args.against:
-        compare(robot, trajectory, args, parse_options(args.mpc), against)
+        compare(robot, trajectory, args, options, against)
     return 0
 
 
@@ -152,15 +153,14 @@ def compare(robot, trajectory, args, options_a: dict, options_b: dict) -> None:
     for _ in range(args.rounds):
         for name, options in (("A", options_a), ("B", options_b)):
             mpc = make_controller(robot, "mpc", args.config, args.sensing_range, options)
-            t = time.perf_counter()
-            record = run_episode(robot, mpc, trajectory, EpisodeConfig(duration=args.duration, record_targets=False))
-            walls[name].append(time.perf_counter() - t)
-            last[name] = (record, mpc.stats())
+            last[name] = record = run_episode(robot, mpc, trajectory, EpisodeConfig(duration=args.duration, record_targets=False))
+            walls[name].append(record.wall_time)
     ratio = float(np.median(np.divide(walls["B"], walls["A"])))
     rounds = f"{args.rounds} interleaved round{'s' if args.rounds > 1 else ''}"
     print(f"  against {' '.join(args.against)} (B; A: the options as given), {args.duration:g} s episodes, {rounds}:")
     for name in ("A", "B"):
-        record, stats = last[name]
+        record = last[name]
+        stats = record.controller_stats
         outcome = "success" if record.success else "hit" if record.hit else "fell" if record.fell else "failed"
         print(
             f"    {name}: wall {np.median(walls[name]):.1f} s, {stats['mean_iterations']:.2f} iterations per replan"

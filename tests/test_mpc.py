@@ -88,7 +88,7 @@ def test_bad_input(h12):
         AvoidMPC(h12, horizon=0.045, n_knots=None, avoidance_margin=-1.0)
     with pytest.raises(InvalidInputError, match="pd_theta"):
         AvoidMPC(h12, horizon=0.045, n_knots=None, pd_theta=0.25)
-    for bad in (0, 1.5, True, -1):
+    for bad in (0, 1.5, True, -1, "two"):
         with pytest.raises(InvalidInputError, match="standing_iter"):
             AvoidMPC(h12, horizon=0.045, n_knots=None, standing_iter=bad)
 

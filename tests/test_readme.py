@@ -23,8 +23,9 @@ def test_python_snippets_run(monkeypatch, capsys):
         exec(compile(code, "README.md", "exec"), namespace)
     out = capsys.readouterr().out
     assert "replans" in out and "failures" in out
-    record = namespace["record"]
-    assert record.success in (True, False) and record.min_clearance > -1.0  # an outcome, whatever it is
+    stats = namespace["record"].controller_stats
+    # the obstacle starts 2-3 m away at <= 6 m/s: at least 0.33 s, 16 replans at 50 Hz, whatever the outcome
+    assert stats["failures"] == 0 and stats["replans"] >= 16
     targets = namespace["targets"]
     assert targets.shape == (21,) and np.all(np.isfinite(targets))
 

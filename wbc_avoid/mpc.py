@@ -106,6 +106,13 @@ DODGE_SEEDS: dict[str, dict[str, float]] = {
 from ``home``, by joint name (joints not named keep their home target)."""
 
 
+def _check_iterations(name: str, value) -> int:
+    """``value`` as an iteration count (an integer >= 1, not a bool); InvalidInputError naming ``name`` otherwise."""
+    if isinstance(value, bool) or not (isinstance(value, numbers.Integral) and value >= 1):
+        raise InvalidInputError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
 def knot_durations(horizon: float, dt: float, n_knots: int | None = None) -> np.ndarray:
     """Durations [s] of the knots of a horizon.
 
@@ -373,8 +380,8 @@ class AvoidMPC:
                 raise InvalidInputError(f"{name} must be positive, got {value}")
         if max_iter < 1:
             raise InvalidInputError(f"max_iter must be >= 1, got {max_iter}")
-        if standing_iter is not None and (isinstance(standing_iter, bool) or int(standing_iter) != standing_iter or standing_iter < 1):
-            raise InvalidInputError(f"standing_iter must be an integer >= 1 or None, got {standing_iter!r}")
+        if standing_iter is not None:
+            _check_iterations("standing_iter", standing_iter)
         if effort_bounds is None:
             effort_bounds = EFFORT_BOUNDS[sensors]
         if effort_limit_weight is None:
@@ -471,9 +478,7 @@ class AvoidMPC:
             raise InvalidInputError(f"effort_bounds must be 'contain', 'clip' or 'none', got {effort_bounds!r}")
         self.effort_bounds = effort_bounds
         self.dodge_seeds = self._dodge_offsets(dodge_seeds)
-        if isinstance(dodge_iter, bool) or not (isinstance(dodge_iter, numbers.Integral) and dodge_iter >= 1):
-            raise InvalidInputError(f"dodge_iter must be an integer >= 1, got {dodge_iter!r}")
-        self.dodge_iter = int(dodge_iter)
+        self.dodge_iter = _check_iterations("dodge_iter", dodge_iter)
         self._avoid_was_on = False
         self.stats_ = MPCStats()
         self._plan: tuple[np.ndarray, ...] | None = None

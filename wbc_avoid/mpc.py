@@ -113,6 +113,16 @@ def _check_iterations(name: str, value) -> int:
     return int(value)
 
 
+def _check_weights(name: str, weights: Mapping[str, float] | None) -> dict[str, float]:
+    """``weights`` as a dict of finite weights >= 0 by term name; InvalidInputError naming ``name`` otherwise."""
+    out: dict[str, float] = {}
+    for term, value in dict(weights or {}).items():
+        if isinstance(value, bool) or not (isinstance(value, numbers.Real) and np.isfinite(value) and value >= 0):
+            raise InvalidInputError(f"{name}[{term!r}] must be a finite weight >= 0, got {value!r}")
+        out[str(term)] = float(value)
+    return out
+
+
 def knot_durations(horizon: float, dt: float, n_knots: int | None = None) -> np.ndarray:
     """Durations [s] of the knots of a horizon.
 
@@ -224,6 +234,17 @@ class AvoidMPC:
         standing_tol: with ``standing_iter``, give such a replan ``standing_iter`` iterations only
             when the last replan's stopping criterion (FDDP's, :attr:`Solution.stop`) was at most
             this; None (default): always. A robot recovering from a dodge keeps ``max_iter``.
+        standing_weights: cost term name -> weight (before the dt scaling of running knots) at the
+            replans where no avoidance term is on (as for ``standing_iter``): the recovery after a
+            dodge, and the standing before an obstacle is near. At the other replans each term has
+            its usual weight. ``capture_point`` may be named with ``capture_weight`` 0: the term is
+            then built at its knots (``capture_after``) and counts only at those replans. Avoidance
+            terms cannot be named (they are off there). None (default): no change.
+        standing_after: when a replan counts as standing for ``standing_iter`` and
+            ``standing_weights``: "reach" (default) when no knot has the predicted obstacle within
+            reach; "pass" also once the obstacle is past its closest approach (its predicted
+            distance to the observed base grows along the whole horizon), while the avoidance
+            terms still count at the knots where it is in reach.
         time_budget: wall-clock seconds per replan (None: no budget).
         weights: "paper" (Table V) or "code" (the reference task file).
         bounded: keep the position targets inside the joint ranges and the effort bounds (box-FDDP;
@@ -370,6 +391,8 @@ class AvoidMPC:
         clearance_margin: float = 0.05,
         dodge_seeds: Sequence[str | Mapping[str, float]] = (),
         dodge_iter: int = 30,
+        standing_weights: Mapping[str, float] | None = None,
+        standing_after: str = "reach",
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -444,11 +467,11 @@ class AvoidMPC:
         if not (np.isfinite(clearance_margin) and clearance_margin >= 0):
             raise InvalidInputError(f"clearance_margin must be a distance >= 0 in m, got {clearance_margin}")
         self.clearance_weight, self.clearance_margin = float(clearance_weight), float(clearance_margin)
-        self.weight_overrides = {}
-        for name, value in dict(weight_overrides or {}).items():
-            if isinstance(value, bool) or not (isinstance(value, numbers.Real) and np.isfinite(value) and value >= 0):
-                raise InvalidInputError(f"weight_overrides[{name!r}] must be a finite weight >= 0, got {value!r}")
-            self.weight_overrides[str(name)] = float(value)
+        self.weight_overrides = _check_weights("weight_overrides", weight_overrides)
+        self.standing_weights = _check_weights("standing_weights", standing_weights)
+        if standing_after not in ("reach", "pass"):
+            raise InvalidInputError(f"standing_after must be 'reach' or 'pass', got {standing_after!r}")
+        self.standing_after = standing_after
 
         starts = np.r_[0.0, np.cumsum(self.knot_dts)]
         knots = [self._knot(terminal=False, dt=h, start=t) for h, t in zip(self.knot_dts, starts, strict=False)]
@@ -466,7 +489,24 @@ class AvoidMPC:
         unknown = sorted(set(self.weight_overrides) - known)
         if unknown:
             raise InvalidInputError(f"weight_overrides: unknown cost terms {unknown}; terms: {sorted(known)}")
+        avoid_names = set().union(*self._avoid_names)
+        unknown = sorted(set(self.standing_weights) - (known - avoid_names))
+        if unknown:
+            raise InvalidInputError(
+                f"standing_weights: {unknown} are not standing-time cost terms; terms: {sorted(known - avoid_names)}"
+            )
         self._costs = [m.costs for m in self.running] + [self.terminal.costs]
+        # per knot, (weight, active) of each term standing_weights names: at the other replans, and at the standing ones
+        scales = [h / self.dt for h in self.knot_dts] + [1.0]
+        self._weight_modes = [
+            {
+                name: ((c[name].weight, c[name].active), (value * scale, value > 0.0))
+                for name, value in self.standing_weights.items()
+                if name in c
+            }
+            for c, scale in zip(self._costs, scales, strict=True)
+        ]
+        self._standing_mode = False
         self._reach = skin_reach(robot) + self.sensing_range + self.config_radius
         self.u_home = np.array(robot.u_home)
         act = self.running[0].actuation
@@ -529,7 +569,9 @@ class AvoidMPC:
         # the terminal knot is the horizon's end, at or after every capture_after in [0, horizon]
         # (its start, T dt, falls short of the horizon when dt does not divide it: 0.99 s for 1 s)
         capture = self.capture_weight if terminal or start >= self.capture_after - 1e-9 else 0.0
-        extra = {"capture_weight": capture, "capture_margin": self.capture_margin}
+        # a capture term only the standing replans weigh is built with a placeholder weight, then off
+        standing_capture = capture == 0.0 and "capture_point" in self.standing_weights and (terminal or start >= self.capture_after - 1e-9)
+        extra = {"capture_weight": 1.0 if standing_capture else capture, "capture_margin": self.capture_margin}
         for term in standing_terms(self.robot, ndx, nu, weights=self.weights, **extra):
             if terminal and term.residual.uses_u:
                 continue
@@ -551,6 +593,9 @@ class AvoidMPC:
         for name, value in self.weight_overrides.items():
             if name in costs:
                 costs.set_weight(name, value)
+        if standing_capture:
+            costs.set_weight("capture_point", 0.0)
+            costs.set_active("capture_point", False)
         if not terminal:
             # Running costs are a Riemann sum over the horizon: a knot of duration dt_k counts
             # dt_k / dt times a knot of dt (1 on the paper's uniform grid), so coarse far knots
@@ -569,6 +614,7 @@ class AvoidMPC:
         self._last_step = 0.0
         self._last_stop = np.inf
         self._avoid_was_on = False
+        self._set_standing_mode(False)
         x = np.r_[observation.q, observation.v]
         self.problem.set_x0(x)
         self.problem.xs[:] = x
@@ -622,6 +668,17 @@ class AvoidMPC:
                     costs.set_active(name, bool(on))
         return bool(near.any())
 
+    def _set_standing_mode(self, standing: bool) -> None:
+        """Give the terms ``standing_weights`` names their standing (True) or usual weights."""
+        if standing == self._standing_mode:
+            return
+        self._standing_mode = standing
+        for costs, modes in zip(self._costs, self._weight_modes, strict=True):
+            for name, pair in modes.items():
+                weight, active = pair[1] if standing else pair[0]
+                costs.set_weight(name, weight)
+                costs.set_active(name, active)
+
     def _replan(self, observation: Observation, x: np.ndarray) -> None:
         self.problem.set_x0(x)  # invalidates the problem's evaluations: the warm start below writes xs/us in place
         if self._plan is not None:
@@ -638,12 +695,14 @@ class AvoidMPC:
             set_obstacle(terms, p_obs)
         on = self._select_avoidance(obstacle)
         fresh, self._avoid_was_on = on and not self._avoid_was_on, on
+        standing = not on or (self.standing_after == "pass" and bool(np.all(np.diff(np.linalg.norm(obstacle - x[:3], axis=1)) > 0.0)))
+        self._set_standing_mode(standing)
         start = time.perf_counter()
         if self._plan is None:
             iterations = max(self.max_iter, self.warmup_iter)
         else:
             settled = self.standing_tol is None or self._last_stop <= self.standing_tol
-            iterations = self.standing_iter if not on and settled else self.max_iter
+            iterations = self.standing_iter if standing and settled else self.max_iter
         if self.adaptive_line_search:
             first = 1.0 if self._plan is None or self._last_step <= 0.0 else min(1.0, 2.0 * self._last_step)
             self.solver.alphas = tuple(a for a in self._alphas if a <= first + 1e-12) or self._alphas[-1:]

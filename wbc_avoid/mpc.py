@@ -492,9 +492,7 @@ class AvoidMPC:
         avoid_names = set().union(*self._avoid_names)
         unknown = sorted(set(self.standing_weights) - (known - avoid_names))
         if unknown:
-            raise InvalidInputError(
-                f"standing_weights: {unknown} are not standing-time cost terms; terms: {sorted(known - avoid_names)}"
-            )
+            raise InvalidInputError(f"standing_weights: {unknown} are not standing-time cost terms; terms: {sorted(known - avoid_names)}")
         self._costs = [m.costs for m in self.running] + [self.terminal.costs]
         # per knot, (weight, active) of each term standing_weights names: at the other replans, and at the standing ones
         scales = [h / self.dt for h in self.knot_dts] + [1.0]

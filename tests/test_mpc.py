@@ -515,3 +515,82 @@ def test_dodge_seed_bad_input(h12):
         with pytest.raises(InvalidInputError, match="dodge_iter"):
             AvoidMPC(h12, horizon=0.045, dodge_iter=bad)
     assert AvoidMPC(h12, horizon=0.045, dodge_seeds=[{"torso_joint": 0.3}]).dodge_seeds["seed 0"][12] == 0.3
+
+
+def _counted_solves(mpc, calls):
+    """Record the iteration count of every solve of ``mpc``."""
+    solve = mpc.solver.solve
+
+    def counted(*args, **kwargs):
+        calls.append(kwargs["max_iter"])
+        return solve(*args, **kwargs)
+
+    mpc.solver.solve = counted
+
+
+def test_standing_weights_switch_with_the_standing_replans(h12):
+    """standing_weights holds at the replans without an avoidance term on; the usual weights at the others."""
+    mpc = AvoidMPC(
+        h12, sensors="cps", sensing_range=0.25, horizon=0.09, warmup_iter=1, capture_after=0.045,
+        standing_weights={"capture_point": 1e4, "height": 50.0},
+    )  # fmt: skip
+    costs = [m.costs for m in mpc.running] + [mpc.terminal.costs]
+    assert ["capture_point" in c for c in costs] == [False, False, False, True, True, True, True]
+    usual = costs[0].terms["height"].weight
+    assert usual != 50.0
+
+    def weights():
+        cap = [(c.terms["capture_point"].weight, c.terms["capture_point"].active) for c in costs if "capture_point" in c]
+        return cap, {c.terms["height"].weight for c in costs}
+
+    assert weights() == ([(0.0, False)] * 4, {usual})  # built for the standing replans alone: off until one
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3))
+    mpc.reset(obs)
+    mpc.act(obs)  # out of reach: standing
+    assert weights() == ([(1e4, True)] * 4, {50.0})
+    obs.time = mpc.replan_period
+    obs.obstacle_position, obs.obstacle_velocity = np.array([1.0, 0.0, 1.2]), np.array([-5.0, 0.0, 0.0])  # a torso shot
+    mpc.act(obs)
+    assert weights() == ([(0.0, False)] * 4, {usual})
+    obs.time = 2 * mpc.replan_period
+    obs.obstacle_position, obs.obstacle_velocity = np.array([5.0, 0.0, 1.0]), np.zeros(3)
+    mpc.act(obs)
+    assert weights() == ([(1e4, True)] * 4, {50.0})
+    mpc.reset(obs)  # a new episode starts with the usual weights
+    assert weights() == ([(0.0, False)] * 4, {usual})
+    # the standing weights count in the cost: one trajectory evaluated in either mode
+    moving = mpc.problem.xs.copy()
+    moving[:, h12.nq] = 1.0  # the base moving forward at 1 m/s at every knot: the capture point past the toes
+    mpc._set_standing_mode(True)
+    standing = mpc.problem.calc(moving, mpc.problem.us)
+    mpc._set_standing_mode(False)
+    assert standing - mpc.problem.calc(moving, mpc.problem.us) > 1.0
+    for bad, match in (
+        ({"cps_proximity": 1.0}, "not standing-time cost terms"),
+        ({"jump": 1.0}, "not standing-time cost terms"),
+        ({"height": -1.0}, "finite weight"),
+        ({"height": True}, "finite weight"),
+    ):
+        with pytest.raises(InvalidInputError, match=match):
+            AvoidMPC(h12, horizon=0.045, standing_weights=bad)
+
+
+def test_standing_after_pass_counts_a_receding_obstacle_as_standing(h12):
+    """standing_after="pass": a replan with the obstacle in reach but moving away counts as standing."""
+    behind = (np.array([-0.5, 0.0, 1.2]), np.array([-5.0, 0.0, 0.0]))  # past the robot, within reach, receding
+    coming = (np.array([1.0, 0.0, 1.2]), np.array([-5.0, 0.0, 0.0]))
+    counts = {}
+    for after in ("reach", "pass"):
+        mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3, standing_iter=1, standing_after=after)
+        calls = []
+        _counted_solves(mpc, calls)
+        obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), *coming)
+        mpc.reset(obs)
+        for k, (p, v) in enumerate((coming, coming, behind, behind)):
+            obs.time, obs.obstacle_position, obs.obstacle_velocity = k * mpc.replan_period, p, v
+            mpc.act(obs)
+            assert mpc._avoid_was_on  # in reach at every replan
+        counts[after] = calls
+    assert counts == {"reach": [3, 2, 2, 2], "pass": [3, 2, 1, 1]}
+    with pytest.raises(InvalidInputError, match="standing_after"):
+        AvoidMPC(h12, horizon=0.045, standing_after="later")

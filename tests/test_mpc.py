@@ -9,7 +9,7 @@ import pytest
 from wbc_avoid import InvalidInputError
 from wbc_avoid.evaluation import action_magnitude
 from wbc_avoid.launcher import Trajectory, aimed_trajectory
-from wbc_avoid.mpc import AvoidMPC, BallisticObstacle, knot_durations, skin_reach
+from wbc_avoid.mpc import STANDING_CAPTURE_WEIGHT, STANDING_WEIGHTS, AvoidMPC, BallisticObstacle, knot_durations, skin_reach
 from wbc_avoid.sim import EpisodeConfig, Observation, run_episode
 
 
@@ -594,3 +594,22 @@ def test_standing_after_pass_counts_a_receding_obstacle_as_standing(h12):
     assert counts == {"reach": [3, 2, 2, 2], "pass": [3, 2, 1, 1]}
     with pytest.raises(InvalidInputError, match="standing_after"):
         AvoidMPC(h12, horizon=0.045, standing_after="later")
+
+
+def test_standing_weights_default_per_sensor_set(h12):
+    """None resolves to STANDING_WEIGHTS: a standing-only capture term for cps_unnormalized, none for cps."""
+    assert STANDING_WEIGHTS["cps_unnormalized"] == {"capture_point": STANDING_CAPTURE_WEIGHT}
+    assert all(STANDING_WEIGHTS[s] == {} for s in ("cps", "tof", "cps+tof"))
+    kwargs = {"sensing_range": 0.15, "horizon": 0.09, "capture_after": 0.045}
+    unnormalized = AvoidMPC(h12, sensors="cps_unnormalized", **kwargs)
+    assert unnormalized.standing_weights == {"capture_point": STANDING_CAPTURE_WEIGHT}
+    assert unnormalized.standing_after == "pass"
+    costs = [m.costs for m in unnormalized.running] + [unnormalized.terminal.costs]
+    capture = [(c.terms["capture_point"].weight, c.terms["capture_point"].active) for c in costs if "capture_point" in c]
+    assert capture == [(0.0, False)] * 4  # built, and off until a standing replan
+    cps = AvoidMPC(h12, sensors="cps", **kwargs)
+    assert cps.standing_weights == {} and not any("capture_point" in m.costs for m in cps.running)
+    assert "capture_point" not in cps.terminal.costs
+    # {} switches the default off
+    off = AvoidMPC(h12, sensors="cps_unnormalized", standing_weights={}, **kwargs)
+    assert not any("capture_point" in m.costs for m in off.running) and "capture_point" not in off.terminal.costs

@@ -93,6 +93,15 @@ EFFORT_BOUNDS = {"cps": "none", "tof": "none", "cps+tof": "none", "cps_unnormali
 """Default ``effort_bounds`` per sensor set (measured on both trajectory sets: issue-5 notes)."""
 EFFORT_LIMIT_WEIGHT = 100.0
 """Default ``effort_limit_weight`` where the effort box is off (``effort_bounds="none"``)."""
+STANDING_CAPTURE_WEIGHT = 1e4
+"""Weight of the ``capture_point`` term at the standing replans, where :data:`STANDING_WEIGHTS` names it."""
+STANDING_WEIGHTS: dict[str, dict[str, float]] = {
+    "cps": {},
+    "tof": {},
+    "cps+tof": {},
+    "cps_unnormalized": {"capture_point": STANDING_CAPTURE_WEIGHT},
+}
+"""Default ``standing_weights`` per sensor set (measured on both trajectory sets: issue-5 notes)."""
 
 DODGE_SEEDS: dict[str, dict[str, float]] = {
     # knees bent, hips and ankles flexed by half as much: the pelvis drops about 0.1 m with the torso upright
@@ -223,9 +232,9 @@ class AvoidMPC:
         replan_rate: [Hz]; between replans u_ff + K dx is applied.
         max_iter: solver iterations per replan (2: with 1 the plans near the obstacle stay
             under-converged; see ``contact_weight``).
-        standing_iter: solver iterations of a replan at which no avoidance term is on (no knot
-            has the predicted obstacle within reach, see ``avoidance_margin``), after the first
-            plan. None (default): ``max_iter``. Such a replan solves the standing problem from the
+        standing_iter: solver iterations of a replan that counts as standing (``standing_after``;
+            with "reach", no knot has the predicted obstacle within reach, see
+            ``avoidance_margin``), after the first plan. None (default): ``max_iter``. Such a replan solves the standing problem from the
             last plan shifted; 1 cut the wall time of dodged CPS 0.15 m episodes to 0.64-0.74
             (``benchmarks/replan_budget.py --against``) and gave 58 % / 55 % on the two 100-trajectory
             sets against the default's 61 % / 54 %, but the unnormalized form lost 8 episodes to
@@ -239,12 +248,16 @@ class AvoidMPC:
             dodge, and the standing before an obstacle is near. At the other replans each term has
             its usual weight. ``capture_point`` may be named with ``capture_weight`` 0: the term is
             then built at its knots (``capture_after``) and counts only at those replans. Avoidance
-            terms cannot be named (they are off there). None (default): no change.
+            terms cannot be named (they are off there). None (default): :data:`STANDING_WEIGHTS`
+            for the sensor set, ``{"capture_point": 1e4}`` for ``cps_unnormalized`` (its bowing
+            dodges fall less: 35 % / 23 % on the two 100-trajectory sets against 26 % / 19 %,
+            ``benchmarks/RESULTS.md``, session 12) and no change for the others; ``{}``: no change.
         standing_after: when a replan counts as standing for ``standing_iter`` and
-            ``standing_weights``: "reach" (default) when no knot has the predicted obstacle within
-            reach; "pass" also once the obstacle is past its closest approach (its predicted
-            distance to the observed base grows along the whole horizon), while the avoidance
-            terms still count at the knots where it is in reach.
+            ``standing_weights``: "pass" (default) when no knot has the predicted obstacle within
+            reach, and also once the obstacle is past its closest approach (its predicted distance
+            to the observed base grows along the whole horizon), while the avoidance terms still
+            count at the knots where it is in reach; "reach" only in the first case (the rule
+            behind the session-11 ``standing_iter`` figures).
         time_budget: wall-clock seconds per replan (None: no budget).
         weights: "paper" (Table V) or "code" (the reference task file).
         bounded: keep the position targets inside the joint ranges and the effort bounds (box-FDDP;
@@ -392,7 +405,7 @@ class AvoidMPC:
         dodge_seeds: Sequence[str | Mapping[str, float]] = (),
         dodge_iter: int = 30,
         standing_weights: Mapping[str, float] | None = None,
-        standing_after: str = "reach",
+        standing_after: str = "pass",
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -468,6 +481,8 @@ class AvoidMPC:
             raise InvalidInputError(f"clearance_margin must be a distance >= 0 in m, got {clearance_margin}")
         self.clearance_weight, self.clearance_margin = float(clearance_weight), float(clearance_margin)
         self.weight_overrides = _check_weights("weight_overrides", weight_overrides)
+        if standing_weights is None:
+            standing_weights = STANDING_WEIGHTS[sensors]
         self.standing_weights = _check_weights("standing_weights", standing_weights)
         if standing_after not in ("reach", "pass"):
             raise InvalidInputError(f"standing_after must be 'reach' or 'pass', got {standing_after!r}")

@@ -234,12 +234,13 @@ class AvoidMPC:
             under-converged; see ``contact_weight``).
         standing_iter: solver iterations of a replan that counts as standing (``standing_after``;
             with "reach", no knot has the predicted obstacle within reach, see
-            ``avoidance_margin``), after the first plan. None (default): ``max_iter``. Such a replan solves the standing problem from the
-            last plan shifted; 1 cut the wall time of dodged CPS 0.15 m episodes to 0.64-0.74
-            (``benchmarks/replan_budget.py --against``) and gave 58 % / 55 % on the two 100-trajectory
-            sets against the default's 61 % / 54 %, but the unnormalized form lost 8 episodes to
-            falls and won none (23 % / 14 % against 26 % / 19 %): its recoveries after a dodge need
-            the second iteration (``benchmarks/RESULTS.md``, session 11).
+            ``avoidance_margin``), after the first plan. None (default): ``max_iter``. Such a
+            replan solves the standing problem from the last plan shifted; 1 (with
+            ``standing_after="reach"``) cut the wall time of dodged CPS 0.15 m episodes to
+            0.64-0.74 (``benchmarks/replan_budget.py --against``) and gave 58 % / 55 % on the two
+            100-trajectory sets against the default's 61 % / 54 %, but the unnormalized form lost
+            8 episodes to falls and won none (23 % / 14 % against 26 % / 19 %): its recoveries
+            after a dodge need the second iteration (``benchmarks/RESULTS.md``, session 11).
         standing_tol: with ``standing_iter``, give such a replan ``standing_iter`` iterations only
             when the last replan's stopping criterion (FDDP's, :attr:`Solution.stop`) was at most
             this; None (default): always. A robot recovering from a dodge keeps ``max_iter``.

@@ -9,7 +9,7 @@ import pytest
 from wbc_avoid import InvalidInputError
 from wbc_avoid.evaluation import action_magnitude
 from wbc_avoid.launcher import Trajectory, aimed_trajectory
-from wbc_avoid.mpc import STANDING_CAPTURE_WEIGHT, STANDING_WEIGHTS, AvoidMPC, BallisticObstacle, knot_durations, skin_reach
+from wbc_avoid.mpc import AvoidMPC, BallisticObstacle, knot_durations, skin_reach
 from wbc_avoid.sim import EpisodeConfig, Observation, run_episode
 
 
@@ -597,19 +597,22 @@ def test_standing_after_pass_counts_a_receding_obstacle_as_standing(h12):
 
 
 def test_standing_weights_default_per_sensor_set(h12):
-    """None resolves to STANDING_WEIGHTS: a standing-only capture term for cps_unnormalized, none for cps."""
-    assert STANDING_WEIGHTS["cps_unnormalized"] == {"capture_point": STANDING_CAPTURE_WEIGHT}
-    assert all(STANDING_WEIGHTS[s] == {} for s in ("cps", "tof", "cps+tof"))
-    kwargs = {"sensing_range": 0.15, "horizon": 0.09, "capture_after": 0.045}
+    """None: a capture term for cps_unnormalized that counts only at the standing replans, none for cps."""
+    kwargs = {"sensing_range": 0.15, "horizon": 0.09, "capture_after": 0.045, "warmup_iter": 1}
     unnormalized = AvoidMPC(h12, sensors="cps_unnormalized", **kwargs)
-    assert unnormalized.standing_weights == {"capture_point": STANDING_CAPTURE_WEIGHT}
-    assert unnormalized.standing_after == "pass"
+    assert unnormalized.standing_weights == {"capture_point": 1e4} and unnormalized.standing_after == "pass"
     costs = [m.costs for m in unnormalized.running] + [unnormalized.terminal.costs]
-    capture = [(c.terms["capture_point"].weight, c.terms["capture_point"].active) for c in costs if "capture_point" in c]
-    assert capture == [(0.0, False)] * 4  # built, and off until a standing replan
-    cps = AvoidMPC(h12, sensors="cps", **kwargs)
-    assert cps.standing_weights == {} and not any("capture_point" in m.costs for m in cps.running)
-    assert "capture_point" not in cps.terminal.costs
-    # {} switches the default off
-    off = AvoidMPC(h12, sensors="cps_unnormalized", standing_weights={}, **kwargs)
-    assert not any("capture_point" in m.costs for m in off.running) and "capture_point" not in off.terminal.costs
+
+    def capture():
+        return [(c.terms["capture_point"].weight, c.terms["capture_point"].active) for c in costs if "capture_point" in c]
+
+    assert capture() == [(0.0, False)] * 4  # built, and off until a standing replan
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3))
+    unnormalized.reset(obs)
+    unnormalized.act(obs)  # out of reach: standing
+    assert capture() == [(1e4, True)] * 4
+    for standing_weights in (None, {}):  # cps by default, and cps_unnormalized with {}: no capture term at all
+        sensors = "cps" if standing_weights is None else "cps_unnormalized"
+        mpc = AvoidMPC(h12, sensors=sensors, standing_weights=standing_weights, **kwargs)
+        assert mpc.standing_weights == {}
+        assert not any("capture_point" in m.costs for m in mpc.running) and "capture_point" not in mpc.terminal.costs

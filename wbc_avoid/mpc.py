@@ -93,13 +93,11 @@ EFFORT_BOUNDS = {"cps": "none", "tof": "none", "cps+tof": "none", "cps_unnormali
 """Default ``effort_bounds`` per sensor set (measured on both trajectory sets: issue-5 notes)."""
 EFFORT_LIMIT_WEIGHT = 100.0
 """Default ``effort_limit_weight`` where the effort box is off (``effort_bounds="none"``)."""
-STANDING_CAPTURE_WEIGHT = 1e4
-"""Weight of the ``capture_point`` term at the standing replans, where :data:`STANDING_WEIGHTS` names it."""
 STANDING_WEIGHTS: dict[str, dict[str, float]] = {
     "cps": {},
     "tof": {},
     "cps+tof": {},
-    "cps_unnormalized": {"capture_point": STANDING_CAPTURE_WEIGHT},
+    "cps_unnormalized": {"capture_point": 1e4},
 }
 """Default ``standing_weights`` per sensor set (measured on both trajectory sets: issue-5 notes)."""
 

@@ -106,6 +106,16 @@ def main(argv: list[str] | None = None) -> int:
         _timed(counter, "replan", replan)(observation, x)
 
     mpc._replan = timed_replan
+    durations: list[float] = []
+
+    def clocked_replan(observation, x):
+        t = time.perf_counter()
+        timed_replan(observation, x)
+        if first.get("done"):
+            durations.append(time.perf_counter() - t)
+        first["done"] = True
+
+    mpc._replan = clocked_replan
     record = run_episode(robot, mpc, trajectory, EpisodeConfig(duration=args.duration, record_targets=False))
     n = counter["n_replan"]
     if n == 0:
@@ -128,6 +138,11 @@ def main(argv: list[str] | None = None) -> int:
         return 1e3 * counter[key] / max(counter["n_" + key], 1) / mpc.T
 
     print(f"  ms per knot: derivatives {per_knot('derivatives'):.3f} per evaluation, line-search trial {per_knot('line_search'):.3f}")
+    med, p95, worst = np.percentile(durations, [50, 95, 100])
+    over = float(np.mean(np.asarray(durations) > budget))
+    print(
+        f"  replan time: median {1e3 * med:.1f} ms, p95 {1e3 * p95:.1f} ms, max {1e3 * worst:.1f} ms; {over:.0%} over the {1e3 * budget:.0f} ms replan period"
+    )
     print(f"  real-time budget per replan at {1 / budget:.0f} Hz: {1e3 * budget:.0f} ms; replan / budget = {per['replan'] / budget:.1f}")
     t_calc, t_diff = dynamics_floor(mpc)
     calcs = (counter["n_line_search"] + counter["n_calc"]) / n  # rollouts and full evaluations per replan

@@ -66,6 +66,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "recorded in OUT/options.json (a folder resumes only with the same options)",
     )
     p.add_argument("--duration", type=float, default=3.0, help="episode length [s]")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="the simulator never waits for the planner: each plan acts its measured compute time after its observation",
+    )
+    p.add_argument(
+        "--latency",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="with --realtime: charge this fixed planning time instead of the measured one (deterministic)",
+    )
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.full:
@@ -88,19 +100,49 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(str(exc))
     if args.options and args.controller != "mpc":
         p.error("--mpc options need --controller mpc")
+    from wbc_avoid.sim import EpisodeConfig
+
+    try:
+        args.episode = EpisodeConfig(duration=args.duration, realtime=args.realtime, latency=args.latency)
+    except InvalidInputError as exc:
+        p.error(str(exc).replace("EpisodeConfig.duration", "--duration").replace("EpisodeConfig.latency", "--latency"))
     return args
 
 
-def check_options(out: Path, options: dict) -> None:
-    """Record the controller options in OUT/options.json, or refuse to mix runs with other options."""
+def timing_of(episode) -> dict:
+    """The planner timing of a run, as recorded in OUT/timing.json."""
+    if not episode.realtime:
+        return {"mode": "synchronous"}
+    return {"mode": "realtime", "latency": episode.latency}
+
+
+def timing_text(timing: dict) -> str:
+    if timing["mode"] == "synchronous":
+        return "synchronous (the simulator waits for every plan)"
+    if timing["latency"] is None:
+        return "real time (each plan acts its measured compute time after its observation)"
+    return f"real time with a fixed latency of {timing['latency']:g} s"
+
+
+def check_options(out: Path, options: dict, timing: dict) -> None:
+    """Record the controller options in OUT/options.json and the timing in OUT/timing.json, or
+    refuse to mix runs with other options or another timing (a folder without timing.json holds
+    synchronous runs)."""
+    results = out / "results.csv"
+    held = results.is_file() and results.stat().st_size > 0
+    timing_path = out / "timing.json"
+    recorded_timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {"mode": "synchronous"}
+    if held and recorded_timing != timing:
+        sys.exit(f"{out} holds results with timing {recorded_timing}, not {timing}: choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    timing_path.write_text(json.dumps(timing, sort_keys=True) + "\n")
     path = out / "options.json"
     if path.is_file():
         recorded = json.loads(path.read_text())
         if recorded != options:
             sys.exit(f"{out} holds results with options {recorded}, not {options}: choose another --out")
         return
-    results = out / "results.csv"
-    if results.is_file() and results.stat().st_size > 0 and options:
+    if held and options:
         sys.exit(f"{out} holds results without recorded options: choose another --out for {options}")
     out.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(options, sort_keys=True) + "\n")
@@ -119,7 +161,6 @@ def main(argv: list[str] | None = None) -> int:
     from wbc_avoid.evaluation import load_results, make_controller, provenance, run_grid, validate_cell
     from wbc_avoid.launcher import load_trajectories, sample_trajectories, save_trajectories
     from wbc_avoid.report import summarize, summary_markdown, write_figures
-    from wbc_avoid.sim import EpisodeConfig
 
     robot = wbc_avoid.load_h12()
     if args.seed is not None:
@@ -138,13 +179,15 @@ def main(argv: list[str] | None = None) -> int:
         for rng in args.ranges:
             validate_cell(controller, config, rng)
     factory = make_controller
+    period = None
     if controller == "mpc":
         # Fail on a bad option now, not in a worker.
-        make_controller(robot, controller, args.config[0], args.ranges[0], args.options)
+        period = make_controller(robot, controller, args.config[0], args.ranges[0], args.options).replan_period
         factory = functools.partial(make_controller, options=args.options)
-    check_options(args.out, args.options)
+    timing = timing_of(args.episode)
+    check_options(args.out, args.options, timing)
     before = len(load_results(args.out / "results.csv"))
-    episode = EpisodeConfig(duration=args.duration)
+    episode = args.episode
     n = len(args.config) * len(args.ranges) * len(trajectories)
     grid = f"{len(args.config)} config(s) x {len(args.ranges)} range(s) x {len(trajectories)} trajectories"
     print(f"{controller}: {grid} = {n} episodes, {args.workers} worker(s)")
@@ -167,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     wall = time.perf_counter() - start
     _log_run(args.out, {**run, "event": "end", "episodes_after": len(rows), "wall_s": round(wall, 1)})
-    markdown = summary_markdown(rows, controller)
+    markdown = summary_markdown(rows, controller, timing_text(timing), period)
     (args.out / "summary.md").write_text(markdown)
     figures = write_figures(rows, args.out)
     print(markdown)

@@ -9,7 +9,7 @@ import pytest
 from wbc_avoid import InvalidInputError
 from wbc_avoid.evaluation import action_magnitude
 from wbc_avoid.launcher import Trajectory, aimed_trajectory
-from wbc_avoid.mpc import AvoidMPC, BallisticObstacle, knot_durations, skin_reach
+from wbc_avoid.mpc import AvoidMPC, BallisticObstacle, Plan, knot_durations, skin_reach
 from wbc_avoid.sim import EpisodeConfig, Observation, run_episode
 
 
@@ -182,7 +182,7 @@ def test_warm_start_resamples_the_plan(h12):
     xs = np.tile(np.r_[h12.q_home, np.zeros(h12.nv)], (T + 1, 1))
     xs[:, mpc.robot.nq :] = rng.normal(size=(T + 1, h12.nv))
     us = rng.normal(size=(T, h12.nu))
-    mpc._plan = (xs, us, np.zeros((T, h12.nu, 2 * h12.nv)), None, None)
+    mpc._plan = Plan(0.0, xs, us, np.zeros((T, h12.nu, 2 * h12.nv)), us, us)
     x0, u0 = mpc._warm_start(0.0)
     np.testing.assert_allclose(x0, xs, atol=1e-12)
     np.testing.assert_allclose(u0, us)
@@ -220,16 +220,16 @@ def test_adaptive_line_search_starts_at_twice_the_last_step(h12):
     mpc = AvoidMPC(h12, horizon=0.3, n_knots=None, adaptive_line_search=True, warmup_iter=2)
     obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3))
     mpc.reset(obs)
-    mpc.act(obs)
-    assert mpc.solver.alphas[0] == 1.0  # first plan: the full schedule
-    last = mpc._last_step
-    assert 0.0 < last <= 1.0
-    obs.time = mpc.replan_period
-    mpc.act(obs)
-    assert mpc.solver.alphas[0] == pytest.approx(min(1.0, 2.0 * last))
-    assert all(a <= mpc.solver.alphas[0] for a in mpc.solver.alphas)
+    assert mpc.solver.alphas[0] == 1.0  # the standing plan of reset: the full schedule
+    for k in range(2):
+        last = mpc._last_step
+        assert 0.0 < last <= 1.0
+        obs.time = k * mpc.replan_period
+        mpc.act(obs)
+        assert mpc.solver.alphas[0] == pytest.approx(min(1.0, 2.0 * last))
+        assert all(a <= mpc.solver.alphas[0] for a in mpc.solver.alphas)
     mpc.reset(obs)
-    assert mpc._last_step == 0.0
+    assert mpc.solver.alphas[0] == 1.0
 
 
 def test_effort_limit_term(h12):
@@ -443,9 +443,11 @@ def test_failed_dodge_replan_is_retried(h12):
         raise SolverError("injected")
 
     mpc.solver.solve = failing
+    standing = mpc._applied
     targets = mpc.act(obs)
     assert mpc.stats()["failures"] == 1 and mpc.stats()["dodge_starts"] == {} and len(calls) == 2  # both starts tried
-    np.testing.assert_array_equal(targets, mpc.u_home)  # no plan yet: home targets
+    assert mpc._applied is standing  # the standing plan of reset still acts
+    np.testing.assert_array_equal(targets, standing.us[0])
     mpc.solver.solve = solve
     obs.time = mpc.replan_period
     mpc.act(obs)
@@ -473,7 +475,8 @@ def test_standing_iter_only_where_no_avoidance_term_is_on(h12):
     for k in range(3, 5):
         obs.time = k * mpc.replan_period
         mpc.act(obs)
-    assert calls == [(3, False), (1, False), (1, False), (2, True), (2, True)]
+    # reset's standing plan (warmup_iter), then the replans
+    assert calls == [(3, False), (1, False), (1, False), (1, False), (2, True), (2, True)]
 
 
 def test_standing_tol_keeps_max_iter_until_the_last_replan_converged(h12):
@@ -495,7 +498,7 @@ def test_standing_tol_keeps_max_iter_until_the_last_replan_converged(h12):
             mpc.act(obs)
         assert mpc._last_stop > 0.0  # FDDP's criterion after two iterations from home is not exactly 0
         counts[tol] = calls
-    assert counts == {0.0: [3, 2, 2], 1e12: [3, 1, 1]}
+    assert counts == {0.0: [3, 2, 2, 2], 1e12: [3, 1, 1, 1]}  # reset's standing plan, then three replans
     with pytest.raises(InvalidInputError, match="standing_tol"):
         AvoidMPC(h12, horizon=0.045, standing_tol=-1.0)
 
@@ -556,8 +559,12 @@ def test_standing_weights_switch_with_the_standing_replans(h12):
     obs.obstacle_position, obs.obstacle_velocity = np.array([5.0, 0.0, 1.0]), np.zeros(3)
     mpc.act(obs)
     assert weights() == ([(1e4, True)] * 4, {50.0})
-    mpc.reset(obs)  # a new episode starts with the usual weights
+    obs.time = 3 * mpc.replan_period
+    obs.obstacle_position, obs.obstacle_velocity = np.array([1.0, 0.0, 1.2]), np.array([-5.0, 0.0, 0.0])
+    mpc.act(obs)
     assert weights() == ([(0.0, False)] * 4, {usual})
+    mpc.reset(obs)  # a new episode's standing plan: the standing weights
+    assert weights() == ([(1e4, True)] * 4, {50.0})
     # the standing weights count in the cost: one trajectory evaluated in either mode
     moving = mpc.problem.xs.copy()
     moving[:, h12.nq] = 1.0  # the base moving forward at 1 m/s at every knot: the capture point past the toes
@@ -591,7 +598,7 @@ def test_standing_after_pass_counts_a_receding_obstacle_as_standing(h12):
             mpc.act(obs)
             assert mpc._avoid_was_on  # in reach at every replan
         counts[after] = calls
-    assert counts == {"reach": [3, 2, 2, 2], "pass": [3, 2, 1, 1]}
+    assert counts == {"reach": [3, 2, 2, 2, 2], "pass": [3, 2, 2, 1, 1]}  # reset's standing plan, then four replans
     with pytest.raises(InvalidInputError, match="standing_after"):
         AvoidMPC(h12, horizon=0.045, standing_after="later")
 

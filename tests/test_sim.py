@@ -75,3 +75,108 @@ def test_nan_targets_are_refused(h12):
         run_episode(h12, Broken(), None, EpisodeConfig(duration=0.1))
     with pytest.raises(InvalidInputError, match="duration"):
         EpisodeConfig(duration=-1.0)
+
+
+class _StepPlanner:
+    """A planner double: plan n is the observation step it was made from; its targets are that number."""
+
+    def __init__(self, period_steps: int) -> None:
+        self.period = period_steps * 0.002
+        self.made: list[int] = []
+
+    def reset(self, observation):
+        self.applied, self.next = -1.0, observation.time
+
+    def replan_due(self, time):
+        return time + 1e-12 >= self.next
+
+    def plan(self, observation):
+        self.next = max(self.next + self.period, observation.time + self.period) if self.made else observation.time + self.period
+        self.made.append(round(observation.time / 0.002))
+        return float(self.made[-1])
+
+    def apply(self, plan):
+        self.applied = plan
+
+    def control(self, observation):
+        return np.full(21, self.applied)
+
+    def act(self, observation):
+        if self.replan_due(observation.time):
+            self.apply(self.plan(observation))
+        return self.control(observation)
+
+
+def test_realtime_applies_each_plan_its_latency_after_its_observation(h12):
+    """A fixed latency of 20 steps with a 10-step replan period: plans start back to back (every 20
+    steps) and each acts from 20 steps after its observation until the next one takes effect."""
+    planner = _StepPlanner(period_steps=10)
+    record = run_episode(h12, planner, None, EpisodeConfig(duration=0.2, realtime=True, latency=0.04))
+    assert planner.made == [0, 20, 40, 60, 80]
+    assert record.plan_delays == [20] * 5
+    applied = record.targets[:, 0]
+    expected = np.array([-1.0 if s < 20 else 20.0 * (s // 20 - 1) for s in range(100)])
+    np.testing.assert_array_equal(applied, expected)
+    # a latency below the period: each plan acts 3 steps after its observation, replans every 10 steps
+    planner = _StepPlanner(period_steps=10)
+    record = run_episode(h12, planner, None, EpisodeConfig(duration=0.1, realtime=True, latency=0.005))
+    assert planner.made == [0, 10, 20, 30, 40] and record.plan_delays == [3] * 5
+    expected = np.array([-1.0 if s < 3 else 10.0 * ((s - 3) // 10) for s in range(50)])
+    np.testing.assert_array_equal(record.targets[:, 0], expected)
+
+
+def test_realtime_latency_zero_is_the_synchronous_episode(h12):
+    from wbc_avoid.mpc import AvoidMPC
+
+    trajectory = aimed_at(h12, "cps_torso_link_04", np.array([1.5, 0.0, 1.2]))
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3)
+    sync = run_episode(h12, mpc, trajectory, EpisodeConfig(duration=0.2))
+    rt = run_episode(h12, mpc, trajectory, EpisodeConfig(duration=0.2, realtime=True, latency=0.0))
+    np.testing.assert_array_equal(rt.targets, sync.targets)
+    assert (rt.success, rt.hit, rt.fell, rt.steps, rt.min_clearance) == (sync.success, sync.hit, sync.fell, sync.steps, sync.min_clearance)
+    assert rt.plan_delays == [0] * 10 and sync.plan_delays == []
+    # HoldHome is no Planner: the real-time mode runs it as the synchronous one
+    assert np.array_equal(
+        run_episode(h12, HoldHome(h12), trajectory, EpisodeConfig(duration=0.1, realtime=True)).targets,
+        run_episode(h12, HoldHome(h12), trajectory, EpisodeConfig(duration=0.1)).targets,
+    )
+
+
+def test_realtime_avoid_mpc_plans_act_their_latency_late(h12):
+    """AvoidMPC at a fixed 0.04 s latency: at every step the targets are those of the last plan
+    whose observation is at least 20 steps old, read at that step's time (feed-forward only)."""
+    from wbc_avoid.mpc import AvoidMPC
+
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3)
+    plans = []
+    plan = mpc.plan
+
+    def kept(observation):
+        out = plan(observation)
+        plans.append((round(observation.time / 0.002), out))
+        return out
+
+    mpc.plan = kept
+    trajectory = aimed_at(h12, "cps_torso_link_04", np.array([1.5, 0.0, 1.2]))
+    record = run_episode(h12, mpc, trajectory, EpisodeConfig(duration=0.2, realtime=True, latency=0.04))
+    assert [s for s, _ in plans] == [0, 20, 40, 60, 80] and all(p is not None for _, p in plans)
+    for (step, p), (following, _) in zip(plans, [*plans[1:], (100 + 20, None)], strict=True):
+        for s in range(step + 20, min(following + 20, record.steps)):
+            k = min(int(np.searchsorted(mpc.knot_times, s * 0.002 - p.time + 1e-9, side="right")) - 1, mpc.T - 1)
+            np.testing.assert_array_equal(record.targets[s], np.clip(p.us[k], p.u_lb[k], p.u_ub[k]))
+    assert not np.array_equal(record.targets[19], record.targets[20])  # the first replan switches at step 20
+
+
+def test_episode_config_refuses_bad_timing():
+    for kwargs, match in (
+        ({"latency": 0.04}, "needs realtime=True"),
+        ({"realtime": True, "latency": -0.01}, "latency"),
+        ({"realtime": True, "latency": float("nan")}, "latency"),
+        ({"realtime": True, "latency": True}, "latency"),
+        ({"realtime": 1}, "realtime"),
+        ({"duration": float("inf")}, "duration"),
+        ({"duration": float("nan")}, "duration"),
+        ({"duration": "3"}, "duration"),
+    ):
+        with pytest.raises(InvalidInputError, match=match):
+            EpisodeConfig(**kwargs)

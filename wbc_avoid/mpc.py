@@ -45,7 +45,7 @@ from .robot import Robot
 from .sim import Observation
 from .solvers import ShootingProblem, Solution, SolverBoxFDDP, SolverFDDP
 
-__all__ = ["AvoidMPC", "BallisticObstacle", "MPCStats", "ObstacleModel"]
+__all__ = ["AvoidMPC", "BallisticObstacle", "MPCStats", "ObstacleModel", "Plan"]
 
 
 class ObstacleModel(Protocol):
@@ -61,9 +61,30 @@ class BallisticObstacle:
         return ballistic(observation.obstacle_position, observation.obstacle_velocity, np.asarray(times, dtype=float)[:, None])[0]
 
 
+@dataclass(frozen=True)
+class Plan:
+    """One solved horizon, as :meth:`AvoidMPC.control` applies it.
+
+    Attributes:
+        time: time [s] of the observation the plan was made from (the start of its knot 0).
+        xs: planned states (T+1, nx), Pinocchio conventions.
+        us: position targets (T, nu) [rad], each held over its knot.
+        K: Riccati feedback gains (T, nu, ndx) [rad per unit of state tangent].
+        u_lb, u_ub: bounds (T, nu) [rad] the targets were solved within.
+    """
+
+    time: float
+    xs: np.ndarray
+    us: np.ndarray
+    K: np.ndarray
+    u_lb: np.ndarray
+    u_ub: np.ndarray
+
+
 @dataclass
 class MPCStats:
-    """Counters of one episode: replans, solver iterations, failures, time spent solving [s]."""
+    """Counters of one episode: replans, solver iterations, failures, time spent solving [s],
+    and the wall time of every replan [s] (``plan_times``: warm start, solve and bookkeeping)."""
 
     replans: int = 0
     iterations: int = 0
@@ -74,6 +95,8 @@ class MPCStats:
     last_error: str = ""
     costs: list[float] = field(default_factory=list)
     dodge_starts: dict[str, int] = field(default_factory=dict)
+    plan_times: list[float] = field(default_factory=list)
+    prepare_time: float = 0.0
 
     def as_dict(self) -> dict:
         return {
@@ -86,6 +109,8 @@ class MPCStats:
             "mean_iterations": round(self.iterations / self.replans, 3) if self.replans else 0.0,
             "last_error": self.last_error,
             "dodge_starts": dict(self.dodge_starts),
+            "prepare_time": round(self.prepare_time, 6),
+            "replan_ms": [round(1e3 * t, 2) for t in self.plan_times],
         }
 
 
@@ -533,10 +558,10 @@ class AvoidMPC:
         self.dodge_iter = _check_iterations("dodge_iter", dodge_iter)
         self._avoid_was_on = False
         self.stats_ = MPCStats()
-        self._plan: tuple[np.ndarray, ...] | None = None
+        self._plan: Plan | None = None  # the last solved plan (warm starts)
+        self._applied: Plan | None = None  # the plan control() follows
         self._alphas = self.solver.alphas  # the full line-search schedule
         self._last_step = 0.0
-        self._plan_time = 0.0
         self._next_replan = 0.0
 
     # ------------------------------------------------------------------ building
@@ -620,29 +645,96 @@ class AvoidMPC:
 
     # ------------------------------------------------------------------ control
     def reset(self, observation: Observation) -> None:
-        """Start an episode at the observed state: a first plan from a cold start (home targets)."""
+        """Start an episode at the observed state, with a standing plan already applied.
+
+        The standing plan is solved here from home targets (``warmup_iter`` iterations, every
+        avoidance term off: the robot has stood under this controller before it sees the
+        obstacle), so no replan of the episode starts cold. Its wall time is
+        ``stats()["prepare_time"]``, not a replan's: neither mode of :func:`~wbc_avoid.sim.run_episode`
+        charges it. The first replan is due at the observation's time.
+        """
         self.stats_ = MPCStats()
-        self._plan = None
+        self._plan = self._applied = None
         self._last_step = 0.0
         self._last_stop = np.inf
         self._avoid_was_on = False
-        self._set_standing_mode(False)
-        x = np.r_[observation.q, observation.v]
+        x = self._state_of(observation)
         self.problem.set_x0(x)
         self.problem.xs[:] = x
         self.problem.us[:] = self.u_home
+        if self.bounded:
+            self._effort_bounds()
+        far = np.tile(x[:3] + np.array([0.0, 0.0, 1e3]), (self.T + 1, 1))  # 1 km above: out of every sensor's range
+        for terms, p_obs in zip(self.avoidance, far, strict=True):
+            set_obstacle(terms, p_obs)
+        self._select_avoidance(far)
+        self._standing_mode = None  # forces the switch below
+        self._set_standing_mode(True)
+        self.solver.alphas = self._alphas
+        start = time.perf_counter()
+        try:
+            solution = self.solver.solve(max_iter=self.warmup_iter, time_budget=None)
+            if not (np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))):
+                raise SolverError("non-finite plan")
+        except SolverError as exc:  # the first replan then starts cold; home is held until it succeeds
+            self.stats_.failures += 1
+            self.stats_.last_error = str(exc)[:200]
+            self.problem.xs[:] = x
+            self.problem.us[:] = self.u_home
+        else:
+            self._store(solution, observation.time)
+            self._applied = self._plan
+        self.stats_.prepare_time = time.perf_counter() - start
         self._next_replan = observation.time
-        self._plan_time = observation.time
 
-    def act(self, observation: Observation) -> np.ndarray:
-        """21 joint position targets [rad] for the PD actuators at this control tick."""
+    def _state_of(self, observation: Observation) -> np.ndarray:
         x = np.r_[observation.q, observation.v]
         if not np.all(np.isfinite(x)):
             raise InvalidInputError("observation holds non-finite state values")
-        if observation.time + 1e-12 >= self._next_replan:
-            self._replan(observation, x)
-            self._next_replan += self.replan_period
-        return self._control(observation.time, x)
+        return x
+
+    def act(self, observation: Observation) -> np.ndarray:
+        """21 joint position targets [rad] for the PD actuators at this control tick.
+
+        Synchronous use: when a replan is due (:meth:`replan_due`) it is solved and applied
+        before the targets are computed, as if planning took no time. A real-time loop calls
+        :meth:`plan`, :meth:`apply` and :meth:`control` itself (:func:`wbc_avoid.sim.run_episode`
+        with ``EpisodeConfig(realtime=True)``).
+        """
+        if self.replan_due(observation.time):
+            plan = self.plan(observation)
+            if plan is not None:
+                self.apply(plan)
+        return self.control(observation)
+
+    def replan_due(self, time: float) -> bool:
+        """Whether the replan schedule (``replan_rate``) asks for a replan at ``time`` [s]."""
+        return time + 1e-12 >= self._next_replan
+
+    def plan(self, observation: Observation) -> Plan | None:
+        """Solve a new plan from ``observation`` without applying it (:meth:`apply` does).
+
+        Warm-starts from the last solved plan (applied or not). Returns None when the solver
+        failed (counted in :meth:`stats`; the applied plan stays, the next replan restarts from
+        home targets). The next replan is due one period later, or one period after
+        ``observation.time`` where the schedule fell behind (a slow planner replans back to back).
+        """
+        x = self._state_of(observation)
+        start = time.perf_counter()
+        solved = self._replan(observation, x)
+        self.stats_.plan_times.append(time.perf_counter() - start)
+        self._next_replan += self.replan_period
+        if self._next_replan <= observation.time + 1e-12:
+            self._next_replan = observation.time + self.replan_period
+        return self._plan if solved else None
+
+    def apply(self, plan: Plan) -> None:
+        """Make ``plan`` the one :meth:`control` follows."""
+        self._applied = plan
+
+    def control(self, observation: Observation) -> np.ndarray:
+        """Targets [rad] of the applied plan at the observation's time and state (home before any plan)."""
+        return self._control(observation.time, self._state_of(observation))
 
     def _warm_start(self, elapsed: float) -> tuple[np.ndarray, np.ndarray]:
         """The last plan resampled at the new knot times (``elapsed`` [s] after it was made).
@@ -651,7 +743,7 @@ class AvoidMPC:
         model applies them); states: interpolated on the manifold between the plan's knots;
         past the plan's horizon its last state and control are held.
         """
-        xs_old, us_old = self._plan[0], self._plan[1]
+        xs_old, us_old = self._plan.xs, self._plan.us
         times = self.knot_times
         t_new = elapsed + times
         j = np.clip(np.searchsorted(times, t_new, side="right") - 1, 0, self.T)
@@ -691,10 +783,11 @@ class AvoidMPC:
                 costs.set_weight(name, weight)
                 costs.set_active(name, active)
 
-    def _replan(self, observation: Observation, x: np.ndarray) -> None:
+    def _replan(self, observation: Observation, x: np.ndarray) -> bool:
+        """Solve from the observation (warm start, bounds, obstacle, gating); True when a plan was stored."""
         self.problem.set_x0(x)  # invalidates the problem's evaluations: the warm start below writes xs/us in place
         if self._plan is not None:
-            elapsed = observation.time - self._plan_time
+            elapsed = observation.time - self._plan.time
             if self.warm_start == "shift":
                 # the stored trajectory is the last solution: shift it by the elapsed knots
                 self.problem.shift(min(int(round(elapsed / self.dt)), self.T))
@@ -734,19 +827,24 @@ class AvoidMPC:
             if fresh:
                 self._avoid_was_on = False  # the obstacle's first plan failed: the next replan is its first again
             self._last_stop = np.inf  # not settled: the next replan iterates max_iter times
-            return
+            return False
         finally:
             elapsed = time.perf_counter() - start
             self.stats_.solve_time += elapsed
             self.stats_.max_solve_time = max(self.stats_.max_solve_time, elapsed)
         self.stats_.replans += 1
         self.stats_.iterations += solution.iterations
+        self.stats_.costs.append(solution.cost)
+        self._store(solution, observation.time)
+        return True
+
+    def _store(self, solution: Solution, t: float) -> None:
+        """Keep a solution as the last solved plan (made at time ``t`` [s]): the next warm start."""
         steps = [h.step for h in solution.history if h.step > 0.0]
         self._last_step = steps[-1] if steps else 0.0
         self._last_stop = solution.stop
-        self.stats_.costs.append(solution.cost)
-        self._plan = (solution.xs.copy(), solution.us.copy(), solution.K.copy(), self.problem.u_lb.copy(), self.problem.u_ub.copy())
-        self._plan_time = observation.time
+        p = self.problem
+        self._plan = Plan(float(t), solution.xs.copy(), solution.us.copy(), solution.K.copy(), p.u_lb.copy(), p.u_ub.copy())
 
     def _solve_from_starts(self, obstacle: np.ndarray) -> Solution:
         """The lowest-cost plan from the warm start and from each dodge seed (see ``dodge_seeds``).
@@ -818,10 +916,11 @@ class AvoidMPC:
         self.problem.u_ub[:] = hi
 
     def _control(self, t: float, x: np.ndarray) -> np.ndarray:
-        if self._plan is None:
+        plan = self._applied
+        if plan is None:
             return self.u_home.copy()
-        xs, us, K, lb, ub = self._plan
-        k = min(int(np.searchsorted(self.knot_times, t - self._plan_time + 1e-9, side="right")) - 1, self.T - 1)
+        xs, us, K, lb, ub = plan.xs, plan.us, plan.K, plan.u_lb, plan.u_ub
+        k = min(int(np.searchsorted(self.knot_times, t - plan.time + 1e-9, side="right")) - 1, self.T - 1)
         u = us[k] + self.feedback_gain * (K[k] @ self.state.diff(xs[k], x)) if self.feedback_gain else us[k].copy()
         if not np.all(np.isfinite(u)):
             self.stats_.failures += 1

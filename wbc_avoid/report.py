@@ -10,7 +10,7 @@ import numpy as np
 
 from .evaluation import PAPER_ACTION_MAGNITUDE, PAPER_MPC_SUCCESS
 
-__all__ = ["hit_shapes", "summarize", "summary_markdown", "write_figures"]
+__all__ = ["hit_shapes", "replan_times", "replan_time_line", "summarize", "summary_markdown", "write_figures"]
 
 
 def summarize(rows: list[dict[str, str]]) -> dict[tuple[str, float], dict[str, float]]:
@@ -34,11 +34,36 @@ def summarize(rows: list[dict[str, str]]) -> dict[tuple[str, float], dict[str, f
     return out
 
 
-def summary_markdown(rows: list[dict[str, str]], controller: str) -> str:
-    """Markdown table of success per configuration and range, beside the paper's MPC."""
+def replan_times(rows: list[dict[str, str]]) -> np.ndarray:
+    """Wall time [s] of every replan of the rows' episodes (``controller_stats["replan_ms"]``; empty
+    for controllers that do not plan and for rows recorded before replans were timed)."""
+    out = [ms for r in rows for ms in json.loads(r["controller_stats"] or "{}").get("replan_ms", [])]
+    return 1e-3 * np.asarray(out, dtype=float)
+
+
+def replan_time_line(rows: list[dict[str, str]], period: float | None) -> str | None:
+    """``replan time: median 12.1 ms, p95 17.8 ms, max 31.0 ms; 3 % over the 20 ms replan period``
+    (None without timed replans); ``period`` [s] the replan period (None: not compared)."""
+    times = replan_times(rows)
+    if times.size == 0:
+        return None
+    med, p95, worst = np.percentile(times, [50, 95, 100])
+    line = f"replan time: median {1e3 * med:.1f} ms, p95 {1e3 * p95:.1f} ms, max {1e3 * worst:.1f} ms over {times.size} replans"
+    if period is not None:
+        line += f"; {np.mean(times > period):.0%} over the {1e3 * period:.0f} ms replan period"
+    return line
+
+
+def summary_markdown(rows: list[dict[str, str]], controller: str, timing: str = "synchronous", period: float | None = None) -> str:
+    """Markdown table of success per configuration and range, beside the paper's MPC.
+
+    ``timing`` names the mode the episodes ran in (a heading line); ``period`` [s] is the replan
+    period the replan-time line compares with."""
     summary = summarize(rows)
     lines = [
         f"# Evaluation: controller `{controller}`",
+        "",
+        f"Timing: {timing}.",
         "",
         "| config | range [m] | episodes | success | hits | falls | real-time factor | paper MPC best |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -57,6 +82,9 @@ def summary_markdown(rows: list[dict[str, str]], controller: str) -> str:
         paper_txt = f"{paper[0]:.3f} ({paper[1]:.3f})" if paper else "-"
         lines.append(f"| {config} | {rng:g} | {s['action_mean']:.3f} ({s['action_std']:.3f}) | {paper_txt} |")
     lines += _hit_shape_lines(rows)
+    replans = replan_time_line(rows, period)
+    if replans is not None:
+        lines += ["", replans[0].upper() + replans[1:] + "."]
     return "\n".join(lines) + "\n"
 
 

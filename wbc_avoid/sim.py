@@ -6,13 +6,23 @@ MuJoCo steps at 0.002 s with the position actuators (the PD loop); a
 the robot (a MuJoCo contact between the obstacle and any robot geom) and the
 robot stays upright to the end: no robot geom but the soles touches the floor
 and the pelvis stays above ``EpisodeConfig.fall_height``.
+
+Two timings of a :class:`Planner` (``EpisodeConfig.realtime``):
+
+* synchronous (default): the world waits while a plan is solved; it acts from the step of the
+  observation it was made from;
+* real time: the simulator never waits. A plan made from the observation of step n takes effect
+  at step n + ceil(c / timestep), c its measured compute time (or ``EpisodeConfig.latency``, a
+  fixed charge); until then the previous plan acts. The next replan starts no earlier than the
+  step where the last one took effect (an asynchronous planner thread, simulated in one process).
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Protocol
+import math
+from typing import Protocol, runtime_checkable
 
 import mujoco
 import numpy as np
@@ -21,7 +31,7 @@ from .errors import InvalidInputError
 from .launcher import Trajectory
 from .robot import Robot
 
-__all__ = ["Controller", "EpisodeConfig", "EpisodeRecord", "HoldHome", "Observation", "Scene", "run_episode"]
+__all__ = ["Controller", "EpisodeConfig", "EpisodeRecord", "HoldHome", "Observation", "Planner", "Scene", "run_episode"]
 
 
 @dataclass
@@ -43,6 +53,25 @@ class Controller(Protocol):
     def act(self, observation: Observation) -> np.ndarray: ...
 
 
+@runtime_checkable
+class Planner(Protocol):
+    """A controller whose planning can be charged its time: ``plan`` solves from an observation
+    (None when it failed), ``apply`` switches :meth:`control` to a plan, ``replan_due`` tells the
+    schedule; ``act`` is the synchronous composition of the three."""
+
+    def reset(self, observation: Observation) -> None: ...
+
+    def act(self, observation: Observation) -> np.ndarray: ...
+
+    def replan_due(self, time: float) -> bool: ...
+
+    def plan(self, observation: Observation) -> object | None: ...
+
+    def apply(self, plan: object) -> None: ...
+
+    def control(self, observation: Observation) -> np.ndarray: ...
+
+
 class HoldHome:
     """The PD loop alone: targets held at the home posture."""
 
@@ -58,17 +87,49 @@ class HoldHome:
 
 @dataclass(frozen=True)
 class EpisodeConfig:
-    """Episode parameters: duration [s], fall height of the pelvis [m], clearance query range [m]."""
+    """Episode parameters.
+
+    Attributes:
+        duration: simulated time [s].
+        fall_height: the robot has fallen when its pelvis is below this height [m].
+        clearance_range: distance queries between the obstacle and robot geoms stop here [m].
+        stop_on_failure: end the episode at the first hit or fall.
+        record_targets: keep the targets of every step in the record.
+        realtime: charge a :class:`Planner` its planning time (module docstring); other
+            controllers run as in the synchronous mode.
+        latency: with ``realtime``, a fixed planning time [s] charged instead of the measured
+            one (deterministic: for tests and for comparing machines); None: measured.
+    """
 
     duration: float = 3.0
     fall_height: float = 0.6
     clearance_range: float = 2.0
     stop_on_failure: bool = True
     record_targets: bool = True
+    realtime: bool = False
+    latency: float | None = None
 
     def __post_init__(self) -> None:
+        for name in ("duration", "fall_height", "clearance_range"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+                raise InvalidInputError(f"EpisodeConfig.{name} must be a finite number, got {value!r}")
         if not self.duration > 0:
-            raise InvalidInputError(f"episode duration must be positive, got {self.duration}")
+            raise InvalidInputError(f"EpisodeConfig.duration must be positive, got {self.duration!r}")
+        if not self.clearance_range > 0:
+            raise InvalidInputError(f"EpisodeConfig.clearance_range must be positive, got {self.clearance_range!r}")
+        for name in ("stop_on_failure", "record_targets", "realtime"):
+            if not isinstance(getattr(self, name), bool):
+                raise InvalidInputError(f"EpisodeConfig.{name} must be True or False, got {getattr(self, name)!r}")
+        if self.latency is not None:
+            if not self.realtime:
+                raise InvalidInputError(f"EpisodeConfig.latency={self.latency!r} needs realtime=True")
+            if (
+                isinstance(self.latency, bool)
+                or not isinstance(self.latency, int | float)
+                or not (math.isfinite(self.latency) and self.latency >= 0)
+            ):
+                raise InvalidInputError(f"EpisodeConfig.latency must be a finite time >= 0 in s or None, got {self.latency!r}")
 
 
 @dataclass
@@ -93,6 +154,9 @@ class EpisodeRecord:
     controller_stats: dict = field(default_factory=dict)
     targets: np.ndarray | None = field(default=None, repr=False)
     hit_geom: str | None = None
+    plan_delays: list[int] = field(default_factory=list)
+    """Real time only: simulator steps from each plan's observation to the step it took effect
+    (plans superseded or failed included as their charge)."""
 
     @property
     def real_time_factor(self) -> float:
@@ -164,12 +228,34 @@ def run_episode(
     adr = robot.mj_root_qpos
     start = time.perf_counter()
     controller.reset(_observe(robot, scene, d))
+    realtime = config.realtime and isinstance(controller, Planner)
+    timestep = float(mj.opt.timestep)
+    pending = None  # (plan, step at which it takes effect)
+    delays: list[int] = []
     step = 0
     for step in range(n_steps):
         if not launched and d.time >= trajectory.launch_time:
             _launch(d, scene, trajectory)
             launched = True
-        u = np.asarray(controller.act(_observe(robot, scene, d)), dtype=float)
+        observation = _observe(robot, scene, d)
+        if realtime:
+            if pending is not None and step >= pending[1]:
+                if pending[0] is not None:  # a failed plan kept the planner busy, and the old plan acting
+                    controller.apply(pending[0])
+                pending = None
+            if pending is None and controller.replan_due(observation.time):
+                t0 = time.perf_counter()
+                plan = controller.plan(observation)
+                charge = time.perf_counter() - t0 if config.latency is None else config.latency
+                delay = max(0, math.ceil(charge / timestep - 1e-9))
+                delays.append(delay)
+                if delay > 0:
+                    pending = (plan, step + delay)
+                elif plan is not None:
+                    controller.apply(plan)
+            u = np.asarray(controller.control(observation), dtype=float)
+        else:
+            u = np.asarray(controller.act(observation), dtype=float)
         if u.shape != (robot.nu,) or not np.all(np.isfinite(u)):
             raise InvalidInputError(
                 f"controller returned invalid targets at t={d.time:.3f} s: shape {u.shape}, all finite: {np.isfinite(u).all()}"
@@ -217,6 +303,7 @@ def run_episode(
         wall_time=wall,
         controller_stats=stats,
         targets=None if targets is None else targets[:steps],
+        plan_delays=delays,
     )
 
 

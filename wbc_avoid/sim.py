@@ -19,9 +19,9 @@ Two timings of a :class:`Planner` (``EpisodeConfig.realtime``):
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
-import math
 from typing import Protocol, runtime_checkable
 
 import mujoco

@@ -21,11 +21,16 @@ their wall times: a speed ratio measured in one run, so it holds under load.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# One BLAS thread, as the main job's workers (the backward pass's small products run ~2x slower threaded).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 
@@ -140,9 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  ms per knot: derivatives {per_knot('derivatives'):.3f} per evaluation, line-search trial {per_knot('line_search'):.3f}")
     med, p95, worst = np.percentile(durations, [50, 95, 100])
     over = float(np.mean(np.asarray(durations) > budget))
-    print(
-        f"  replan time: median {1e3 * med:.1f} ms, p95 {1e3 * p95:.1f} ms, max {1e3 * worst:.1f} ms; {over:.0%} over the {1e3 * budget:.0f} ms replan period"
-    )
+    times = f"median {1e3 * med:.1f} ms, p95 {1e3 * p95:.1f} ms, max {1e3 * worst:.1f} ms"
+    print(f"  replan time: {times}; {over:.0%} over the {1e3 * budget:.0f} ms replan period")
     print(f"  real-time budget per replan at {1 / budget:.0f} Hz: {1e3 * budget:.0f} ms; replan / budget = {per['replan'] / budget:.1f}")
     t_calc, t_diff = dynamics_floor(mpc)
     calcs = (counter["n_line_search"] + counter["n_calc"]) / n  # rollouts and full evaluations per replan

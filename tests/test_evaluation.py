@@ -114,7 +114,7 @@ def test_bad_input_fails_before_simulating(h12, tmp_path):
     assert not (tmp_path / "o" / "results.csv").exists()
 
 
-def test_mpc_options(h12, tmp_path):
+def test_mpc_options(h12, tmp_path, capsys):
     """AvoidMPC keywords pass through the grid; unknown or reserved ones fail before simulating;
     a results folder resumes only with the options it was made with."""
     mpc = make_controller(h12, "mpc", "cps", 0.25, {"n_knots": 8, "horizon": 0.3})
@@ -129,10 +129,22 @@ def test_mpc_options(h12, tmp_path):
     args = run_mpc.parse_args(["--controller", "mpc", "--mpc", "n_knots=24", "--mpc", "smooth=true", "--mpc", "time_budget=null"])
     assert args.options == {"n_knots": 24, "smooth": True, "time_budget": None}
     out = tmp_path / "o"
-    run_mpc.check_options(out, {"n_knots": 24})
-    run_mpc.check_options(out, {"n_knots": 24})  # same options: resumes
+    sync = {"mode": "synchronous"}
+    run_mpc.check_options(out, {"n_knots": 24}, sync)
+    run_mpc.check_options(out, {"n_knots": 24}, sync)  # same options: resumes
     with pytest.raises(SystemExit, match="options"):
-        run_mpc.check_options(out, {"n_knots": 16})
+        run_mpc.check_options(out, {"n_knots": 16}, sync)
+    (out / "results.csv").write_text("a results file\n")
+    with pytest.raises(SystemExit, match="timing"):  # real-time episodes do not join synchronous ones
+        run_mpc.check_options(out, {"n_knots": 24}, {"mode": "realtime", "latency": None})
+    for bad, match in (
+        (["--latency", "0.04"], "needs realtime"),
+        (["--realtime", "--latency", "-1"], "--latency"),
+        (["--duration", "inf"], "--duration"),
+    ):
+        with pytest.raises(SystemExit):
+            run_mpc.parse_args(bad)
+        assert match in capsys.readouterr().err
 
 
 def test_runs_record_their_provenance(h12, tmp_path):

@@ -39,7 +39,10 @@ def test_stands_without_obstacle(h12, mpc):
     assert stats["replans"] >= 140 and stats["failures"] == 0
 
 
-def test_wide_miss_needs_no_avoidance(h12, mpc):
+def test_wide_miss_needs_no_avoidance(h12):
+    # warmup_iter = max_iter: the replan where the obstacle first comes within reach iterates as
+    # many times as every other, so the two runs below make the same solver calls
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, warmup_iter=2)
     missed = run_episode(h12, mpc, miss_trajectory(h12), EpisodeConfig(duration=1.0))
     assert missed.success and missed.min_clearance > 0.5
     magnitude = action_magnitude(missed.targets, h12.u_home)
@@ -88,9 +91,14 @@ def test_bad_input(h12):
         AvoidMPC(h12, horizon=0.045, n_knots=None, avoidance_margin=-1.0)
     with pytest.raises(InvalidInputError, match="pd_theta"):
         AvoidMPC(h12, horizon=0.045, n_knots=None, pd_theta=0.25)
-    for bad in (0, 1.5, True, -1, "two"):
-        with pytest.raises(InvalidInputError, match="standing_iter"):
-            AvoidMPC(h12, horizon=0.045, n_knots=None, standing_iter=bad)
+    for name in ("standing_iter", "max_iter", "warmup_iter"):
+        for bad in (0, 1.5, True, -1, "two"):
+            with pytest.raises(InvalidInputError, match=name):
+                AvoidMPC(h12, horizon=0.045, n_knots=None, **{name: bad})
+    for name in ("sensing_range", "horizon", "dt", "replan_rate"):
+        for bad in (0.0, -1.0, float("nan"), float("inf"), True, "0.2"):
+            with pytest.raises(InvalidInputError, match=name):
+                AvoidMPC(h12, **{"horizon": 0.045, name: bad})
 
 
 def test_pd_theta_reaches_every_knot(h12):
@@ -415,7 +423,9 @@ def test_dodge_seeds_keep_the_lowest_cost_start(h12):
         cleared.append(clearance(model, model.create_data(), h12.model.createData(), mpc.problem.xs, predicted)[0])
     assert seeded.stats()["dodge_starts"] == {"crouch": 1}
     assert seeded.stats_.costs[0] < 0.6 * plain.stats_.costs[0]  # 1095 against 2649 (docstring)
-    assert cleared[0] > 0.05 and cleared[1] < 0.0  # the crouch plan dodges, the plan from home collides
+    # the crouch plan dodges by more than the warm start's (which collided when the first plan started
+    # cold from home targets; from reset's standing plan it clears by about 1 cm)
+    assert cleared[0] > 0.05 and cleared[1] < cleared[0] - 0.05
     assert seeded.stats_.iterations >= 2 * 20  # both starts were solved (and counted)
     x1 = seeded.problem.xs[1]
     later = Observation(seeded.replan_period, x1[: h12.nq].copy(), x1[h12.nq :].copy(), *trajectory.state_at(seeded.replan_period))
@@ -475,8 +485,8 @@ def test_standing_iter_only_where_no_avoidance_term_is_on(h12):
     for k in range(3, 5):
         obs.time = k * mpc.replan_period
         mpc.act(obs)
-    # reset's standing plan (warmup_iter), then the replans
-    assert calls == [(3, False), (1, False), (1, False), (1, False), (2, True), (2, True)]
+    # reset's standing plan (warmup_iter), the replans, warmup_iter again where the obstacle first comes within reach
+    assert calls == [(3, False), (1, False), (1, False), (1, False), (3, True), (2, True)]
 
 
 def test_standing_tol_keeps_max_iter_until_the_last_replan_converged(h12):
@@ -598,7 +608,8 @@ def test_standing_after_pass_counts_a_receding_obstacle_as_standing(h12):
             mpc.act(obs)
             assert mpc._avoid_was_on  # in reach at every replan
         counts[after] = calls
-    assert counts == {"reach": [3, 2, 2, 2, 2], "pass": [3, 2, 2, 1, 1]}  # reset's standing plan, then four replans
+    # reset's standing plan, then four replans (the first sees the obstacle: warmup_iter)
+    assert counts == {"reach": [3, 3, 2, 2, 2], "pass": [3, 3, 2, 1, 1]}
     with pytest.raises(InvalidInputError, match="standing_after"):
         AvoidMPC(h12, horizon=0.045, standing_after="later")
 

@@ -312,7 +312,9 @@ class AvoidMPC:
             0.01, 1): 42 % vs 24 % success on the 100 seed-0 trajectories (28 vs 54 hits), 28 %
             vs 17 % on the 100 of seed 1; the CoP limit must weigh more than a predicted hit, or
             the plan dodges by leaning past the toes and falls.
-        warmup_iter: solver iterations of the first plan of an episode (cold start).
+        warmup_iter: solver iterations of the standing plan :meth:`reset` solves and of the replan at
+            which an obstacle first comes within reach (the dodge is found there; in a real-time
+            run these iterations are charged like any replan's).
         avoidance_margin: avoidance terms are evaluated only at the knots where the predicted
             obstacle is within ``skin_reach + sensing_range + radius + avoidance_margin`` [m] of
             the base position of the warm start; elsewhere every sensor is out of range, so the
@@ -372,9 +374,10 @@ class AvoidMPC:
             warm start and from each seed, ``dodge_iter`` iterations each (a ``time_budget`` is
             shared between them), and keeps the lowest-cost plan; ``stats()["dodge_starts"]``
             counts the starts kept. Why: the solver is local, and from home it can stay in the basin
-            of a collision. On seed-0 trajectory 13 (CPS 0.15 m), after 30 iterations of the first
-            plan, the start from home keeps a torso collision (-2.0 cm, cost 2649) and the
-            "crouch" seed finds a dodge of lower cost (+10.5 cm, 1095). But the cost reads only
+            of a collision. On seed-0 trajectory 13 (CPS 0.15 m), after 30 iterations of a first
+            plan started cold from home targets (before :meth:`reset` solved a standing plan;
+            from that plan it clears by about 1 cm), the start from home keeps a torso collision
+            (-2.0 cm, cost 2649) and the "crouch" seed finds a dodge of lower cost (+10.5 cm, 1095). But the cost reads only
             the skin: in closed loop (CPS 0.15 m) the crouch seed gave 6 wins and 3 losses on the
             first 40 seed-0 trajectories and 0 wins and 5 losses on the first 31 of seed 1, where
             crouches that take the torso sites out of the path bring the head sphere (no skin)
@@ -433,13 +436,11 @@ class AvoidMPC:
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
-        if not np.isfinite(sensing_range) or sensing_range <= 0:
-            raise InvalidInputError(f"sensing_range must be a positive distance in m, got {sensing_range}")
-        for name, value in (("horizon", horizon), ("dt", dt), ("replan_rate", replan_rate)):
-            if not np.isfinite(value) or value <= 0:
-                raise InvalidInputError(f"{name} must be positive, got {value}")
-        if max_iter < 1:
-            raise InvalidInputError(f"max_iter must be >= 1, got {max_iter}")
+        for name, value in (("sensing_range", sensing_range), ("horizon", horizon), ("dt", dt), ("replan_rate", replan_rate)):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (np.isfinite(value) and value > 0):
+                raise InvalidInputError(f"{name} must be a positive finite number, got {value!r}")
+        max_iter = _check_iterations("max_iter", max_iter)
+        warmup_iter = _check_iterations("warmup_iter", warmup_iter)
         if standing_iter is not None:
             _check_iterations("standing_iter", standing_iter)
         if effort_bounds is None:
@@ -803,7 +804,8 @@ class AvoidMPC:
         standing = not on or (self.standing_after == "pass" and bool(np.all(np.diff(np.linalg.norm(obstacle - x[:3], axis=1)) > 0.0)))
         self._set_standing_mode(standing)
         start = time.perf_counter()
-        if self._plan is None:
+        if self._plan is None or fresh:
+            # a cold start, or the replan at which an obstacle first comes within reach
             iterations = max(self.max_iter, self.warmup_iter)
         else:
             settled = self.standing_tol is None or self._last_stop <= self.standing_tol

@@ -1,0 +1,161 @@
+"""How fast would a compiled knot be? A probe for the real-time issue, not a controller part.
+
+Builds the H12's forward kinematics to every CPS site as one CasADi expression (free flyer and
+revolute joints from the Pinocchio model), with a CPS-style proximity residual per site against a
+predicted obstacle centre (rectified ``r_max - (|p_site - c| - radius)``), and its Jacobian in the
+configuration tangent (the free flyer's local twist, as Pinocchio's ``integrate``). It then times,
+per knot, over a horizon of ``--knots`` knots:
+
+* the library's path for the same quantities: Pinocchio kinematics and the site Jacobians
+  (``framesForwardKinematics``, ``computeJointJacobians``, one ``getFrameJacobian`` per site);
+* the CasADi function evaluated by its virtual machine, one ``map`` call over the horizon;
+* the same, compiled with the C compiler (``gcc -O2``), where one is found.
+
+The values and Jacobians are checked against Pinocchio's (1e-9). Ratios come from one run.
+
+    python benchmarks/compiled_knot_probe.py --knots 24
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import casadi as ca  # noqa: E402
+import numpy as np  # noqa: E402
+import pinocchio as pin  # noqa: E402
+
+
+def _axis_rotation(axis: int, angle):
+    c, s = ca.cos(angle), ca.sin(angle)
+    if axis == 0:
+        return ca.vertcat(ca.horzcat(1, 0, 0), ca.horzcat(0, c, -s), ca.horzcat(0, s, c))
+    if axis == 1:
+        return ca.vertcat(ca.horzcat(c, 0, s), ca.horzcat(0, 1, 0), ca.horzcat(-s, 0, c))
+    return ca.vertcat(ca.horzcat(c, -s, 0), ca.horzcat(s, c, 0), ca.horzcat(0, 0, 1))
+
+
+def _quat_matrix(x, y, z, w):
+    return ca.vertcat(
+        ca.horzcat(1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
+        ca.horzcat(2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
+        ca.horzcat(2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
+    )
+
+
+def site_positions(model: pin.Model, frames: list[int], q, dq):
+    """World positions (3 x n) of ``frames`` at ``q ⊕ dq`` (dq the tangent, free-flyer twist local)."""
+    nq0 = 7
+    R0 = _quat_matrix(q[3], q[4], q[5], q[6])  # noqa: N806
+    # first-order exact in dq around dq = 0 for the base: R0 exp([w]x), p0 + R0 v (Pinocchio's integrate to first order)
+    w, v = dq[3:6], dq[0:3]
+    theta2 = ca.dot(w, w) + 1e-300
+    skew = ca.vertcat(ca.horzcat(0, -w[2], w[1]), ca.horzcat(w[2], 0, -w[0]), ca.horzcat(-w[1], w[0], 0))
+    theta = ca.sqrt(theta2)
+    rot = ca.DM.eye(3) + ca.sin(theta) / theta * skew + (1 - ca.cos(theta)) / theta2 * (skew @ skew)
+    rotations = {1: R0 @ rot}
+    positions = {1: q[0:3] + R0 @ v}
+    for j in range(2, model.njoints):
+        parent = int(model.parents[j])
+        placement = model.jointPlacements[j]
+        axis = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}[model.joints[j].shortname()]
+        angle = q[nq0 + j - 2] + dq[6 + j - 2]
+        Rp, pp = rotations[parent], positions[parent]  # noqa: N806
+        rotations[j] = Rp @ ca.DM(placement.rotation) @ _axis_rotation(axis, angle)
+        positions[j] = pp + Rp @ ca.DM(placement.translation)
+    cols = []
+    for f in frames:
+        frame = model.frames[f]
+        cols.append(positions[frame.parentJoint] + rotations[frame.parentJoint] @ ca.DM(frame.placement.translation))
+    return ca.horzcat(*cols)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from wbc_avoid import load_h12
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--knots", type=int, default=24)
+    p.add_argument("--repeats", type=int, default=20)
+    args = p.parse_args(argv)
+    robot = load_h12()
+    model, data = robot.model, robot.model.createData()
+    frames = [int(f) for f in robot.cps_frame_ids]
+    q = ca.SX.sym("q", model.nq)
+    dq = ca.SX.sym("dq", model.nv)
+    centre = ca.SX.sym("c", 3)
+    sites = site_positions(model, frames, q, dq)
+    r_max, radius = 0.15, 0.15
+    dist = ca.sqrt(ca.sum1((sites - centre) ** 2)).T - radius
+    residual = ca.fmax(0, r_max - dist)
+    jac = ca.substitute(ca.jacobian(ca.vertcat(ca.vec(sites), residual), dq), dq, ca.DM.zeros(model.nv))
+    val = ca.substitute(ca.vertcat(ca.vec(sites), residual), dq, ca.DM.zeros(model.nv))
+    knot = ca.Function("knot", [q, centre], [val, jac])
+    horizon = knot.map(args.knots)
+
+    rng = np.random.default_rng(0)
+    qs = [pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq)) for _ in range(args.knots)]
+    for qk in qs:
+        qk[:3] = rng.uniform(-0.2, 0.2, 3)
+    Q = np.column_stack(qs)  # noqa: N806
+    C = np.tile(np.array([[0.3], [0.0], [1.2]]), (1, args.knots))  # noqa: N806
+
+    # check against Pinocchio at the first knot
+    v0, j0 = (np.array(a) for a in knot(qs[0], C[:, 0]))
+    pin.framesForwardKinematics(model, data, qs[0])
+    pin.computeJointJacobians(model, data, qs[0])
+    ref = np.concatenate([data.oMf[f].translation for f in frames])
+    jref = np.vstack([pin.getFrameJacobian(model, data, f, pin.LOCAL_WORLD_ALIGNED)[:3] for f in frames])
+    err_v = np.abs(v0[: 3 * len(frames), 0] - ref).max()
+    err_j = np.abs(j0[: 3 * len(frames)] - jref).max()
+    print(f"{len(frames)} CPS sites, {args.knots} knots; CasADi vs Pinocchio: positions {err_v:.1e} m, Jacobians {err_j:.1e}")
+    if max(err_v, err_j) > 1e-9:
+        sys.exit("the CasADi kinematics disagree with Pinocchio")
+
+    def best(fn) -> float:
+        times = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        return min(times) / args.knots
+
+    def library():
+        for qk in qs:
+            pin.framesForwardKinematics(model, data, qk)
+            pin.computeJointJacobians(model, data, qk)
+            for f in frames:
+                pin.getFrameJacobian(model, data, f, pin.LOCAL_WORLD_ALIGNED)
+
+    rows = [("Pinocchio from Python (kinematics + one getFrameJacobian per site)", best(library))]
+    rows.append(("CasADi virtual machine, one map call", best(lambda: horizon(Q, C))))
+    if shutil.which("gcc"):
+        with tempfile.TemporaryDirectory() as tmp:
+            cwd = os.getcwd()
+            os.chdir(tmp)
+            try:
+                horizon.generate("probe.c")
+                t = time.perf_counter()
+                os.system("gcc -O2 -fPIC -shared probe.c -o probe.so")
+                build = time.perf_counter() - t
+                compiled = ca.external(horizon.name(), os.path.join(tmp, "probe.so"))
+            finally:
+                os.chdir(cwd)
+            out_c = np.array(compiled(Q, C)[1])
+            out_v = np.array(horizon(Q, C)[1])
+            print(f"compiled vs virtual machine: {np.abs(out_c - out_v).max():.1e}; gcc -O2 took {build:.1f} s")
+            rows.append(("the same, compiled (gcc -O2)", best(lambda: compiled(Q, C))))
+    base = rows[0][1]
+    for name, t in rows:
+        print(f"  {name:70s} {1e3 * t:7.3f} ms per knot  ({t / base:.2f}x)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

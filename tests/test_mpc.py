@@ -634,3 +634,48 @@ def test_standing_weights_default_per_sensor_set(h12):
         mpc = AvoidMPC(h12, sensors=sensors, standing_weights=standing_weights, **kwargs)
         assert mpc.standing_weights == {}
         assert not any("capture_point" in m.costs for m in mpc.running) and "capture_point" not in mpc.terminal.costs
+
+
+def test_smooth_targets_interpolate_between_knot_midpoints_and_blend_in_a_new_plan(h12):
+    mpc = AvoidMPC(h12, horizon=0.15, targets="smooth")
+    rng = np.random.default_rng(5)
+    T, x = mpc.T, np.r_[h12.q_home, np.zeros(h12.nv)]
+    wide = np.full((T, h12.nu), 10.0)
+
+    def plan(t0):
+        return Plan(t0, np.tile(x, (T + 1, 1)), rng.normal(size=(T, h12.nu)), np.zeros((T, h12.nu, 2 * h12.nv)), -wide, wide)
+
+    first = plan(0.0)
+    mpc.apply(first)  # no plan before it: nothing to blend from
+    dt = mpc.knot_dts[0]
+    for k in range(T):
+        np.testing.assert_allclose(mpc._control((k + 0.5) * dt, x), first.us[k], atol=1e-12)  # knot midpoints
+    np.testing.assert_allclose(mpc._control(0.0, x), first.us[0])  # before the first midpoint: held
+    np.testing.assert_allclose(mpc._control(1.25 * dt, x), 0.25 * first.us[0] + 0.75 * first.us[1], atol=1e-12)
+    np.testing.assert_allclose(mpc._control(T * dt, x), first.us[-1])  # past the last midpoint: held
+    # a new plan at 0.05 s, first acting at 0.052 s: blended in from the first over one knot
+    second = plan(0.05)
+    mpc.apply(second)
+    t_a = 0.052
+    np.testing.assert_allclose(mpc._control(t_a, x), mpc._plan_targets(first, t_a, x), atol=1e-12)
+    half = mpc._control(t_a + 0.5 * dt, x)
+    expected = 0.5 * (mpc._plan_targets(first, t_a + 0.5 * dt, x) + mpc._plan_targets(second, t_a + 0.5 * dt, x))
+    np.testing.assert_allclose(half, expected, atol=1e-12)
+    np.testing.assert_allclose(mpc._control(t_a + dt, x), mpc._plan_targets(second, t_a + dt, x), atol=1e-12)
+    # "hold" keeps each knot's target over its knot
+    hold = AvoidMPC(h12, horizon=0.15)
+    hold.apply(first)
+    np.testing.assert_array_equal(hold._control(1.25 * dt, x), first.us[1])
+    with pytest.raises(InvalidInputError, match="targets"):
+        AvoidMPC(h12, horizon=0.045, targets="spline")
+
+
+def test_smooth_targets_do_not_jump_in_closed_loop(h12):
+    """A torso shot, CPS 0.25 m: the largest per-step target change with "smooth" is a fraction of "hold"'s."""
+    trajectory = torso_shot(h12, (2.0, 0.0, 1.3))
+    largest = {}
+    for targets in ("hold", "smooth"):
+        mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3, targets=targets)
+        record = run_episode(h12, mpc, trajectory, EpisodeConfig(duration=0.3))
+        largest[targets] = action_magnitude(record.targets, record.targets[0])[1:].max()
+    assert largest["smooth"] < 0.4 * largest["hold"], largest

@@ -384,6 +384,11 @@ class AvoidMPC:
             into it (``benchmarks/RESULTS.md``). Not in the paper; () (default) leaves the first
             plan as it was.
         dodge_iter: solver iterations of each start at such a replan (>= 1).
+        targets: how the plan's position targets reach the actuators between replans. "hold"
+            (default): each knot's target held over its knot, as the knot model assumes; they jump
+            at every knot boundary and at every replan. "smooth": linear between the knots'
+            midpoints (each knot's mean target stays close to the planned one), and a new plan
+            blended in from the one it replaces over the first knot's duration.
         pd_theta: where along a knot its implicit PD is evaluated, in [1/2, 1]
             (:class:`~wbc_avoid.dynamics.IntegratedActionModel`): 1 the end of the knot
             (backward Euler, under-predicts the servo response of light joints by 20-30 % at
@@ -433,6 +438,7 @@ class AvoidMPC:
         dodge_iter: int = 30,
         standing_weights: Mapping[str, float] | None = None,
         standing_after: str = "pass",
+        targets: str = "hold",
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -561,6 +567,12 @@ class AvoidMPC:
         self.stats_ = MPCStats()
         self._plan: Plan | None = None  # the last solved plan (warm starts)
         self._applied: Plan | None = None  # the plan control() follows
+        self._previous: Plan | None = None  # the plan it replaced (targets="smooth" blends from it)
+        self._applied_at: float | None = None  # the first tick [s] the applied plan acted at
+        if targets not in ("hold", "smooth"):
+            raise InvalidInputError(f"targets must be 'hold' or 'smooth', got {targets!r}")
+        self.targets = targets
+        self._knot_mids = self.knot_times[:-1] + 0.5 * self.knot_dts
         self._alphas = self.solver.alphas  # the full line-search schedule
         self._last_step = 0.0
         self._next_replan = 0.0
@@ -655,7 +667,7 @@ class AvoidMPC:
         charges it. The first replan is due at the observation's time.
         """
         self.stats_ = MPCStats()
-        self._plan = self._applied = None
+        self._plan = self._applied = self._previous = self._applied_at = None
         self._last_step = 0.0
         self._last_stop = np.inf
         self._avoid_was_on = False
@@ -730,8 +742,9 @@ class AvoidMPC:
         return self._plan if solved else None
 
     def apply(self, plan: Plan) -> None:
-        """Make ``plan`` the one :meth:`control` follows."""
-        self._applied = plan
+        """Make ``plan`` the one :meth:`control` follows (with ``targets="smooth"``, blended in from
+        the plan it replaces over the first knot's duration from the first tick it acts at)."""
+        self._previous, self._applied, self._applied_at = self._applied, plan, None
 
     def control(self, observation: Observation) -> np.ndarray:
         """Targets [rad] of the applied plan at the observation's time and state (home before any plan)."""
@@ -921,15 +934,40 @@ class AvoidMPC:
         plan = self._applied
         if plan is None:
             return self.u_home.copy()
-        xs, us, K, lb, ub = plan.xs, plan.us, plan.K, plan.u_lb, plan.u_ub
-        k = min(int(np.searchsorted(self.knot_times, t - plan.time + 1e-9, side="right")) - 1, self.T - 1)
-        u = us[k] + self.feedback_gain * (K[k] @ self.state.diff(xs[k], x)) if self.feedback_gain else us[k].copy()
+        u = self._plan_targets(plan, t, x)
+        if self.targets == "smooth" and self._previous is not None:
+            if self._applied_at is None:
+                self._applied_at = t  # the first tick the plan acts at
+            blend = (t - self._applied_at) / self.knot_dts[0]
+            if blend < 1.0:
+                u = (1.0 - blend) * self._plan_targets(self._previous, t, x) + blend * u
         if not np.all(np.isfinite(u)):
             self.stats_.failures += 1
             return self.u_home.copy()
-        if self.bounded:
+        return u
+
+    def _plan_targets(self, plan: Plan, t: float, x: np.ndarray) -> np.ndarray:
+        """The targets [rad] of ``plan`` at time ``t`` [s] and state ``x``: its feed-forward (held
+        over each knot, or with ``targets="smooth"`` linear between knot midpoints), its feedback,
+        within its bounds at that knot (saturations counted)."""
+        tau = t - plan.time
+        k = min(int(np.searchsorted(self.knot_times, tau + 1e-9, side="right")) - 1, self.T - 1)
+        if self.targets == "smooth":
+            j = int(np.searchsorted(self._knot_mids, tau + 1e-12, side="right")) - 1
+            if j < 0:
+                u = plan.us[0].copy()
+            elif j >= self.T - 1:
+                u = plan.us[-1].copy()
+            else:
+                a = (tau - self._knot_mids[j]) / (self._knot_mids[j + 1] - self._knot_mids[j])
+                u = (1.0 - a) * plan.us[j] + a * plan.us[j + 1]
+        else:
+            u = plan.us[k].copy()
+        if self.feedback_gain:
+            u += self.feedback_gain * (plan.K[k] @ self.state.diff(plan.xs[k], x))
+        if self.bounded and np.all(np.isfinite(u)):
             # The plan's bounds (joint ranges, effort limits); saturations are counted, not hidden.
-            clipped = np.clip(u, lb[k], ub[k])
+            clipped = np.clip(u, plan.u_lb[k], plan.u_ub[k])
             self.stats_.saturated += int(np.count_nonzero(clipped != u))
             u = clipped
         return u

@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     first: dict = {}
 
     def timed_replan(observation, x):
-        if not first:  # the cold start (warm-up iterations) is not a steady-state replan
+        if not first:  # the obstacle's first sight (warmup_iter iterations) is not a steady-state replan
             t = time.perf_counter()
             replan(observation, x)
             first["time"] = time.perf_counter() - t
@@ -131,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     other = per["replan"] - per["derivatives"] - per["backward"] - per["line_search"]
     iterations = (stats["iterations"] - first["iterations"]) / n
     print(f"AvoidMPC {args.config} at {args.sensing_range} m, {mpc.T} knots, max_iter {mpc.max_iter}, trajectory {args.trajectory}:")
-    print(f"  {n} replans after the first (cold start {1e3 * first['time']:.0f} ms); episode: success {record.success}, hit {record.hit}")
+    sight = f"the first, at the obstacle's first sight, {1e3 * first['time']:.0f} ms"
+    print(f"  {n} replans after the first ({sight}); episode: success {record.success}, hit {record.hit}")
     print(f"  iterations per replan {iterations:.2f}, line-search trials per replan {counter['n_line_search'] / n:.2f}")
     print("  ms per replan (share):")
     for key in ("derivatives", "backward", "line_search"):

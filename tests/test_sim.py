@@ -123,6 +123,10 @@ def test_realtime_applies_each_plan_its_latency_after_its_observation(h12):
     assert planner.made == [0, 10, 20, 30, 40] and record.plan_delays == [3] * 5
     expected = np.array([-1.0 if s < 3 else 10.0 * ((s - 3) // 10) for s in range(50)])
     np.testing.assert_array_equal(record.targets[:, 0], expected)
+    # half a step rounds up to one: the plan of step 0 acts from step 1
+    planner = _StepPlanner(period_steps=10)
+    record = run_episode(h12, planner, None, EpisodeConfig(duration=0.04, realtime=True, latency=0.001))
+    assert record.plan_delays == [1, 1] and record.targets[0, 0] == -1.0 and record.targets[1, 0] == 0.0
 
 
 def test_realtime_latency_zero_is_the_synchronous_episode(h12):

@@ -87,13 +87,13 @@ def main(argv: list[str] | None = None) -> int:
     data = robot.model.createData()
     every = max(1, int(round(args.every / mpc.replan_period)))
     at = int(round(args.at / mpc.replan_period))
-    replan, count = mpc._replan, [0]
+    plan, count = mpc.plan, [0]
     print(f"AvoidMPC {args.config} at {args.sensing_range} m, trajectory {args.trajectory} of {args.trajectories.name}")
     print("  t [s] | observed: pitch [deg], CoM - mid-soles xy [m], sole tilt [deg]", end="")
     print(" | plan end: pitch, CoM - mid-soles | plan cost: largest terms")
 
-    def traced(observation, x):
-        replan(observation, x)
+    def traced(observation):
+        out = plan(observation)
         i, count[0] = count[0], count[0] + 1
         if i % every == 0:
             pitch, com, tilt = posture(robot, data, observation.q)
@@ -116,8 +116,9 @@ def main(argv: list[str] | None = None) -> int:
                 path = ", ".join(f"{c:+.2f}" for c in r["com_x"])
                 print(f"    {name:13s} cost {r['cost']:.3g} ({_fmt_terms(r['terms'])}); CoM x at knots {r['knots']}: {path} m;", end="")
                 print(f" max |tau| / limit {r['torque_ratio']:.1f}")
+        return out  # the episode applies it
 
-    mpc._replan = traced
+    mpc.plan = traced
     record = run_episode(robot, mpc, trajectory, EpisodeConfig(duration=args.duration, record_targets=False))
     print(f"  episode: success {record.success}, hit {record.hit} ({record.hit_link}), fell {record.fell} at {record.fell_time}")
     return 0

@@ -46,14 +46,15 @@ def run(robot, mpc, trajectory, duration: float) -> tuple[object, list[tuple[flo
     clearance = ClearanceModel(robot, obstacle_radius=mpc.config_radius)
     cdata, pdata = clearance.create_data(), robot.model.createData()
     log: list[tuple[float, float, int, str]] = []
-    replan = mpc._replan
+    plan = mpc.plan
 
-    def logged_replan(observation, x):
-        replan(observation, x)
+    def logged_plan(observation):
+        out = plan(observation)
         obstacle = mpc.obstacle_model.predict(observation, mpc.knot_times)
         log.append((observation.time, *predicted_clearance(clearance, cdata, pdata, mpc.problem.xs, obstacle)))
+        return out  # the episode applies it
 
-    mpc._replan = logged_replan
+    mpc.plan = logged_plan
     record = run_episode(robot, mpc, trajectory, EpisodeConfig(duration=duration, record_targets=False))
     return record, log
 

@@ -96,31 +96,25 @@ def main(argv: list[str] | None = None) -> int:
     mpc.problem.calc_diff = _timed(counter, "derivatives", mpc.problem.calc_diff)
     mpc.solver.backward_pass = _timed(counter, "backward", mpc.solver.backward_pass)
     mpc.solver.forward_pass = _timed(counter, "line_search", mpc.solver.forward_pass)
-    replan = mpc._replan
+    plan = mpc.plan
     first: dict = {}
+    durations: list[float] = []
 
-    def timed_replan(observation, x):
+    def timed_plan(observation):
         if not first:  # the obstacle's first sight (warmup_iter iterations) is not a steady-state replan
             t = time.perf_counter()
-            replan(observation, x)
+            out = plan(observation)
             first["time"] = time.perf_counter() - t
             first["iterations"] = mpc.stats_.iterations
             for key in counter:
                 counter[key] = 0 if key.startswith("n_") else 0.0
-            return
-        _timed(counter, "replan", replan)(observation, x)
-
-    mpc._replan = timed_replan
-    durations: list[float] = []
-
-    def clocked_replan(observation, x):
+            return out
         t = time.perf_counter()
-        timed_replan(observation, x)
-        if first.get("done"):
-            durations.append(time.perf_counter() - t)
-        first["done"] = True
+        out = _timed(counter, "replan", plan)(observation)
+        durations.append(time.perf_counter() - t)
+        return out
 
-    mpc._replan = clocked_replan
+    mpc.plan = timed_plan  # the episode applies what it returns
     record = run_episode(robot, mpc, trajectory, EpisodeConfig(duration=args.duration, record_targets=False))
     n = counter["n_replan"]
     if n == 0:
@@ -132,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     iterations = (stats["iterations"] - first["iterations"]) / n
     print(f"AvoidMPC {args.config} at {args.sensing_range} m, {mpc.T} knots, max_iter {mpc.max_iter}, trajectory {args.trajectory}:")
     sight = f"the first, at the obstacle's first sight, {1e3 * first['time']:.0f} ms"
-    print(f"  {n} replans after the first ({sight}); episode: success {record.success}, hit {record.hit}")
+    outcome = f"success {record.success}, hit {record.hit}, min clearance {record.min_clearance:.6f} m"
+    print(f"  {n} replans after the first ({sight}); episode: {outcome}")
     print(f"  iterations per replan {iterations:.2f}, line-search trials per replan {counter['n_line_search'] / n:.2f}")
     print("  ms per replan (share):")
     for key in ("derivatives", "backward", "line_search"):

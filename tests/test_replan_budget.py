@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 
+import pytest
 from conftest import load_benchmark
 
 
@@ -37,3 +38,27 @@ def test_against_prints_a_ratio_of_one_run(capsys):
     assert a and b, out
     assert float(b[1]) < float(a[1])  # B: one iteration at every replan, A: two where the obstacle is within reach
     assert re.search(r"wall B / A = [\d.]+", out)
+
+
+def test_the_timed_episode_is_the_plain_episode(h12, capsys):
+    """The timing wrappers change nothing the episode does: its smallest clearance equals that of the
+    same episode run without them (a wrapper that dropped the plans it timed let only reset's standing
+    plan act)."""
+    from conftest import BENCHMARKS
+
+    from wbc_avoid.launcher import load_trajectories
+    from wbc_avoid.mpc import AvoidMPC
+    from wbc_avoid.sim import EpisodeConfig, run_episode
+
+    module = load_benchmark("replan_budget")
+    options = ["--mpc", "horizon=0.3", "--mpc", "warmup_iter=3"]
+    assert module.main(["--range", "0.25", "--trajectory", "1", "--duration", "0.2", *options]) == 0
+    timed = float(re.search(r"min clearance ([-\d.e]+) m", capsys.readouterr().out)[1])
+    trajectory = load_trajectories(BENCHMARKS / "trajectories.json", h12)[1]
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3)
+    plain = run_episode(h12, mpc, trajectory, EpisodeConfig(duration=0.2, record_targets=False))
+    assert timed == pytest.approx(plain.min_clearance, abs=2e-6)
+    standing = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3)
+    standing.plan = lambda observation: None  # the bug: no replan ever acts
+    dropped = run_episode(h12, standing, trajectory, EpisodeConfig(duration=0.2, record_targets=False))
+    assert abs(dropped.min_clearance - plain.min_clearance) > 1e-4  # the check can tell them apart

@@ -9,7 +9,8 @@ per knot, over a horizon of ``--knots`` knots:
 * the library's path for the same quantities: Pinocchio kinematics and the site Jacobians
   (``framesForwardKinematics``, ``computeJointJacobians``, one ``getFrameJacobian`` per site);
 * the CasADi function evaluated by its virtual machine, one ``map`` call over the horizon;
-* the same, compiled with the C compiler (``gcc -O2``), where one is found.
+* the same, compiled with the C compiler (``-O2``, :func:`wbc_avoid.costs.symbolic.compile_function`),
+  where one is found.
 
 The values and Jacobians are checked against Pinocchio's (1e-9). Ratios come from one run.
 
@@ -20,10 +21,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -135,22 +136,20 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = [("Pinocchio from Python (kinematics + one getFrameJacobian per site)", best(library))]
     rows.append(("CasADi virtual machine, one map call", best(lambda: horizon(Q, C))))
-    if shutil.which("gcc"):
-        with tempfile.TemporaryDirectory() as tmp:
-            cwd = os.getcwd()
-            os.chdir(tmp)
-            try:
-                horizon.generate("probe.c")
-                t = time.perf_counter()
-                os.system("gcc -O2 -fPIC -shared probe.c -o probe.so")
-                build = time.perf_counter() - t
-                compiled = ca.external(horizon.name(), os.path.join(tmp, "probe.so"))
-            finally:
-                os.chdir(cwd)
-            out_c = np.array(compiled(Q, C)[1])
-            out_v = np.array(horizon(Q, C)[1])
-            print(f"compiled vs virtual machine: {np.abs(out_c - out_v).max():.1e}; gcc -O2 took {build:.1f} s")
-            rows.append(("the same, compiled (gcc -O2)", best(lambda: compiled(Q, C))))
+    from wbc_avoid.costs import CostConfigError
+    from wbc_avoid.costs.symbolic import compile_function
+
+    with tempfile.TemporaryDirectory() as tmp:  # a fresh folder: the build is timed, not read from the cache
+        t = time.perf_counter()
+        try:
+            compiled = compile_function(horizon, Path(tmp))
+        except CostConfigError as exc:
+            print(f"not compiled: {exc}")
+        else:
+            build = time.perf_counter() - t
+            difference = np.abs(np.array(compiled(Q, C)[1]) - np.array(horizon(Q, C)[1])).max()
+            print(f"compiled vs virtual machine: {difference:.1e}; the C compiler (-O2) took {build:.1f} s")
+            rows.append(("the same, compiled (C compiler, -O2)", best(lambda: compiled(Q, C))))
     base = rows[0][1]
     for name, t in rows:
         print(f"  {name:70s} {1e3 * t:7.3f} ms per knot  ({t / base:.2f}x)")

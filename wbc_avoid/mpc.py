@@ -155,6 +155,13 @@ def _check_weights(name: str, weights: Mapping[str, float] | None) -> dict[str, 
     return out
 
 
+def _finite(solution: Solution) -> Solution:
+    """``solution``, or SolverError where its targets or gains are not finite."""
+    if not (np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))):
+        raise SolverError("non-finite plan")
+    return solution
+
+
 def knot_durations(horizon: float, dt: float, n_knots: int | None = None) -> np.ndarray:
     """Durations [s] of the knots of a horizon.
 
@@ -447,6 +454,8 @@ class AvoidMPC:
                 raise InvalidInputError(f"{name} must be a positive finite number, got {value!r}")
         max_iter = _check_iterations("max_iter", max_iter)
         warmup_iter = _check_iterations("warmup_iter", warmup_iter)
+        if targets not in ("hold", "smooth"):
+            raise InvalidInputError(f"targets must be 'hold' or 'smooth', got {targets!r}")
         if standing_iter is not None:
             _check_iterations("standing_iter", standing_iter)
         if effort_bounds is None:
@@ -569,8 +578,6 @@ class AvoidMPC:
         self._applied: Plan | None = None  # the plan control() follows
         self._previous: Plan | None = None  # the plan it replaced (targets="smooth" blends from it)
         self._applied_at: float | None = None  # the first tick [s] the applied plan acted at
-        if targets not in ("hold", "smooth"):
-            raise InvalidInputError(f"targets must be 'hold' or 'smooth', got {targets!r}")
         self.targets = targets
         self._knot_mids = self.knot_times[:-1] + 0.5 * self.knot_dts
         self._alphas = self.solver.alphas  # the full line-search schedule
@@ -681,19 +688,13 @@ class AvoidMPC:
         for terms, p_obs in zip(self.avoidance, far, strict=True):
             set_obstacle(terms, p_obs)
         self._select_avoidance(far)
-        self._standing_mode = None  # forces the switch below
         self._set_standing_mode(True)
         self.solver.alphas = self._alphas
         start = time.perf_counter()
         try:
-            solution = self.solver.solve(max_iter=self.warmup_iter, time_budget=None)
-            if not (np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))):
-                raise SolverError("non-finite plan")
+            solution = _finite(self.solver.solve(max_iter=self.warmup_iter, time_budget=None))
         except SolverError as exc:  # the first replan then starts cold; home is held until it succeeds
-            self.stats_.failures += 1
-            self.stats_.last_error = str(exc)[:200]
-            self.problem.xs[:] = x
-            self.problem.us[:] = self.u_home
+            self._failed(exc, x)
         else:
             self._store(solution, observation.time)
             self._applied = self._plan
@@ -831,17 +832,11 @@ class AvoidMPC:
                 solution = self._solve_from_starts(obstacle)
             else:
                 solution = self.solver.solve(max_iter=iterations, time_budget=self.time_budget)
-            if not (np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))):
-                raise SolverError("non-finite plan")
+            _finite(solution)
         except SolverError as exc:
-            self.stats_.failures += 1
-            self.stats_.last_error = str(exc)[:200]
-            # Restart the next replan from home targets; keep applying the last good plan meanwhile.
-            self.problem.xs[:] = x
-            self.problem.us[:] = self.u_home
+            self._failed(exc, x)
             if fresh:
                 self._avoid_was_on = False  # the obstacle's first plan failed: the next replan is its first again
-            self._last_stop = np.inf  # not settled: the next replan iterates max_iter times
             return False
         finally:
             elapsed = time.perf_counter() - start
@@ -852,6 +847,15 @@ class AvoidMPC:
         self.stats_.costs.append(solution.cost)
         self._store(solution, observation.time)
         return True
+
+    def _failed(self, exc: SolverError, x: np.ndarray) -> None:
+        """Count a failed solve; the next replan restarts from home targets at ``x`` and iterates
+        ``max_iter`` times (not settled), while the applied plan keeps acting."""
+        self.stats_.failures += 1
+        self.stats_.last_error = str(exc)[:200]
+        self.problem.xs[:] = x
+        self.problem.us[:] = self.u_home
+        self._last_stop = np.inf
 
     def _store(self, solution: Solution, t: float) -> None:
         """Keep a solution as the last solved plan (made at time ``t`` [s]): the next warm start."""

@@ -42,16 +42,16 @@ def replan_times(rows: list[dict[str, str]]) -> np.ndarray:
 
 
 def replan_time_line(rows: list[dict[str, str]], period: float | None) -> str | None:
-    """``replan time: median 12.1 ms, p95 17.8 ms, max 31.0 ms; 3 % over the 20 ms replan period``
+    """``Replan time: median 12.1 ms, p95 17.8 ms, max 31.0 ms over 900 replans; 3% over the 20 ms replan period.``
     (None without timed replans); ``period`` [s] the replan period (None: not compared)."""
     times = replan_times(rows)
     if times.size == 0:
         return None
     med, p95, worst = np.percentile(times, [50, 95, 100])
-    line = f"replan time: median {1e3 * med:.1f} ms, p95 {1e3 * p95:.1f} ms, max {1e3 * worst:.1f} ms over {times.size} replans"
+    line = f"Replan time: median {1e3 * med:.1f} ms, p95 {1e3 * p95:.1f} ms, max {1e3 * worst:.1f} ms over {times.size} replans"
     if period is not None:
         line += f"; {np.mean(times > period):.0%} over the {1e3 * period:.0f} ms replan period"
-    return line
+    return line + "."
 
 
 def summary_markdown(rows: list[dict[str, str]], controller: str, timing: str = "synchronous", period: float | None = None) -> str:
@@ -84,7 +84,7 @@ def summary_markdown(rows: list[dict[str, str]], controller: str, timing: str = 
     lines += _hit_shape_lines(rows)
     replans = replan_time_line(rows, period)
     if replans is not None:
-        lines += ["", replans[0].upper() + replans[1:] + "."]
+        lines += ["", replans]
     return "\n".join(lines) + "\n"
 
 

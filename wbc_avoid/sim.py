@@ -111,9 +111,8 @@ class EpisodeConfig:
 
     def __post_init__(self) -> None:
         for name in ("duration", "fall_height", "clearance_range"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-                raise InvalidInputError(f"EpisodeConfig.{name} must be a finite number, got {value!r}")
+            if not _finite_number(getattr(self, name)):
+                raise InvalidInputError(f"EpisodeConfig.{name} must be a finite number, got {getattr(self, name)!r}")
         if not self.duration > 0:
             raise InvalidInputError(f"EpisodeConfig.duration must be positive, got {self.duration!r}")
         if not self.clearance_range > 0:
@@ -124,12 +123,13 @@ class EpisodeConfig:
         if self.latency is not None:
             if not self.realtime:
                 raise InvalidInputError(f"EpisodeConfig.latency={self.latency!r} needs realtime=True")
-            if (
-                isinstance(self.latency, bool)
-                or not isinstance(self.latency, int | float)
-                or not (math.isfinite(self.latency) and self.latency >= 0)
-            ):
+            if not (_finite_number(self.latency) and self.latency >= 0):
                 raise InvalidInputError(f"EpisodeConfig.latency must be a finite time >= 0 in s or None, got {self.latency!r}")
+
+
+def _finite_number(value) -> bool:
+    """A finite int or float (not a bool, not a string)."""
+    return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
 
 
 @dataclass
@@ -247,7 +247,7 @@ def run_episode(
                 t0 = time.perf_counter()
                 plan = controller.plan(observation)
                 charge = time.perf_counter() - t0 if config.latency is None else config.latency
-                delay = max(0, math.ceil(charge / timestep - 1e-9))
+                delay = math.ceil(charge / timestep - 1e-9)  # steps; 0 for a zero charge
                 delays.append(delay)
                 if delay > 0:
                     pending = (plan, step + delay)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -72,5 +73,23 @@ def test_malformed_files_are_rejected(h12, tmp_path):
     bad.write_text(json.dumps({"trajectories": [row]}))
     with pytest.raises(InvalidInputError, match="cps_nowhere_00"):
         load_trajectories(bad, h12)
+    # each field of an entry is checked for its type: the error names the field and the value
+    for key, value in (
+        ("index", "abc"),
+        ("index", 1.7),
+        ("index", True),
+        ("index", -1),
+        ("position", [True, False, True]),
+        ("position", [1.0, 2.0]),
+        ("velocity", [0.0, float("nan"), 0.0]),
+        ("speed", False),
+        ("speed", "5"),
+        ("flight_time", -0.1),
+        ("target_site", 3),
+    ):
+        row = dict(good["trajectories"][0], **{key: value})
+        bad.write_text(json.dumps({"trajectories": [row]}))
+        with pytest.raises(InvalidInputError, match=rf"entry 0 {key} must be .*got {re.escape(repr(value))}"):
+            load_trajectories(bad)
     with pytest.raises(InvalidInputError, match=">= 1"):
         sample_trajectories(h12, 0, seed=0)

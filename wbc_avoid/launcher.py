@@ -143,16 +143,26 @@ def load_trajectories(path: str | Path, robot: Robot | None = None) -> list[Traj
     if not isinstance(rows, list) or not rows:
         raise InvalidInputError(f"malformed trajectories file {path}: 'trajectories' must be a non-empty list")
     out = []
+    def bad(k: int, key: str, what: str, value) -> InvalidInputError:
+        return InvalidInputError(f"malformed trajectories file {path}: entry {k} {key} must be {what}, got {value!r}")
+
+    def number(x) -> bool:  # a JSON number (true/false are not numbers)
+        return isinstance(x, int | float) and not isinstance(x, bool) and bool(np.isfinite(x))
+
     for k, row in enumerate(rows):
         if not isinstance(row, dict) or set(row) != set(_FIELDS):
             raise InvalidInputError(f"malformed trajectories file {path}: entry {k} must have exactly the fields {sorted(_FIELDS)}")
+        if not isinstance(row["index"], int) or isinstance(row["index"], bool) or row["index"] < 0:
+            raise bad(k, "index", "an integer >= 0", row["index"])
+        if not isinstance(row["target_site"], str):
+            raise bad(k, "target_site", "a site name", row["target_site"])
         for key in ("position", "velocity"):
             vec = row[key]
-            if not (isinstance(vec, list) and len(vec) == 3 and all(isinstance(x, int | float) and np.isfinite(x) for x in vec)):
-                raise InvalidInputError(f"malformed trajectories file {path}: entry {k} {key} must be 3 finite numbers")
+            if not (isinstance(vec, list) and len(vec) == 3 and all(number(x) for x in vec)):
+                raise bad(k, key, "3 finite numbers [m or m/s]", vec)
         for key in ("speed", "flight_time", "launch_time"):
-            if not isinstance(row[key], int | float) or not np.isfinite(row[key]) or row[key] < 0:
-                raise InvalidInputError(f"malformed trajectories file {path}: entry {k} {key} must be a finite number >= 0")
+            if not number(row[key]) or row[key] < 0:
+                raise bad(k, key, "a finite number >= 0", row[key])
         if robot is not None and row["target_site"] not in robot.cps_sites:
             raise InvalidInputError(f"trajectories file {path}: entry {k} targets unknown site {row['target_site']!r}")
         out.append(

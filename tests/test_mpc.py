@@ -9,7 +9,7 @@ import pytest
 from wbc_avoid import InvalidInputError
 from wbc_avoid.evaluation import action_magnitude
 from wbc_avoid.launcher import Trajectory, aimed_trajectory
-from wbc_avoid.mpc import AvoidMPC, BallisticObstacle, Plan, knot_durations, nearest_in_spans, skin_reach
+from wbc_avoid.mpc import AvoidMPC, BallisticObstacle, Plan, knot_durations, skin_reach
 from wbc_avoid.sim import EpisodeConfig, Observation, run_episode
 
 
@@ -70,69 +70,6 @@ def test_ballistic_prediction():
     np.testing.assert_allclose(p[1], [1.5, 2.0, 3.0 + 1.0 - 0.5 * 9.81 * 0.25])
 
 
-class _Straight:
-    """Obstacle in straight flight (no gravity): the chord of a span is its exact path."""
-
-    def predict(self, observation, times):
-        return observation.obstacle_position + np.asarray(times, dtype=float)[:, None] * observation.obstacle_velocity
-
-
-def _brute_nearest(model, obs, lo, hi, points, n=20001):
-    """The prediction at the time of closest approach to any point, by dense sampling of each span."""
-    out = []
-    for a, b, pts in zip(lo, hi, points, strict=True):
-        times = np.linspace(a, b, n)
-        path = model.predict(obs, times)
-        gaps = np.linalg.norm(path[:, None, :] - pts[None], axis=2).min(axis=1)
-        out.append(path[np.argmin(gaps)])
-    return np.array(out)
-
-
-def test_nearest_in_spans_finds_the_closest_approach():
-    rng = np.random.default_rng(3)
-    obs = Observation(0.0, np.zeros(28), np.zeros(27), np.array([2.0, 0.1, 1.0]), np.array([-5.0, 0.3, 1.5]))
-    lo = np.array([0.0, 0.1, 0.25, 0.3, 0.5])
-    hi = np.array([0.1, 0.25, 0.3, 0.5, 0.5])  # the last span has zero length
-    points = rng.normal(scale=0.3, size=(5, 7, 3)) + np.array([0.5, 0.0, 1.0])
-    straight = _Straight()
-    got = nearest_in_spans(straight, obs, lo, hi, points)
-    np.testing.assert_allclose(got, _brute_nearest(straight, obs, lo, hi, points), atol=5e-5)  # the sampling's step
-    np.testing.assert_allclose(got[-1], straight.predict(obs, [0.5])[0])
-    # a span the obstacle passes through entirely: the point it ends nearest to is inside the span
-    inside = np.broadcast_to(straight.predict(obs, [0.17])[0], (1, 1, 3))
-    np.testing.assert_allclose(nearest_in_spans(straight, obs, [0.1], [0.25], inside), inside[0], atol=1e-12)
-    # under gravity the time comes from the chord: over spans of up to 0.2 s the point found
-    # comes within a millimetre of the closest approach (the distance is flat near its minimum)
-    ballistic = BallisticObstacle()
-    got = nearest_in_spans(ballistic, obs, lo, hi, points)
-    best = _brute_nearest(ballistic, obs, lo, hi, points)
-    gap_got = np.linalg.norm(points - got[:, None], axis=2).min(axis=1)
-    gap_best = np.linalg.norm(points - best[:, None], axis=2).min(axis=1)
-    assert np.all(gap_got >= gap_best - 1e-9) and np.all(gap_got <= gap_best + 1e-5), (gap_got, gap_best)
-
-
-def test_obstacle_sampling_nearest_stays_in_each_knots_span(h12):
-    mpc = AvoidMPC(h12, sensing_range=0.15, n_knots=24, obstacle_sampling="nearest")
-    start = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([2.0, 0.0, 1.0]), np.array([-5.0, 0.0, 1.0]))
-    mpc.reset(start)
-    model = mpc.obstacle_model
-    got = mpc._predict(start)
-    at_knots = model.predict(start, mpc.knot_times)
-    assert got.shape == at_knots.shape
-    # each position lies on the predicted path within its knot's span (midpoint to midpoint):
-    # the x coordinate falls monotonically along this shot
-    lo, hi = mpc._spans
-    x_lo, x_hi = model.predict(start, lo)[:, 0], model.predict(start, hi)[:, 0]
-    assert np.all(got[:, 0] <= x_lo + 1e-12) and np.all(got[:, 0] >= x_hi - 1e-12)
-    # the obstacle is seen earlier than at the knot times while it approaches
-    approaching = at_knots[:, 0] > 0.5
-    assert np.all(got[approaching, 0] < at_knots[approaching, 0])
-    # "knot" is the prediction at the knot times
-    plain = AvoidMPC(h12, sensing_range=0.15, n_knots=24)
-    plain.reset(start)
-    np.testing.assert_array_equal(plain._predict(start), at_knots)
-
-
 def test_bad_input(h12):
     with pytest.raises(InvalidInputError, match="sonar"):
         AvoidMPC(h12, sensors="sonar")
@@ -154,8 +91,6 @@ def test_bad_input(h12):
         AvoidMPC(h12, horizon=0.045, n_knots=None, avoidance_margin=-1.0)
     with pytest.raises(InvalidInputError, match="pd_theta"):
         AvoidMPC(h12, horizon=0.045, n_knots=None, pd_theta=0.25)
-    with pytest.raises(InvalidInputError, match="obstacle_sampling.*'swept'"):
-        AvoidMPC(h12, horizon=0.045, obstacle_sampling="swept")
     for name in ("standing_iter", "max_iter", "warmup_iter"):
         for bad in (0, 1.5, True, -1, "two"):
             with pytest.raises(InvalidInputError, match=name):

@@ -45,7 +45,7 @@ from .robot import Robot
 from .sim import Observation
 from .solvers import ShootingProblem, Solution, SolverBoxFDDP, SolverFDDP
 
-__all__ = ["AvoidMPC", "BallisticObstacle", "MPCStats", "ObstacleModel", "Plan", "nearest_in_spans"]
+__all__ = ["AvoidMPC", "BallisticObstacle", "MPCStats", "ObstacleModel", "Plan"]
 
 
 class ObstacleModel(Protocol):
@@ -59,42 +59,6 @@ class BallisticObstacle:
 
     def predict(self, observation: Observation, times: np.ndarray) -> np.ndarray:
         return ballistic(observation.obstacle_position, observation.obstacle_velocity, np.asarray(times, dtype=float)[:, None])[0]
-
-
-def nearest_in_spans(
-    model: ObstacleModel, observation: Observation, lo: np.ndarray, hi: np.ndarray, points: np.ndarray
-) -> np.ndarray:
-    """Predicted obstacle centre [m] per knot, at the time in the knot's span where it comes nearest
-    to the knot's points.
-
-    ``lo``, ``hi`` (K,): each knot's span [s] after the observation (the times the knot stands for);
-    ``points`` (K, n, 3): points of the robot at each knot [m] (its skin sites). Over a span the
-    obstacle moves along the chord ``p(lo) -> p(hi)``; for each point the time of closest approach on
-    it is clipped to the span, the time whose chord point is nearest to any point is kept, and one
-    Newton step along the predicted path (its tangent there) refines it for that point. The
-    position returned is the model's prediction at that time (returns (K, 3)). A span of zero length
-    gives its one time.
-    """
-    lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
-    mid = 0.5 * (lo + hi)
-    half = 0.5 * (hi - lo)
-    p_lo, p_mid, p_hi = model.predict(observation, lo), model.predict(observation, mid), model.predict(observation, hi)
-    chord = p_hi - p_lo  # (K, 3): the obstacle's motion over the span
-    speed2 = np.einsum("ki,ki->k", chord, chord)
-    rel = points - p_mid[:, None, :]  # (K, n, 3)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.einsum("kni,ki->kn", rel, chord) / speed2[:, None]  # chord parameter in [-1/2, 1/2]
-    s = np.clip(np.nan_to_num(s, nan=0.0), -0.5, 0.5)
-    gap = rel - s[..., None] * chord[:, None, :]
-    rows = np.arange(len(lo))
-    best = np.argmin(np.einsum("kni,kni->kn", gap, gap), axis=1)
-    t = mid + 2.0 * half * s[rows, best]
-    # one Newton step on the curved path, from the tangent at t (central difference over 1 ms)
-    p_t, tangent = model.predict(observation, t), (model.predict(observation, t + 5e-4) - model.predict(observation, t - 5e-4)) / 1e-3
-    with np.errstate(invalid="ignore", divide="ignore"):
-        step = np.einsum("ki,ki->k", points[rows, best] - p_t, tangent) / np.einsum("ki,ki->k", tangent, tangent)
-    t = np.clip(t + np.nan_to_num(step, nan=0.0), lo, hi)
-    return model.predict(observation, t)
 
 
 @dataclass(frozen=True)
@@ -432,12 +396,6 @@ class AvoidMPC:
             at every knot boundary and at every replan. "smooth": linear between the knots'
             midpoints (each knot's mean target stays close to the planned one), and a new plan
             blended in from the one it replaces over the first knot's duration.
-        obstacle_sampling: where in time each knot's avoidance terms see the predicted obstacle.
-            "knot" (default): at the knot's time. "nearest": at the time within the knot's span
-            (midpoint to midpoint of its neighbouring knots) when the obstacle comes nearest to the
-            robot's skin sites (:func:`nearest_in_spans`; the sites placed rigidly at home posture on
-            the warm start's base pose), so that a knot longer than the obstacle's radius of travel
-            cannot let the obstacle pass between knots unseen.
         pd_theta: where along a knot its implicit PD is evaluated, in [1/2, 1]
             (:class:`~wbc_avoid.dynamics.IntegratedActionModel`): 1 the end of the knot
             (backward Euler, under-predicts the servo response of light joints by 20-30 % at
@@ -488,7 +446,6 @@ class AvoidMPC:
         standing_weights: Mapping[str, float] | None = None,
         standing_after: str = "pass",
         targets: str = "hold",
-        obstacle_sampling: str = "knot",
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -499,8 +456,6 @@ class AvoidMPC:
         warmup_iter = _check_iterations("warmup_iter", warmup_iter)
         if targets not in ("hold", "smooth"):
             raise InvalidInputError(f"targets must be 'hold' or 'smooth', got {targets!r}")
-        if obstacle_sampling not in ("knot", "nearest"):
-            raise InvalidInputError(f"obstacle_sampling must be 'knot' or 'nearest', got {obstacle_sampling!r}")
         if standing_iter is not None:
             _check_iterations("standing_iter", standing_iter)
         if effort_bounds is None:
@@ -626,9 +581,6 @@ class AvoidMPC:
         self._applied_at: float | None = None  # the first tick [s] the applied plan acted at
         self.targets = targets
         self._knot_mids = self.knot_times[:-1] + 0.5 * self.knot_dts
-        self.obstacle_sampling = obstacle_sampling
-        self._spans = (np.r_[0.0, self._knot_mids], np.r_[self._knot_mids, self.knot_times[-1]])
-        self._skin_home = self._skin_offsets()
         self._alphas = self.solver.alphas  # the full line-search schedule
         self._last_step = 0.0
         self._next_replan = 0.0
@@ -840,25 +792,6 @@ class AvoidMPC:
             xs[k, nq:] = (1.0 - a) * x0[nq:] + a * x1[nq:]
         return xs, us
 
-    def _skin_offsets(self) -> np.ndarray:
-        """Skin sites (CPS and ToF) at home posture in the base frame (n, 3) [m]."""
-        model, data = self.robot.model, self.robot.model.createData()
-        q = np.array(self.robot.q_home)
-        pin.framesForwardKinematics(model, data, q)
-        base = data.oMi[1]
-        return np.array([base.actInv(data.oMf[int(f)]).translation for f in (*self.robot.cps_frame_ids, *self.robot.tof_frame_ids)])
-
-    def _predict(self, observation: Observation) -> np.ndarray:
-        """Obstacle centre [m] each knot's avoidance terms see (``obstacle_sampling``), (T+1, 3)."""
-        if self.obstacle_sampling == "knot":
-            return self.obstacle_model.predict(observation, self.knot_times)
-        xs = self.problem.xs
-        u, w = xs[:, 3:6], xs[:, 6:7]  # the base quaternion (x, y, z, w) of each knot's warm start
-        v = self._skin_home[None, :, :]
-        uv = np.cross(u[:, None, :], v)
-        rotated = v + 2.0 * w[:, None, :] * uv + 2.0 * np.cross(u[:, None, :], uv)
-        return nearest_in_spans(self.obstacle_model, observation, *self._spans, xs[:, None, :3] + rotated)
-
     def _select_avoidance(self, obstacle: np.ndarray) -> bool:
         """Switch the avoidance terms on only at knots where the obstacle can be in range (see
         ``avoidance_margin``); True when some knot is (with ``avoidance_margin`` None: within reach
@@ -894,7 +827,7 @@ class AvoidMPC:
                 self.problem.xs[:], self.problem.us[:] = self._warm_start(elapsed)
         if self.bounded:
             self._effort_bounds()
-        obstacle = self._predict(observation)
+        obstacle = self.obstacle_model.predict(observation, self.knot_times)
         for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
             set_obstacle(terms, p_obs)
         on = self._select_avoidance(obstacle)

@@ -67,3 +67,52 @@ def test_clearance_jacobians_against_finite_differences(h12):
         eps = 1e-6
         fd_obs = np.stack([(clearance(q, p_obs + eps * e) - clearance(q, p_obs - eps * e)) / (2 * eps) for e in np.eye(3)], axis=1)
         np.testing.assert_allclose(data.d_obs[sep], fd_obs, atol=1e-6)
+
+
+def overlapping(data, k, depth):
+    """Obstacle centre outside shape k, ``depth`` into its surface: clearance of row k = -depth.
+
+    With the obstacle far off, shape k's witness point w and normal n; every point w + t n (t > 0)
+    has w as its nearest point on the convex shape, so at t = radius - depth the sphere overlaps."""
+    return data.p_link[k] + data.normal[k] * (0.15 - depth)
+
+
+def test_clearance_jacobians_when_overlapping(h12):
+    """The overlap branch (coal's normal, where a clearance cost is on): clearance, normal and both
+    Jacobians against finite differences, on every kind of shape, centre outside the shape."""
+    model = ClearanceModel(h12)
+    data = model.create_data()
+    rng = np.random.default_rng(12)
+    kinds = {}
+    for k, o in enumerate(h12.geom_model.geometryObjects):
+        kinds.setdefault(type(o.geometry).__name__, []).append(k)
+    assert set(kinds) == {"Box", "Capsule", "Sphere"}
+    eps = 1e-6
+    for kind, rows in sorted(kinds.items()):
+        for _ in range(2):
+            k = int(rng.choice(rows))
+            q, _ = random_state(h12, rng)
+            pin_data = kinematics_at(h12, q)
+            model.calc(data, pin_data, np.zeros(3))  # the shapes' placements at q
+            direction = rng.normal(size=3)
+            model.calc(data, pin_data, data.geom_data.oMg[k].translation + 3.0 * direction / np.linalg.norm(direction))
+            assert data.clearance[k] > 2.0
+            depth = rng.uniform(0.02, 0.1)
+            p_obs = overlapping(data, k, depth)
+            model.calc(data, pin_data, p_obs)
+            model.calc_diff(data, pin_data, p_obs)
+            assert abs(data.clearance[k] + depth) < 1e-6, (kind, data.clearance[k], depth)
+            # n points from the link towards the obstacle centre, and d clearance / d p_obs = n
+            centre_dir = (p_obs - data.p_link[k]) / np.linalg.norm(p_obs - data.p_link[k])
+            np.testing.assert_allclose(data.normal[k], centre_dir, atol=1e-6, err_msg=kind)
+
+            def clearance(qq, p=p_obs, k=k):
+                d2 = model.create_data()
+                model.calc(d2, kinematics_at(h12, qq), p)
+                return d2.clearance[k : k + 1]
+
+            fd_q = manifold_fd(h12, clearance, q)[0]
+            err = np.linalg.norm(data.d_q[k] - fd_q) / np.linalg.norm(fd_q)
+            assert err < 1e-5, (kind, err)
+            fd_obs = np.array([(clearance(q, p_obs + eps * e) - clearance(q, p_obs - eps * e))[0] / (2 * eps) for e in np.eye(3)])
+            np.testing.assert_allclose(data.d_obs[k], fd_obs, atol=1e-6, err_msg=kind)

@@ -92,9 +92,13 @@ def fd_error(a: np.ndarray, b: np.ndarray, noise: float) -> float:
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), noise / TOL, 1e-300))
 
 
+# sizes up to _SCALAR_MAX (8) take the per-entry Python kernels, larger ones the numpy vector kernels
+FD_SIZES = (1, 3, 7, 9, 16, 63)
+
+
 def samples(rng: np.random.Generator, smooth: bool, norm: Norm) -> list[np.ndarray]:
     out = []
-    for n in (1, 3, 7):
+    for n in FD_SIZES:
         out.append(rng.normal(scale=0.5, size=n))
         out.append(rng.normal(scale=50.0 if norm.kind != K.COSH else 50.0 * norm.p, size=n))  # large |r|
         near = rng.normal(scale=1e-3, size=n)
@@ -269,15 +273,18 @@ def test_scalar_and_vector_paths_agree(norm: Norm, smooth: bool, monkeypatch) ->
 
 @pytest.mark.parametrize(("norm", "smooth"), NORMS, ids=[repr(n) for n, _ in NORMS])
 def test_structured_hessian(norm: Norm, smooth: bool) -> None:
-    """derivatives_into: H = diag(hd) + beta u uᵀ, nonzero beta only for the rank-one norms."""
+    """derivatives_into: g and H = diag(hd) + beta u uᵀ against central differences (not against
+    evaluate, which assembles its H from the same kernel), nonzero beta only for the rank-one norms."""
     rng = np.random.default_rng(8)
     for n in (1, 3, 9, 21):
         r = rng.normal(size=n)
-        _, g, H = norm.evaluate(r)
-        g2, hd, u = np.full(n, np.nan), np.full(n, np.nan), np.zeros(n)
-        beta = norm.derivatives_into(r, g2, hd, u)
-        assert np.array_equal(g, g2)
-        assert np.allclose(np.diag(hd) + beta * np.outer(u, u), H, rtol=1e-14, atol=1e-14 * np.abs(H).max())
+        if not smooth:  # clear of the kink / singular Hessian at 0
+            r = np.sign(r) * (np.abs(r) + 0.05)
+        g, hd, u = np.full(n, np.nan), np.full(n, np.nan), np.zeros(n)
+        beta = norm.derivatives_into(r, g, hd, u)
+        g_fd, H_fd, noise_g, noise_h = fd_derivatives(norm, r)
+        assert fd_error(g, g_fd, noise_g) <= TOL, n
+        assert fd_error(np.diag(hd) + beta * np.outer(u, u), H_fd, noise_h) <= TOL, n
         assert (beta != 0.0) <= norm.rank_one
     assert Norm(K.L2, 0.1).rank_one and Norm(K.L22, 0.1, 4.0).rank_one and not Norm(K.COSH, 0.1).rank_one
 
@@ -301,9 +308,12 @@ ROW_CASES = [(norm, n) for norm, _ in NORMS for n in (1, 3, 12)] + [(Norm(K.NULL
 
 
 @pytest.mark.parametrize(("norm", "n"), ROW_CASES, ids=[f"{norm!r}-{n}" for norm, n in ROW_CASES])
-def test_row_kernels_match_the_vector_kernels(norm, n):
+def test_row_kernels_match_the_vector_kernels(norm, n, monkeypatch):
     """values_rows / derivatives_rows on a stack of residuals equal the per-vector value and
-    derivatives_into row by row, including zero rows, tiny and large entries."""
+    derivatives_into row by row, including zero rows, tiny and large entries. The per-vector
+    reference takes the Python-float kernels at every size: the row kernels share the numpy
+    entry kernels with the per-vector path beyond 8 entries, which would compare a kernel with itself."""
+    from wbc_avoid.costs import norms
     from wbc_avoid.costs.norms import derivatives_rows, values_rows
 
     rng = np.random.default_rng(7 + n)
@@ -319,6 +329,7 @@ def test_row_kernels_match_the_vector_kernels(norm, n):
         warnings.simplefilter("error")  # no overflow or invalid-value warnings
         values_rows(norm, R, v)
         derivatives_rows(norm, R, G, Hd, U, beta)
+    monkeypatch.setattr(norms, "_SCALAR_MAX", 10**6)
     for i in range(m):
         g, hd, u = np.zeros(n), np.zeros(n), np.zeros(n)
         b = norm.derivatives_into(R[i].copy(), g, hd, u)

@@ -382,6 +382,57 @@ def test_fddp_manifold_infeasible_warm_start():
     assert np.linalg.norm(st.diff(x_ref, sol.xs[-1])) < 0.1 * np.linalg.norm(st.diff(x_ref, x0))
 
 
+@pytest.mark.parametrize("alpha", [0.5, 0.25])
+def test_fddp_manifold_partial_step_contracts_the_gaps(alpha):
+    """The line-search rollout on a StateMultibody (the robot MPC's path) with gaps and α < 1 is
+    Crocoddyl's: x[0] = xs[0] ⊕ α f[0], u = us + K [α, x ⊖ xs], x[t+1] = f(x[t], u[t]) ⊕ (α - 1) f[t+1];
+    written here with pin.integrate / difference from the initial guess (not the solver's code),
+    and the trial's own gaps are (1 - α) times the initial ones."""
+    st = free_flyer_state()
+    model, nq, nv = st.model, st.nq, st.nv
+    rng = np.random.default_rng(9)
+    x_ref = np.r_[random_pose(rng), np.zeros(6)]
+    T_ = 8  # noqa: N806
+    running = [FloatingBody(st, x_ref) for _ in range(T_)]
+    terminal = FloatingBody(st, x_ref, w=10.0)
+    x0 = np.r_[random_pose(rng), 0.2 * rng.standard_normal(6)]
+    init_xs = np.array([np.r_[random_pose(rng, 1.0), 0.3 * rng.standard_normal(6)] for _ in range(T_ + 1)])
+    init_us = 0.5 * rng.standard_normal((T_, 6))
+    p = ShootingProblem(x0, running, terminal)
+    solver = SolverFDDP(p, alphas=[alpha])
+    sol = solver.solve(init_xs.copy(), init_us.copy(), max_iter=1)  # one backward pass, one trial at α
+    assert sol.history[0].step == alpha  # accepted: the solution is the trial
+    KK = solver.KK.copy()  # noqa: N806
+
+    def plus(x, dx):
+        return np.r_[pin.integrate(model, x[:nq], dx[:nv]), x[nq:] + dx[nv:]]
+
+    def minus(x_from, x_to):
+        return np.r_[pin.difference(model, x_from[:nq], x_to[:nq]), x_to[nq:] - x_from[nq:]]
+
+    def step(x, u):
+        d = running[0].create_data()
+        running[0].calc(d, x, u)
+        return d.xnext.copy(), d.cost
+
+    gaps = [minus(init_xs[0], x0)] + [minus(init_xs[t + 1], step(init_xs[t], init_us[t])[0]) for t in range(T_)]
+    assert min(np.abs(f).max() for f in gaps) > 0.05  # every knot has a gap
+    xs, us, cost = [plus(init_xs[0], alpha * gaps[0])], [], 0.0
+    for t in range(T_):
+        us.append(init_us[t] + KK[t] @ np.r_[alpha, minus(init_xs[t], xs[t])])
+        xnext, c = step(xs[t], us[t])
+        cost += c
+        xs.append(plus(xnext, (alpha - 1.0) * gaps[t + 1]))
+    td = terminal.create_data()
+    terminal.calc(td, xs[-1])
+    cost += td.cost
+    np.testing.assert_allclose(solver.xs_try, np.array(xs), atol=1e-12)
+    np.testing.assert_allclose(solver.us_try, np.array(us), atol=1e-12)
+    assert sol.cost == pytest.approx(cost, rel=1e-12)
+    p.calc(solver.xs_try, solver.us_try)
+    np.testing.assert_allclose(p.fs, (1.0 - alpha) * np.array(gaps), atol=1e-12)
+
+
 # ---------------------------------------------------------------------- bounds
 def test_box_qp_against_bvls():
     rng = np.random.default_rng(5)

@@ -11,6 +11,7 @@ from wbc_avoid.costs import CostConfigError
 from wbc_avoid.costs.features import (
     CenterOfMass,
     CenterOfMassVelocity,
+    FeatureGroup,
     FrameAxis,
     FrameLinearVelocity,
     FramePosition,
@@ -61,6 +62,26 @@ def test_feature_jacobians_against_finite_differences(h12):
                 assert np.all(jac[:, h12.nv :] == 0)
 
 
+def test_feature_group_jacobians_against_finite_differences(h12):
+    """A FeatureGroup's stacked Phi, every entry: with two frame velocities, the second reuses the
+    first one's computeForwardKinematicsDerivatives (``derivatives_ready``)."""
+    features = [*all_features(h12), FrameLinearVelocity("vright", h12.model, h12.frame_id("right_foot"))]
+    group = FeatureGroup(features)
+    rng = np.random.default_rng(22)
+    q, v = random_state(h12, rng)
+    x = np.r_[q, v]
+    Phi = group.jacobians(kinematics_at(h12, q, v), x).Phi.copy()  # noqa: N806
+
+    def phi(xx):
+        return group.values(kinematics_at(h12, xx[: h12.nq], xx[h12.nq :]), xx).phi.copy()
+
+    fd = state_fd(h12, phi, x)
+    for f in features:
+        rows = group.rows(f)
+        err = np.linalg.norm(Phi[rows] - fd[rows]) / max(np.linalg.norm(fd[rows]), 1.0)
+        assert err < 1e-6, (f.name, err)
+
+
 def _expression(phi, p, u):
     # Mixes features, a parameter and the control so that every chain-rule path is used.
     h = phi["p"][2] - p["goal"]
@@ -68,7 +89,8 @@ def _expression(phi, p, u):
     lean = (phi["com"][:2] - phi["p"][:2]) * phi["vcom"][:2]
     slide = ca.sumsqr(phi["vfoot"]) + phi["x"][0] * phi["qj"][3]
     effort = ca.dot(phi["vj"], phi["vj"]) + ca.dot(u - p["u0"], u - p["u0"])
-    return ca.vertcat(h, tilt, lean, slide, effort)
+    # the foot velocity itself too: through sumsqr only its component along v would be checked
+    return ca.vertcat(h, tilt, lean, slide, effort, phi["vfoot"])
 
 
 @pytest.mark.parametrize("compiled", [False, True])
@@ -78,7 +100,7 @@ def test_symbolic_residual_end_to_end(h12, compiled, tmp_path, monkeypatch):
     res = SymbolicResidual(
         "probe", all_features(h12), _expression, {"goal": 0.9, "u0": np.zeros(h12.nu)}, state.ndx, h12.nu, uses_u=True, compile=compiled
     )
-    assert res.nr == 6
+    assert res.nr == 9
     if compiled:
         assert len(list(tmp_path.glob("probe_*.so"))) == 1
     rng = np.random.default_rng(3)
@@ -100,7 +122,9 @@ def test_symbolic_residual_end_to_end(h12, compiled, tmp_path, monkeypatch):
         [(value(state.integrate(x, eps * e), u) - value(state.integrate(x, -eps * e), u)) / (2 * eps) for e in np.eye(state.ndx)], axis=1
     )
     fd_u = np.stack([(value(x, u + eps * e) - value(x, u - eps * e)) / (2 * eps) for e in np.eye(h12.nu)], axis=1)
-    assert np.linalg.norm(data.Rx - fd_x) / np.linalg.norm(fd_x) < 1e-6
+    # row by row: a wrong row must not hide behind the large ones
+    row_err = np.linalg.norm(data.Rx - fd_x, axis=1) / np.maximum(np.linalg.norm(fd_x, axis=1), 1.0)
+    assert row_err.max() < 1e-6, row_err
     assert np.linalg.norm(data.Ru - fd_u) / np.linalg.norm(fd_u) < 1e-6
     # Direct evaluation matches the buffer interface.
     np.testing.assert_allclose(data.r, np.asarray(res.function(data.phi, data.p, u)[0]).ravel())

@@ -1,9 +1,8 @@
 """State spaces: x = (q, v) on a Pinocchio configuration manifold, or a plain vector.
 
 Tangent vectors dx have size ``ndx``; ``diff(x0, x1)`` is x1 ⊖ x0 and
-``integrate(x, dx)`` is x ⊕ dx. Jacobians follow Crocoddyl's convention:
-``Jdiff`` returns (d diff/d x0, d diff/d x1), ``Jintegrate`` returns
-(d integrate/d x, d integrate/d dx), all ndx x ndx.
+``integrate(x, dx)`` is x ⊕ dx. ``Jdiff`` follows Crocoddyl's convention: it
+returns (d diff/d x0, d diff/d x1), both ndx x ndx.
 """
 
 from __future__ import annotations
@@ -31,10 +30,6 @@ class StateVector:
     def Jdiff(self, x0: np.ndarray, x1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
         eye = np.eye(self.ndx)
         return -eye, eye
-
-    def Jintegrate(self, x: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
-        eye = np.eye(self.ndx)
-        return eye, eye.copy()
 
 
 class StateMultibody:
@@ -76,13 +71,3 @@ class StateMultibody:
         j0[nv:, nv:] = -np.eye(nv)
         j1[nv:, nv:] = np.eye(nv)
         return j0, j1
-
-    def Jintegrate(self, x: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
-        nq, nv = self.nq, self.nv
-        jx = np.zeros((self.ndx, self.ndx))
-        jdx = np.zeros((self.ndx, self.ndx))
-        jx[:nv, :nv] = pin.dIntegrate(self.model, x[:nq], dx[:nv], pin.ARG0)
-        jdx[:nv, :nv] = pin.dIntegrate(self.model, x[:nq], dx[:nv], pin.ARG1)
-        jx[nv:, nv:] = np.eye(nv)
-        jdx[nv:, nv:] = np.eye(nv)
-        return jx, jdx

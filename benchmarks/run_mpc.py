@@ -5,9 +5,12 @@
     python benchmarks/run_mpc.py --full          # {CPS, ToF, CPS+ToF, unnormalized CPS} x 8 ranges x 100
     python benchmarks/run_mpc.py --config tof --range 1.0 --limit 10 --workers 2 --out results/tof
 
-Results are appended per episode to OUT/results.csv (an interrupted run resumes);
-OUT/summary.md holds the success table beside the paper's figures, OUT/*.png the
-plots. AvoidMPC runs at ~0.1x real time per worker (issue 5), so the
+Each episode is stored in OUT/results.sqlite under everything that determines it
+(controller and options, sensor set, range, trajectory set and index, duration,
+timing): an interrupted run resumes, and a run with other settings adds its own
+episodes beside the others. OUT/results.csv is the flat export of all of them;
+OUT/summary.md holds this run's success table beside the paper's figures (and lists
+every run the folder holds), OUT/*.png the plots. AvoidMPC runs at ~0.1x real time per worker (issue 5), so the
 default run stops after the first 10 trajectories (a few minutes on 2 cores);
 ``--limit 100`` (or ``--full``) evaluates the whole set. ``--controller hold``
 evaluates the PD loop at home (every aimed obstacle hits).
@@ -16,9 +19,10 @@ evaluates the PD loop at home (every aimed obstacle hits).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
-import functools
 import json
+import math
 import os
 import sys
 import time
@@ -63,7 +67,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=[],
         metavar="KEY=VALUE",
         help="AvoidMPC keyword (repeatable), VALUE as JSON, e.g. --mpc n_knots=24 --mpc max_iter=2; "
-        "recorded in OUT/options.json (a folder resumes only with the same options)",
+        "part of each episode's identity (a folder holds each set of options under its own keys)",
     )
     p.add_argument("--duration", type=float, default=3.0, help="episode length [s]")
     p.add_argument(
@@ -82,18 +86,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.full:
         args.config, args.ranges = list(SENSOR_CONFIGS), list(PAPER_RANGES)
-    args.config = args.config or ["cps"]
-    args.ranges = args.ranges or [0.25]
-    if any(r <= 0 for r in args.ranges):
-        p.error(f"sensing ranges must be positive distances in m, got {args.ranges}")
+    args.config = list(dict.fromkeys(args.config or ["cps"]))
+    args.ranges = list(dict.fromkeys(args.ranges or [0.25]))
+    for r in args.ranges:
+        if not (math.isfinite(r) and r > 0):
+            p.error(f"--range must be a positive distance in m, got {r}")
     if args.limit is not None and args.limit < 1:
         p.error(f"--limit must be >= 1, got {args.limit}")
+    args.limit_given = args.limit is not None
     if args.limit is None and args.controller == "mpc" and not args.full:
         args.limit = DEFAULT_LIMIT
     if args.workers < 1:
         p.error(f"--workers must be >= 1, got {args.workers}")
     if args.trajectories is not None and args.seed is not None:
         p.error("give either --trajectories or --seed, not both")
+    if args.seed is not None and args.seed < 0:
+        p.error(f"--seed must be >= 0, got {args.seed}")
+    if args.out.exists() and not args.out.is_dir():
+        p.error(f"--out {args.out} is a file, not a folder")
     try:
         args.options = parse_options(args.mpc)
     except InvalidInputError as exc:
@@ -110,7 +120,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def timing_of(episode) -> dict:
-    """The planner timing of a run, as recorded in OUT/timing.json."""
+    """The planner timing of a run (``mode``, and ``latency`` [s] or None in real time)."""
     if not episode.realtime:
         return {"mode": "synchronous"}
     return {"mode": "realtime", "latency": episode.latency}
@@ -124,28 +134,24 @@ def timing_text(timing: dict) -> str:
     return f"real time with a fixed latency of {timing['latency']:g} s"
 
 
-def check_options(out: Path, options: dict, timing: dict) -> None:
-    """Record the controller options in OUT/options.json and the timing in OUT/timing.json, or
-    refuse to mix runs with other options or another timing (a folder without timing.json holds
-    synchronous runs)."""
-    results = out / "results.csv"
-    held = results.is_file() and results.stat().st_size > 0
-    timing_path = out / "timing.json"
-    recorded_timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {"mode": "synchronous"}
-    if held and recorded_timing != timing:
-        sys.exit(f"{out} holds results with timing {recorded_timing}, not {timing}: choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    timing_path.write_text(json.dumps(timing, sort_keys=True) + "\n")
-    path = out / "options.json"
-    if path.is_file():
-        recorded = json.loads(path.read_text())
-        if recorded != options:
-            sys.exit(f"{out} holds results with options {recorded}, not {options}: choose another --out")
-        return
-    if held and options:
-        sys.exit(f"{out} holds results without recorded options: choose another --out for {options}")
-    out.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(options, sort_keys=True) + "\n")
+def check_folder(out: Path) -> None:
+    """Exit with a message unless ``out`` can take this run's episodes (writes nothing): a folder
+    with a results.csv but no results.sqlite holds episodes from before the store, whose duration,
+    timing and trajectories were not recorded, so they can be neither resumed nor told apart."""
+    from wbc_avoid.errors import InvalidInputError
+    from wbc_avoid.results import EXPORT_NAME, STORE_NAME, check_store
+
+    store, export = out / STORE_NAME, out / EXPORT_NAME
+    if export.is_file() and not store.exists():
+        sys.exit(
+            f"{out} holds a {EXPORT_NAME} from before the results store (its episodes' duration, timing and "
+            f"trajectories are not recorded): choose another --out, or move {export} away"
+        )
+    if store.exists():
+        try:
+            check_store(store)
+        except InvalidInputError as exc:
+            sys.exit(str(exc))
 
 
 def _log_run(out: Path, record: dict) -> None:
@@ -158,36 +164,48 @@ def _log_run(out: Path, record: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import wbc_avoid
-    from wbc_avoid.evaluation import load_results, make_controller, provenance, run_grid, validate_cell
+    from wbc_avoid.errors import InvalidInputError
+    from wbc_avoid.evaluation import make_controller, provenance, run_grid, validate_cell
     from wbc_avoid.launcher import load_trajectories, sample_trajectories, save_trajectories
     from wbc_avoid.report import summarize, summary_markdown, write_figures
+    from wbc_avoid.results import EXPORT_NAME, STORE_NAME, CodeVersion, ResultsStore, RunKey, TrajectorySet
 
+    # Everything is checked before the first file is written.
     robot = wbc_avoid.load_h12()
     if args.seed is not None:
-        trajectories = sample_trajectories(robot, 100, args.seed)
-        args.out.mkdir(parents=True, exist_ok=True)
-        save_trajectories(args.out / f"trajectories_seed{args.seed}.json", trajectories, {"seed": args.seed})
+        trajectories = TrajectorySet.of(sample_trajectories(robot, 100, args.seed), f"seed {args.seed}")
     else:
-        trajectories = load_trajectories(args.trajectories or HERE / "trajectories.json", robot)
+        path = args.trajectories or HERE / "trajectories.json"
+        trajectories = TrajectorySet.of(load_trajectories(path, robot), str(path))
+    if args.limit and args.limit > len(trajectories):
+        if args.limit_given:
+            sys.exit(f"--limit {args.limit}: {trajectories.source} holds only {len(trajectories)} trajectories")
+        args.limit = None
     if args.limit:
-        trajectories = trajectories[: args.limit]
+        trajectories = trajectories.first(args.limit)
     controller = args.controller
-    if controller == "mpc" and len(trajectories) < 100:
-        print(f"AvoidMPC on the first {len(trajectories)} trajectories (~0.1x real time per worker, issue 5); --limit 100 for all.")
     # Validate every grid cell's controller before any simulation starts.
     for config in args.config:
         for rng in args.ranges:
             validate_cell(controller, config, rng)
-    factory = make_controller
     period = None
     if controller == "mpc":
         # Fail on a bad option now, not in a worker.
-        period = make_controller(robot, controller, args.config[0], args.ranges[0], args.options).replan_period
-        factory = functools.partial(make_controller, options=args.options)
+        try:
+            period = make_controller(robot, controller, args.config[0], args.ranges[0], args.options).replan_period
+        except InvalidInputError as exc:
+            sys.exit(f"--mpc: {exc}")
+    check_folder(args.out)
+    if controller == "mpc" and len(trajectories) < 100:
+        print(f"AvoidMPC on the first {len(trajectories)} trajectories (~0.1x real time per worker, issue 5); --limit 100 for all.")
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.seed is not None:
+        save_trajectories(args.out / f"trajectories_seed{args.seed}.json", trajectories.trajectories, {"seed": args.seed})
     timing = timing_of(args.episode)
-    check_options(args.out, args.options, timing)
-    before = len(load_results(args.out / "results.csv"))
-    episode = args.episode
+    run = RunKey.of(controller, args.options, trajectories.digest, args.episode)
+    with ResultsStore(args.out / STORE_NAME) as store:
+        before = len(store.keys(run))
     n = len(args.config) * len(args.ranges) * len(trajectories)
     grid = f"{len(args.config)} config(s) x {len(args.ranges)} range(s) x {len(trajectories)} trajectories"
     print(f"{controller}: {grid} = {n} episodes, {args.workers} worker(s)")
@@ -195,30 +213,45 @@ def main(argv: list[str] | None = None) -> int:
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     # Two lines per invocation (which code made which episodes of a resumed folder): one now, so a
     # run killed midway still names its code, and one at the end with the episode count.
-    run = {"started": started, "argv": sys.argv[1:] if argv is None else list(argv), "episodes_before": before}
-    _log_run(args.out, {**run, "event": "start", **provenance(HERE)})
+    record = {
+        "started": started,
+        "argv": sys.argv[1:] if argv is None else list(argv),
+        "episodes_before": before,
+        "run": {**dataclasses.asdict(run), "trajectory_source": trajectories.source},
+    }
+    source = provenance(HERE)
+    _log_run(args.out, {**record, "event": "start", **source})
     rows = run_grid(
-        args.out / "results.csv",
-        factory,
+        args.out,
+        make_controller,
         controller,
         args.config,
         args.ranges,
         trajectories,
         workers=args.workers,
-        episode=episode,
+        episode=args.episode,
         progress=not args.no_progress,
+        options=args.options,
+        code=CodeVersion.of(source),
     )
     wall = time.perf_counter() - start
-    _log_run(args.out, {**run, "event": "end", "episodes_after": len(rows), "wall_s": round(wall, 1)})
-    markdown = summary_markdown(rows, controller, timing_text(timing), period)
+    with ResultsStore(args.out / STORE_NAME) as store:
+        run_rows, runs = store.rows(run), store.runs()
+    _log_run(args.out, {**record, "event": "end", "episodes_after": len(run_rows), "wall_s": round(wall, 1)})
+    # The summary and figures: every episode of this run the folder holds (all its cells), the
+    # other runs listed by their identity.
+    markdown = summary_markdown(run_rows, controller, timing_text(timing), period, runs=runs, current=run)
     (args.out / "summary.md").write_text(markdown)
-    figures = write_figures(rows, args.out)
+    figures = write_figures(run_rows, args.out)
     print(markdown)
     sim_seconds = sum(int(r["steps"]) for r in rows) * robot.mj_model.opt.timestep
     episode_wall = sum(float(r["wall_time"]) for r in rows)
     rtf = sim_seconds / episode_wall if episode_wall > 0 else float("nan")
     print(f"real-time factor per worker: {rtf:.2f} (simulated {sim_seconds:.1f} s in {episode_wall:.1f} s of episode wall time)")
-    print(f"this invocation: {wall:.1f} s wall; results {args.out / 'results.csv'}; figures {', '.join(p.name for p in figures)}")
+    print(
+        f"this invocation: {wall:.1f} s wall; results {args.out / STORE_NAME} (flat: {EXPORT_NAME}); "
+        f"figures {', '.join(p.name for p in figures)}"
+    )
     summary = summarize(rows)
     return 0 if summary else 1
 

@@ -1,4 +1,5 @@
-"""Evaluation grid: resume without duplicates or losses, torn lines, summaries, figures, CLI errors."""
+"""Evaluation grid: resume without duplicates or losses, the flat CSV, summaries, figures, CLI errors
+(the results store and the findings of issue 20: tests/test_results.py)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from wbc_avoid import InvalidInputError
 from wbc_avoid.evaluation import FIELDS, LEGACY_FIELDS, action_magnitude, load_results, make_controller, parse_options, run_grid
 from wbc_avoid.launcher import sample_trajectories
 from wbc_avoid.report import hit_shapes, summary_markdown, write_figures
+from wbc_avoid.results import EXPORT_FIELDS, STORE_NAME, ResultsStore, RunKey, TrajectorySet
 from wbc_avoid.sim import EpisodeConfig
 
 SHORT = EpisodeConfig(duration=0.6)
@@ -23,52 +25,61 @@ def _grid(h12, out, trajectories, **kw):
 
 
 def test_resume_gives_exactly_one_record_per_episode(h12, tmp_path):
-    trajectories = sample_trajectories(h12, 4, seed=0)
-    out = tmp_path / "results.csv"
-    _grid(h12, out, trajectories[:2])  # a run stopped after two episodes
-    # ... killed while writing the third line: a torn trailing line.
-    with out.open("a") as f:
-        f.write("hold,cps,0.25,2,0,1,0.3")
+    trajectories = TrajectorySet.of(sample_trajectories(h12, 4, seed=0))
+    out = tmp_path / "o"
+    _grid(h12, out, trajectories.first(2))  # a run stopped after two episodes
+    with ResultsStore(out / STORE_NAME) as store:
+        recorded = {r["trajectory"]: r["recorded_at"] for r in store.rows()}
     rows = _grid(h12, out, trajectories)
     assert sorted(int(r["trajectory"]) for r in rows) == [0, 1, 2, 3]
-    assert len(load_results(out)) == 4
-    again = _grid(h12, out, trajectories)  # nothing left to run: nothing appended
-    assert len(again) == 4 and len(load_results(out)) == 4
+    assert len(load_results(out / "results.csv")) == 4  # the flat export: every episode, once
+    again = _grid(h12, out, trajectories)  # nothing left to run: nothing added
+    assert again == rows and len(load_results(out / "results.csv")) == 4
+    assert {r["trajectory"]: r["recorded_at"] for r in again if r["trajectory"] in recorded} == recorded  # not rerun
+    assert _grid(h12, out, trajectories.first(1)) == rows[:1]  # a smaller grid: its own rows
 
 
-def test_legacy_results_file_resumes_in_the_current_format(h12, tmp_path):
-    """A results file written before hit_geom was recorded reads with it empty and is upgraded before appending."""
-    trajectories = sample_trajectories(h12, 3, seed=0)
-    out = tmp_path / "results.csv"
-    rows = _grid(h12, out, trajectories[:2])
+def test_flat_csv_reads_the_export_and_older_files(h12, tmp_path):
+    """load_results reads the store's export, files from before the store (with or without hit_geom,
+    the latter read with it empty) and drops a torn last line; a malformed middle line is an error."""
+    trajectories = sample_trajectories(h12, 2, seed=0)
+    out = tmp_path / "o"
+    rows = _grid(h12, out, trajectories)
     assert all(r["hit"] == "1" and r["hit_geom"] for r in rows)  # hold: every launch hits, on a named shape
-    with out.open("w", newline="") as f:  # the same rows as an older version wrote them
-        writer = csv.DictWriter(f, LEGACY_FIELDS, extrasaction="ignore", lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
-    old = load_results(out)
-    assert [r["hit_geom"] for r in old] == ["", ""] and [r["hit_time"] for r in old] == [r["hit_time"] for r in rows]
-    assert out.read_text().splitlines()[0] == ",".join(LEGACY_FIELDS)  # reading alone changes nothing
-    rows3 = _grid(h12, out, trajectories)
-    assert out.read_text().splitlines()[0] == ",".join(FIELDS)
-    assert sorted(int(r["trajectory"]) for r in rows3) == [0, 1, 2] and len(load_results(out)) == 3
-    assert [r["hit_geom"] == "" for r in sorted(rows3, key=lambda r: int(r["trajectory"]))] == [True, True, False]
-    counts = hit_shapes(rows3)[("cps", 0.25)]
-    assert sum(counts.values()) == 3 and rows[0]["hit_link"] in counts  # legacy hits count under their link
+    assert (out / "results.csv").read_text().splitlines()[0] == ",".join(EXPORT_FIELDS)
+    assert load_results(out / "results.csv") == rows
+    for header in (FIELDS, LEGACY_FIELDS):  # the same rows as older versions wrote them
+        path = tmp_path / f"{len(header)}.csv"
+        with path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, header, extrasaction="ignore", lineterminator="\n")
+            writer.writeheader()
+            writer.writerows(rows)
+        old = load_results(path)
+        assert [r["hit_time"] for r in old] == [r["hit_time"] for r in rows]
+        assert [r["hit_geom"] == "" for r in old] == [header == LEGACY_FIELDS] * 2
+    counts = hit_shapes(old)[("cps", 0.25)]
+    assert sum(counts.values()) == 2 and rows[0]["hit_link"] in counts  # legacy hits count under their link
+    with path.open("a") as f:  # killed while writing: a torn trailing line
+        f.write("hold,cps,0.25,2,0,1,0.3")
+    assert len(load_results(path)) == 2
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text("".join([lines[0], "hold,cps\n", *lines[1:]]))
+    with pytest.raises(InvalidInputError, match=r"\.csv:2: 2 fields"):
+        load_results(path)
 
 
 def test_records_are_deterministic(h12, tmp_path):
     trajectories = sample_trajectories(h12, 2, seed=5)
-    a = _grid(h12, tmp_path / "a.csv", trajectories)
-    b = _grid(h12, tmp_path / "b.csv", trajectories)
-    drop = {"wall_time", "real_time_factor"}
+    a = _grid(h12, tmp_path / "a", trajectories)
+    b = _grid(h12, tmp_path / "b", trajectories)
+    drop = {"wall_time", "real_time_factor", "recorded_at"}
     assert [{k: v for k, v in r.items() if k not in drop} for r in a] == [{k: v for k, v in r.items() if k not in drop} for r in b]
 
 
 def test_two_workers_match_one(h12, tmp_path):
     trajectories = sample_trajectories(h12, 2, seed=6)
-    one = _grid(h12, tmp_path / "one.csv", trajectories)
-    two = run_grid(tmp_path / "two.csv", make_controller, "hold", ["cps"], [0.25], trajectories, workers=2, episode=SHORT, progress=False)
+    one = _grid(h12, tmp_path / "one", trajectories)
+    two = run_grid(tmp_path / "two", make_controller, "hold", ["cps"], [0.25], trajectories, workers=2, episode=SHORT, progress=False)
     key = lambda r: int(r["trajectory"])  # noqa: E731
     assert [r["hit_time"] for r in sorted(one, key=key)] == [r["hit_time"] for r in sorted(two, key=key)]
 
@@ -82,7 +93,7 @@ def test_action_magnitude():
 
 
 def test_summary_and_figures(h12, tmp_path):
-    rows = _grid(h12, tmp_path / "r.csv", sample_trajectories(h12, 2, seed=1))
+    rows = _grid(h12, tmp_path / "r", sample_trajectories(h12, 2, seed=1))
     md = summary_markdown(rows, "hold")
     assert "| cps | 0.25 | 2 |" in md and "31% at 0.25 m" in md
     shapes = hit_shapes(rows)[("cps", 0.25)]  # hold: both launches hit
@@ -111,12 +122,14 @@ def test_bad_input_fails_before_simulating(h12, tmp_path):
     bad.write_text('{"trajectories": [{"index": 0}]}')
     with pytest.raises(InvalidInputError, match="malformed"):
         run_mpc.main(["--trajectories", str(bad), "--out", str(tmp_path / "o"), "--controller", "hold"])
-    assert not (tmp_path / "o" / "results.csv").exists()
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(InvalidInputError, match="results folder"):
+        _grid(h12, tmp_path / "results.csv", sample_trajectories(h12, 1, seed=0))
 
 
 def test_mpc_options(h12, tmp_path, capsys):
     """AvoidMPC keywords pass through the grid; unknown or reserved ones fail before simulating;
-    a results folder resumes only with the options it was made with."""
+    the options and the timing are part of a run's identity (a folder keeps each under its own keys)."""
     mpc = make_controller(h12, "mpc", "cps", 0.25, {"n_knots": 8, "horizon": 0.3})
     assert mpc.T == 8 and mpc.warm_start == "interpolate"
     with pytest.raises(InvalidInputError, match="bad AvoidMPC option"):
@@ -128,15 +141,11 @@ def test_mpc_options(h12, tmp_path, capsys):
     run_mpc = load_benchmark("run_mpc")
     args = run_mpc.parse_args(["--controller", "mpc", "--mpc", "n_knots=24", "--mpc", "smooth=true", "--mpc", "time_budget=null"])
     assert args.options == {"n_knots": 24, "smooth": True, "time_budget": None}
-    out = tmp_path / "o"
-    sync = {"mode": "synchronous"}
-    run_mpc.check_options(out, {"n_knots": 24}, sync)
-    run_mpc.check_options(out, {"n_knots": 24}, sync)  # same options: resumes
-    with pytest.raises(SystemExit, match="options"):
-        run_mpc.check_options(out, {"n_knots": 16}, sync)
-    (out / "results.csv").write_text("a results file\n")
-    with pytest.raises(SystemExit, match="timing"):  # real-time episodes do not join synchronous ones
-        run_mpc.check_options(out, {"n_knots": 24}, {"mode": "realtime", "latency": None})
+    sync, late = EpisodeConfig(), EpisodeConfig(realtime=True, latency=0.04)
+    assert RunKey.of("mpc", {"n_knots": 24}, "set", sync) == RunKey.of("mpc", {"n_knots": 24}, "set", EpisodeConfig())
+    assert RunKey.of("mpc", {"n_knots": 24}, "set", sync) != RunKey.of("mpc", {"n_knots": 16}, "set", sync)
+    assert RunKey.of("mpc", {"n_knots": 24}, "set", sync) != RunKey.of("mpc", {"n_knots": 24}, "set", late)
+    assert RunKey.of("mpc", {}, "set", late).timing_text() == "real time, fixed 40 ms"
     for bad, match in (
         (["--latency", "0.04"], "needs realtime"),
         (["--realtime", "--latency", "-1"], "--latency"),
@@ -165,8 +174,9 @@ def test_runs_record_their_provenance(h12, tmp_path):
         ("end", 1, 2),
     ]
     assert lines[0]["started"] == lines[1]["started"] and lines[0]["argv"] == lines[1]["argv"] == argv
-    runs = lines[::2]  # the start lines carry the provenance
+    runs = lines[::2]  # the start lines carry the provenance and the run's identity
     assert runs[0]["argv"] == argv
+    assert runs[0]["run"]["controller"] == "hold" and json.loads(runs[0]["run"]["episode"])["duration"] == 0.05
     assert runs[0]["versions"]["mujoco"] and runs[0]["versions"]["pin"]
     repo = Path(__file__).resolve().parents[1]
     if (repo / ".git").exists():

@@ -37,8 +37,10 @@ def test_head_shot_is_blind_and_torso_shot_is_not(h12, bench):
 
 def test_main_splits_the_hits_of_a_results_file(h12, bench, tmp_path, capsys):
     trajectories = load_trajectories(bench.HERE / "trajectories.json", h12)[:3]
-    out = tmp_path / "results.csv"
-    run_grid(out, make_controller, "hold", ["cps"], [0.15], trajectories, workers=1, episode=EpisodeConfig(duration=1.0), progress=False)
+    out = tmp_path / "results.csv"  # the flat export of the results folder tmp_path
+    run_grid(
+        tmp_path, make_controller, "hold", ["cps"], [0.15], trajectories, workers=1, episode=EpisodeConfig(duration=1.0), progress=False
+    )
     assert bench.main(["--range", "0.15", "--results", str(out)]) == 0
     text = capsys.readouterr().out
     assert "first shape touched: " in text and "blind at 0.15 m: [" in text

@@ -1,34 +1,48 @@
 """The paper's evaluation grid: configurations x sensing ranges x trajectories.
 
-Each episode's record is appended as one CSV line as soon as it finishes, so an
-interrupted run resumes where it stopped: episodes already in the file are
-skipped, and a torn last line (a run killed while writing) is dropped and
-re-run. Never a duplicate, never a lost episode.
+Each episode is stored in the results folder's store (:mod:`wbc_avoid.results`,
+``OUT/results.sqlite``) under its full identity as soon as it finishes, so an
+interrupted run resumes where it stopped and a run with another duration, timing,
+controller option or trajectory set adds its own episodes beside the others.
+Never a duplicate (even with two processes on one folder), never a lost episode.
+``OUT/results.csv`` is the flat export, rewritten from the store after each run.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import io
 import json
 import multiprocessing as mp
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InvalidInputError
 from .launcher import Trajectory
+from .results import (
+    EXPORT_FIELDS,
+    EXPORT_NAME,
+    FIELDS,
+    STORE_NAME,
+    CodeVersion,
+    EpisodeKey,
+    Outcome,
+    ResultsStore,
+    RunKey,
+    TrajectorySet,
+    action_magnitude,
+)
 from .robot import Robot, load_h12
-from .sim import Controller, EpisodeConfig, EpisodeRecord, run_episode
+from .sim import Controller, EpisodeConfig, run_episode
 
 __all__ = [
     "PAPER_MPC_SUCCESS",
     "SENSOR_CONFIGS",
+    "LEGACY_FIELDS",
     "EpisodeKey",
     "action_magnitude",
     "episode_arguments",
@@ -47,46 +61,8 @@ PAPER_MPC_SUCCESS = {"cps": (0.31, 0.25), "tof": (0.11, 1.0), "cps+tof": (0.25, 
 # Mean (std) action magnitude over the first 220 steps in the paper (Fig. 7).
 PAPER_ACTION_MAGNITUDE = {"cps": (0.029, 0.022), "tof": (0.056, 0.036), "cps+tof": (0.039, 0.029)}
 
-FIELDS = (
-    "controller",
-    "config",
-    "sensing_range",
-    "trajectory",
-    "success",
-    "hit",
-    "hit_time",
-    "hit_link",
-    "hit_geom",
-    "fell",
-    "fell_time",
-    "min_clearance",
-    "survival_time",
-    "steps",
-    "wall_time",
-    "real_time_factor",
-    "controller_stats",
-    "action_magnitude",
-)
 LEGACY_FIELDS = tuple(f for f in FIELDS if f != "hit_geom")
 """Header of results files written before ``hit_geom`` was recorded (read with it empty)."""
-ACTION_STEPS = 220
-
-
-@dataclass(frozen=True, order=True)
-class EpisodeKey:
-    """Identity of one episode in a grid."""
-
-    controller: str
-    config: str
-    sensing_range: float
-    trajectory: int
-
-
-def action_magnitude(targets: np.ndarray, initial: np.ndarray) -> np.ndarray:
-    """L2 norm of the per-step change of the position targets; the first change is from ``initial``."""
-    targets = np.asarray(targets, dtype=float)
-    previous = np.vstack([np.asarray(initial, dtype=float)[None], targets[:-1]])
-    return np.linalg.norm(targets - previous, axis=1)
 
 
 def provenance(source: str | Path | None = None) -> dict:
@@ -135,77 +111,38 @@ def provenance(source: str | Path | None = None) -> dict:
     }
 
 
-def _row(key: EpisodeKey, record: EpisodeRecord, initial: np.ndarray) -> dict[str, str]:
-    magnitude = action_magnitude(record.targets, initial)[:ACTION_STEPS] if record.targets is not None else np.zeros(0)
-    return {
-        "controller": key.controller,
-        "config": key.config,
-        "sensing_range": repr(key.sensing_range),
-        "trajectory": str(key.trajectory),
-        "success": str(int(record.success)),
-        "hit": str(int(record.hit)),
-        "hit_time": "" if record.hit_time is None else f"{record.hit_time:.3f}",
-        "hit_link": record.hit_link or "",
-        "hit_geom": record.hit_geom or "",
-        "fell": str(int(record.fell)),
-        "fell_time": "" if record.fell_time is None else f"{record.fell_time:.3f}",
-        "min_clearance": f"{record.min_clearance:.6g}",
-        "survival_time": f"{record.survival_time:.3f}",
-        "steps": str(record.steps),
-        "wall_time": f"{record.wall_time:.4f}",
-        "real_time_factor": f"{record.real_time_factor:.4f}",
-        "controller_stats": json.dumps(record.controller_stats, sort_keys=True),
-        "action_magnitude": json.dumps([round(float(x), 7) for x in magnitude]),
-    }
+def load_results(path: str | Path) -> list[dict[str, str]]:
+    """Rows of a flat results CSV: the store's export (:data:`~wbc_avoid.results.EXPORT_FIELDS`) or a
+    file from before the store (:data:`FIELDS`, or :data:`LEGACY_FIELDS` read with ``hit_geom`` empty).
 
-
-def _key_of(row: dict[str, str]) -> EpisodeKey:
-    return EpisodeKey(row["controller"], row["config"], float(row["sensing_range"]), int(row["trajectory"]))
-
-
-def load_results(path: str | Path, repair: bool = False) -> list[dict[str, str]]:
-    """Rows of a results CSV. A torn last line is dropped (and removed from the file with ``repair``).
-
-    A file written before ``hit_geom`` was recorded (:data:`LEGACY_FIELDS`) reads with it empty; with
-    ``repair`` it is rewritten in the current format, so that new rows append to a consistent file.
+    Blank lines are skipped; a torn last line (a run killed while writing) is dropped; any other
+    line with the wrong number of fields raises InvalidInputError naming the line. A missing file
+    reads as no rows. Resuming reads the store, never this file.
     """
     path = Path(path)
     if not path.is_file():
         return []
-    text = path.read_text()
-    lines = text.splitlines(keepends=True)
+    lines = path.read_text().splitlines(keepends=True)
     if not lines:
         return []
     header = tuple(next(csv.reader([lines[0]])))
-    if header not in (FIELDS, LEGACY_FIELDS):
+    if header not in (EXPORT_FIELDS, FIELDS, LEGACY_FIELDS):
         raise InvalidInputError(f"{path} is not a wbc_avoid results file (header differs)")
-    rows, good = [], [lines[0]]
-    for line in lines[1:]:
+    rows = []
+    for number, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
         parsed = next(csv.reader([line]), [])
-        if not line.endswith("\n") or len(parsed) != len(header):
-            break  # torn write: this and anything after it is re-run
+        if len(parsed) != len(header) or not line.endswith("\n"):
+            if number == len(lines):
+                break  # torn last line
+            raise InvalidInputError(f"{path}:{number}: {len(parsed)} fields, not {len(header)}")
         rows.append({"hit_geom": ""} | dict(zip(header, parsed, strict=True)))
-        good.append(line)
-    if repair and header != FIELDS:  # a legacy file: rewritten in the current format before any append
-        buffer = io.StringIO()
-        writer = csv.DictWriter(buffer, FIELDS, lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
-        path.write_text(buffer.getvalue())
-    elif repair and len(good) != len(lines):
-        path.write_text("".join(good))
     return rows
 
 
-def _append(path: Path, row: dict[str, str]) -> None:
-    buffer = io.StringIO()
-    csv.DictWriter(buffer, FIELDS, lineterminator="\n").writerow(row)
-    with path.open("a") as f:
-        f.write(buffer.getvalue())
-        f.flush()
-
-
-ControllerFactory = Callable[[Robot, str, str, float], Controller]
+ControllerFactory = Callable[[Robot, str, str, float, dict], Controller]
+"""(robot, controller, sensor set, range [m], options) -> controller; :func:`make_controller` is one."""
 _WORKER: dict = {}
 
 
@@ -216,61 +153,75 @@ def _init_worker(factory: ControllerFactory, episode: EpisodeConfig) -> None:
     _WORKER["controllers"] = {}
 
 
-def _run_one(job: tuple[EpisodeKey, Trajectory]) -> tuple[EpisodeKey, dict[str, str]]:
+def _run_one(job: tuple[EpisodeKey, Trajectory]) -> tuple[EpisodeKey, Outcome]:
     key, trajectory = job
     robot = _WORKER["robot"]
     cache = _WORKER["controllers"]
-    ident = (key.controller, key.config, key.sensing_range)
-    if ident not in cache:
-        cache[ident] = _WORKER["factory"](robot, key.controller, key.config, key.sensing_range)
-    record = run_episode(robot, cache[ident], trajectory, _WORKER["episode"])
-    return key, _row(key, record, robot.u_home)
+    cell = (key.run.controller, key.run.options, key.config, key.sensing_range)
+    if cell not in cache:
+        options = json.loads(key.run.options)
+        cache[cell] = _WORKER["factory"](robot, key.run.controller, key.config, key.sensing_range, options)
+    record = run_episode(robot, cache[cell], trajectory, _WORKER["episode"])
+    return key, Outcome.of(record, robot.u_home)
 
 
 def run_grid(
-    out_csv: str | Path,
+    out: str | Path,
     factory: ControllerFactory,
     controller: str,
     configs: Sequence[str],
     ranges: Sequence[float],
-    trajectories: Sequence[Trajectory],
+    trajectories: TrajectorySet | Sequence[Trajectory],
     workers: int = 1,
     episode: EpisodeConfig | None = None,
     progress: bool = True,
+    options: dict | None = None,
+    code: CodeVersion | None = None,
 ) -> list[dict[str, str]]:
-    """Run every missing episode of the grid, appending to ``out_csv``; return all rows of the grid."""
-    out_csv = Path(out_csv)
-    out_csv.parent.mkdir(parents=True, exist_ok=True)
-    existing = load_results(out_csv, repair=True)
-    if not out_csv.is_file() or out_csv.stat().st_size == 0:
-        out_csv.write_text(",".join(FIELDS) + "\n")
-    done = {_key_of(r) for r in existing}
-    jobs = [
-        (EpisodeKey(controller, c, float(r), t.index), t)
-        for c in configs
-        for r in ranges
-        for t in trajectories
-        if EpisodeKey(controller, c, float(r), t.index) not in done
-    ]
-    total = len(configs) * len(ranges) * len(trajectories)
-    bar = _Progress(total, total - len(jobs), enabled=progress)
+    """Run every episode of the grid the results folder ``out`` does not hold yet; return the grid's rows.
+
+    Args:
+        out: the results folder: episodes go to ``out/results.sqlite`` (:class:`ResultsStore`), and
+            ``out/results.csv`` is rewritten from it at the end (all runs, even after an interruption).
+        factory: makes the controller of a cell, given ``options``.
+        trajectories: the launches, with their set's digest (a plain sequence is its own set).
+        options: the controller's keyword options (part of each episode's identity).
+        code: the code version recorded beside each new episode (default: :func:`provenance`'s).
+
+    Returns:
+        The grid's rows (configs x ranges x trajectories) as text (:data:`~wbc_avoid.results.EXPORT_FIELDS`),
+        in key order; the parent process writes every episode, workers only simulate.
+    """
+    out = Path(out)
+    if out.suffix == ".csv":
+        raise InvalidInputError(f"run_grid takes the results folder, not a CSV path: {out}")
+    trajectories = trajectories if isinstance(trajectories, TrajectorySet) else TrajectorySet.of(trajectories)
     episode = episode or EpisodeConfig()
-    if jobs:
-        if workers <= 1:
-            _init_worker(factory, episode)
-            results: Iterable = map(_run_one, jobs)
-            for _key, row in results:
-                _append(out_csv, row)
-                bar.step(row)
-        else:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_init_worker, initargs=(factory, episode)) as pool:
-                for _key, row in pool.imap_unordered(_run_one, jobs):
-                    _append(out_csv, row)
-                    bar.step(row)
-    bar.close()
-    wanted = {EpisodeKey(controller, c, float(r), t.index) for c in configs for r in ranges for t in trajectories}
-    return [r for r in load_results(out_csv) if _key_of(r) in wanted]
+    run = RunKey.of(controller, options, trajectories.digest, episode)
+    cells = [(c, float(r)) for c in dict.fromkeys(configs) for r in dict.fromkeys(float(x) for x in ranges)]
+    wanted = {EpisodeKey(run, c, r, t.index): t for c, r in cells for t in trajectories.trajectories}
+    code = code or CodeVersion.of(provenance())
+    out.mkdir(parents=True, exist_ok=True)
+    with ResultsStore(out / STORE_NAME) as store:
+        try:
+            held = store.keys(run)
+            jobs = [(key, t) for key, t in wanted.items() if key not in held]
+            bar = _Progress(len(wanted), len(wanted) - len(jobs), enabled=progress)
+            if jobs and workers <= 1:
+                _init_worker(factory, episode)
+                for key, outcome in map(_run_one, jobs):
+                    store.add(key, outcome, code, trajectories.source)
+                    bar.step(outcome)
+            elif jobs:
+                ctx = mp.get_context("spawn")
+                with ctx.Pool(workers, initializer=_init_worker, initargs=(factory, episode)) as pool:
+                    for key, outcome in pool.imap_unordered(_run_one, jobs):
+                        store.add(key, outcome, code, trajectories.source)
+                        bar.step(outcome)
+            bar.close()
+        finally:
+            store.export_csv(out / EXPORT_NAME)
+        return [row for row in store.rows(run) if EpisodeKey.of_row(row) in wanted]
 
 
 class _Progress:
@@ -280,10 +231,10 @@ class _Progress:
         self.total, self.done, self.enabled = total, done, enabled
         self.start, self.new, self.successes = time.perf_counter(), 0, 0
 
-    def step(self, row: dict[str, str]) -> None:
+    def step(self, outcome: Outcome) -> None:
         self.done += 1
         self.new += 1
-        self.successes += int(row["success"])
+        self.successes += int(outcome.success)
         if not self.enabled:
             return
         elapsed = time.perf_counter() - self.start

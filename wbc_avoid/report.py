@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from .evaluation import PAPER_ACTION_MAGNITUDE, PAPER_MPC_SUCCESS
+from .results import RunInfo, RunKey
 
-__all__ = ["hit_shapes", "replan_times", "replan_time_line", "summarize", "summary_markdown", "write_figures"]
+__all__ = ["hit_shapes", "replan_times", "replan_time_line", "runs_markdown", "summarize", "summary_markdown", "write_figures"]
 
 
 def summarize(rows: list[dict[str, str]]) -> dict[tuple[str, float], dict[str, float]]:
@@ -54,11 +56,19 @@ def replan_time_line(rows: list[dict[str, str]], period: float | None) -> str | 
     return line + "."
 
 
-def summary_markdown(rows: list[dict[str, str]], controller: str, timing: str = "synchronous", period: float | None = None) -> str:
+def summary_markdown(
+    rows: list[dict[str, str]],
+    controller: str,
+    timing: str = "synchronous",
+    period: float | None = None,
+    runs: Sequence[RunInfo] = (),
+    current: RunKey | None = None,
+) -> str:
     """Markdown table of success per configuration and range, beside the paper's MPC.
 
     ``timing`` names the mode the episodes ran in (a heading line); ``period`` [s] is the replan
-    period the replan-time line compares with."""
+    period the replan-time line compares with; ``runs`` (a store's :meth:`~wbc_avoid.results.ResultsStore.runs`),
+    if given, are listed at the end with ``current`` (the run ``rows`` are of) marked."""
     summary = summarize(rows)
     lines = [
         f"# Evaluation: controller `{controller}`",
@@ -85,7 +95,30 @@ def summary_markdown(rows: list[dict[str, str]], controller: str, timing: str = 
     replans = replan_time_line(rows, period)
     if replans is not None:
         lines += ["", replans]
+    if runs:
+        lines += ["", *runs_markdown(runs, current)]
     return "\n".join(lines) + "\n"
+
+
+def runs_markdown(runs: Sequence[RunInfo], current: RunKey | None = None) -> list[str]:
+    """Lines of a table of the runs a results folder holds, ``current`` marked as the one summarised."""
+    covered = "this summary covers the run marked **this**" if current is not None else "each row is one run"
+    lines = [
+        f"Runs in this folder: {len(runs)} ({covered}; the others are kept under their own keys in results.sqlite):",
+        "",
+        "| run | controller | options | duration [s] | timing | trajectory set | cells (episodes) | code |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for info in runs:
+        run = info.run
+        mark = "**this**" if run == current else "other"
+        trajectories = f"{run.trajectory_set[:12]} ({', '.join(s for s in info.sources if s) or 'given'})"
+        cells = ", ".join(f"{c} {r:g} m ({n})" for c, r, n in info.cells)
+        lines.append(
+            f"| {mark} | {run.controller} | {run.options_text()} | {run.settings['duration']:g} | {run.timing_text()} | "
+            f"{trajectories} | {cells} | {', '.join(info.code_versions)} |"
+        )
+    return lines
 
 
 def hit_shapes(rows: list[dict[str, str]]) -> dict[tuple[str, float], dict[str, int]]:

@@ -12,7 +12,16 @@ per knot, over a horizon of ``--knots`` knots:
 * the same, compiled with the C compiler (``-O2``, :func:`wbc_avoid.costs.symbolic.compile_function`),
   where one is found.
 
-The values and Jacobians are checked against Pinocchio's (1e-9). Ratios come from one run.
+Then the Gauss-Newton blocks of the same residual with unit weights per site (its gradient
+``J^T W r`` and Hessian ``J^T W J`` in the configuration tangent), as a cost term needs them:
+
+* numpy's dense product alone (one batched ``matmul`` over the horizon, on Jacobians already in
+  numpy), as the library's horizon batch forms its blocks (:class:`wbc_avoid.costs.horizon.HorizonCostBatch`);
+* kinematics, r, gradient and Hessian as one compiled CasADi function, whose symbolic sparsity
+  skips the zero blocks (a site's Jacobian touches only its chain's joints).
+
+The values and Jacobians are checked against Pinocchio's (1e-9), the blocks against numpy's
+product. Ratios come from one run.
 
     python benchmarks/compiled_knot_probe.py --knots 24
 """
@@ -78,6 +87,27 @@ def site_positions(model: pin.Model, frames: list[int], q, dq):
     return ca.horzcat(*cols)
 
 
+def knot_functions(model: pin.Model, frames: list[int], r_max: float = 0.15, radius: float = 0.15) -> tuple[ca.Function, ca.Function]:
+    """CasADi functions of one knot: ``knot(q, c) -> (site positions and residual, their tangent
+    Jacobian)`` and ``gauss_newton(q, c, w) -> (r, J^T (w r), J^T diag(w) J)`` of the proximity
+    residual ``max(0, r_max - (|p_site - c| - radius))`` [m] per site, c the obstacle centre [m]."""
+    q = ca.SX.sym("q", model.nq)
+    dq = ca.SX.sym("dq", model.nv)
+    centre = ca.SX.sym("c", 3)
+    weights = ca.SX.sym("w", len(frames))
+    sites = site_positions(model, frames, q, dq)
+    dist = ca.sqrt(ca.sum1((sites - centre) ** 2)).T - radius
+    residual = ca.fmax(0, r_max - dist)
+    zero = ca.DM.zeros(model.nv)
+    jac = ca.substitute(ca.jacobian(ca.vertcat(ca.vec(sites), residual), dq), dq, zero)
+    val = ca.substitute(ca.vertcat(ca.vec(sites), residual), dq, zero)
+    knot = ca.Function("knot", [q, centre], [val, jac])
+    jr = ca.jacobian(residual, dq)
+    blocks = [residual, jr.T @ (weights * residual), jr.T @ ca.diag(weights) @ jr]
+    gauss_newton = ca.Function("gauss_newton", [q, centre, weights], [ca.substitute(b, dq, zero) for b in blocks])
+    return knot, gauss_newton
+
+
 def main(argv: list[str] | None = None) -> int:
     from wbc_avoid import load_h12
 
@@ -88,17 +118,10 @@ def main(argv: list[str] | None = None) -> int:
     robot = load_h12()
     model, data = robot.model, robot.model.createData()
     frames = [int(f) for f in robot.cps_frame_ids]
-    q = ca.SX.sym("q", model.nq)
-    dq = ca.SX.sym("dq", model.nv)
-    centre = ca.SX.sym("c", 3)
-    sites = site_positions(model, frames, q, dq)
-    r_max, radius = 0.15, 0.15
-    dist = ca.sqrt(ca.sum1((sites - centre) ** 2)).T - radius
-    residual = ca.fmax(0, r_max - dist)
-    jac = ca.substitute(ca.jacobian(ca.vertcat(ca.vec(sites), residual), dq), dq, ca.DM.zeros(model.nv))
-    val = ca.substitute(ca.vertcat(ca.vec(sites), residual), dq, ca.DM.zeros(model.nv))
-    knot = ca.Function("knot", [q, centre], [val, jac])
+    knot, gauss_newton = knot_functions(model, frames)
     horizon = knot.map(args.knots)
+    gn_horizon = gauss_newton.map(args.knots)
+    n, nv, T = len(frames), model.nv, args.knots  # noqa: N806
 
     rng = np.random.default_rng(0)
     qs = [pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq)) for _ in range(args.knots)]
@@ -139,20 +162,49 @@ def main(argv: list[str] | None = None) -> int:
     from wbc_avoid.costs import CostConfigError
     from wbc_avoid.costs.symbolic import compile_function
 
+    W = np.ones((n, T))  # noqa: N806
+    gn_rows = []
     with tempfile.TemporaryDirectory() as tmp:  # a fresh folder: the build is timed, not read from the cache
         t = time.perf_counter()
         try:
             compiled = compile_function(horizon, Path(tmp))
+            compiled_gn = compile_function(gn_horizon, Path(tmp))
         except CostConfigError as exc:
             print(f"not compiled: {exc}")
         else:
             build = time.perf_counter() - t
             difference = np.abs(np.array(compiled(Q, C)[1]) - np.array(horizon(Q, C)[1])).max()
-            print(f"compiled vs virtual machine: {difference:.1e}; the C compiler (-O2) took {build:.1f} s")
+            print(f"compiled vs virtual machine: {difference:.1e}; the C compiler (-O2) took {build:.1f} s for both functions")
             rows.append(("the same, compiled (C compiler, -O2)", best(lambda: compiled(Q, C))))
+            value, jacobian = compiled(Q, C)
+            jac = np.ascontiguousarray(np.asarray(ca.densify(jacobian))[3 * n :].reshape(n, T, nv).transpose(1, 0, 2))  # (T, n, nv)
+            r = np.asarray(value)[3 * n :].T  # (T, n)
+            wj, h_dense, g_dense = np.empty_like(jac), np.empty((T, nv, nv)), np.empty((T, nv, 1))
+
+            def dense_blocks():  # the product alone, on dense Jacobians already in numpy
+                np.multiply(jac, W.T[:, :, None], out=wj)
+                np.matmul(wj.transpose(0, 2, 1), r[:, :, None], out=g_dense)
+                np.matmul(jac.transpose(0, 2, 1), wj, out=h_dense)
+                return g_dense[:, :, 0], h_dense
+
+            g_ref, h_ref = (a.copy() for a in dense_blocks())
+            _, g_out, h_out = compiled_gn(Q, C, W)
+            g_sym = np.asarray(g_out).T
+            h_sym = np.asarray(ca.densify(h_out)).reshape(nv, T, nv).transpose(1, 0, 2)
+            err = max(np.abs(g_sym - g_ref).max(), np.abs(h_sym - h_ref).max())
+            print(f"Gauss-Newton blocks, symbolic vs numpy's product: {err:.1e}; Hessian nonzeros {h_out.nnz() // T} of {nv * nv}")
+            if err > 1e-9:
+                sys.exit("the compiled Gauss-Newton blocks disagree with numpy's product")
+            gn_rows.append(("numpy's dense product alone (batched matmul over the horizon)", best(dense_blocks)))
+            gn_rows.append(("kinematics, r, gradient and Hessian: one compiled function", best(lambda: compiled_gn(Q, C, W))))
     base = rows[0][1]
     for name, t in rows:
         print(f"  {name:70s} {1e3 * t:7.3f} ms per knot  ({t / base:.2f}x)")
+    if gn_rows:
+        print("Gauss-Newton blocks of the proximity residual (gradient and Hessian in the configuration tangent):")
+        base = gn_rows[0][1]
+        for name, t in gn_rows:
+            print(f"  {name:70s} {1e3 * t:7.3f} ms per knot  ({t / base:.2f}x)")
     return 0
 
 

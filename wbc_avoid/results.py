@@ -42,6 +42,7 @@ import io
 import json
 import os
 import sqlite3
+import time
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -374,8 +375,8 @@ class ResultsStore:
         self._db = sqlite3.connect(self.path, timeout=60.0, isolation_level=None)
         self._db.row_factory = sqlite3.Row
         self._db.execute("PRAGMA busy_timeout = 60000")
-        self._db.execute("PRAGMA journal_mode = WAL")
         try:
+            self._wal()
             with self._transaction():  # two processes creating one store: one at a time
                 version = self._db.execute("PRAGMA user_version").fetchone()[0]
                 if version not in (0, SCHEMA_VERSION):
@@ -388,6 +389,20 @@ class ResultsStore:
         except BaseException:
             self._db.close()
             raise
+
+    def _wal(self) -> None:
+        """Switch the file to WAL. SQLite answers a journal-mode change with "database is locked" at
+        once, without waiting on the busy timeout, while another process creates the file: retry
+        for up to the busy timeout (60 s)."""
+        deadline = time.monotonic() + 60.0
+        while True:
+            try:
+                self._db.execute("PRAGMA journal_mode = WAL")
+                return
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc) or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.01)
 
     def __enter__(self) -> ResultsStore:
         return self

@@ -32,7 +32,7 @@ import numpy as np
 import pinocchio as pin
 
 from .costs import CostSum, CostTerm, Norm, NormKind
-from .costs.avoidance import SENSOR_SETS, AvoidanceConfig, avoidance_terms, set_obstacle
+from .costs.avoidance import SENSOR_SETS, AvoidanceConfig, avoidance_terms, set_obstacle, set_skin_faults
 from .costs.contact_costs import contact_terms
 from .costs.features import JointPositions, JointVelocities
 from .costs.safety import ClearanceResidual
@@ -41,6 +41,7 @@ from .costs.symbolic import SymbolicResidual
 from .dynamics import IntegratedActionModel
 from .errors import InvalidInputError, SolverError
 from .launcher import ballistic
+from .perturbation import SkinFaults
 from .robot import Robot
 from .sim import Observation
 from .solvers import ShootingProblem, Solution, SolverBoxFDDP, SolverFDDP
@@ -401,6 +402,11 @@ class AvoidMPC:
             (backward Euler, under-predicts the servo response of light joints by 20-30 % at
             15 ms), 1/2 the trapezoidal rule (within a few per cent of MuJoCo,
             ``benchmarks/pd_step_fidelity.py``).
+        skin_faults: build per-site skin-fault parameters into the avoidance terms
+            (:class:`~wbc_avoid.costs.avoidance.AvoidanceConfig` ``faults``), so that
+            :meth:`set_skin_faults` can give each episode its faults (the robustness figures'
+            skin perturbations, :mod:`wbc_avoid.perturbation`). False (default): the nominal
+            terms, which take no faults.
     """
 
     def __init__(
@@ -446,6 +452,7 @@ class AvoidMPC:
         standing_weights: Mapping[str, float] | None = None,
         standing_after: str = "pass",
         targets: str = "hold",
+        skin_faults: bool = False,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -454,6 +461,8 @@ class AvoidMPC:
                 raise InvalidInputError(f"{name} must be a positive finite number, got {value!r}")
         max_iter = _check_iterations("max_iter", max_iter)
         warmup_iter = _check_iterations("warmup_iter", warmup_iter)
+        if not isinstance(skin_faults, bool):
+            raise InvalidInputError(f"skin_faults must be True or False, got {skin_faults!r}")
         if targets not in ("hold", "smooth"):
             raise InvalidInputError(f"targets must be 'hold' or 'smooth', got {targets!r}")
         if standing_iter is not None:
@@ -487,7 +496,13 @@ class AvoidMPC:
         self._last_stop = np.inf
         self.obstacle_model = obstacle_model or BallisticObstacle()
         self.config = AvoidanceConfig(
-            sensors=sensors, sensing_range=sensing_range, weights=weights, smooth=smooth, tof_inside=tof_inside, cps_inside=cps_inside
+            sensors=sensors,
+            sensing_range=sensing_range,
+            weights=weights,
+            smooth=smooth,
+            tof_inside=tof_inside,
+            cps_inside=cps_inside,
+            faults=skin_faults,
         )
         self.weights = weights
         if effort_weight < 0 or not np.isfinite(effort_weight):
@@ -665,6 +680,26 @@ class AvoidMPC:
         return model, avoid
 
     # ------------------------------------------------------------------ control
+    def set_skin_faults(self, faults: SkinFaults | None) -> None:
+        """Give the skin model of the avoidance costs an episode's per-site faults (None: none),
+        until the next call; :func:`~wbc_avoid.sim.run_episode` calls it before :meth:`reset`.
+
+        Faults other than none need ``skin_faults=True``; InvalidInputError otherwise, and for
+        faults sized for another robot's skin.
+        """
+        if faults is not None and not isinstance(faults, SkinFaults):
+            raise InvalidInputError(f"set_skin_faults takes SkinFaults or None, got {type(faults).__name__}")
+        n_cps, n_tof = len(self.robot.cps_sites), len(self.robot.tof_sites)
+        if faults is not None and (faults.n_cps, faults.n_tof) != (n_cps, n_tof):
+            raise InvalidInputError(f"SkinFaults for {faults.n_cps} CPS and {faults.n_tof} ToF sites; this robot has {n_cps} and {n_tof}")
+        if not self.config.faults:
+            if faults is not None and not faults.is_identity():
+                raise InvalidInputError("AvoidMPC: skin faults need AvoidMPC(skin_faults=True)")
+            return
+        faults = faults or SkinFaults.identity(n_cps, n_tof)
+        for terms in self.avoidance:
+            set_skin_faults(terms, faults)
+
     def reset(self, observation: Observation) -> None:
         """Start an episode at the observed state, with a standing plan already applied.
 

@@ -29,6 +29,7 @@ import numpy as np
 
 from .errors import InvalidInputError
 from .launcher import Trajectory
+from .perturbation import Perturbation, episode_effects
 from .robot import Robot
 
 __all__ = ["Controller", "EpisodeConfig", "EpisodeRecord", "HoldHome", "Observation", "Planner", "Scene", "run_episode"]
@@ -126,6 +127,9 @@ class EpisodeConfig:
             controllers run as in the synchronous mode.
         latency: with ``realtime``, a fixed planning time [s] charged instead of the measured
             one (deterministic: for tests and for comparing machines); None: measured.
+        perturbation: a :class:`~wbc_avoid.perturbation.Perturbation` of the episode (skin model,
+            observed obstacle state, simulator model or a push; drawn from its seed and the
+            trajectory index), part of the episode's identity; None (default): none.
     """
 
     duration: float = 3.0
@@ -135,6 +139,7 @@ class EpisodeConfig:
     record_targets: bool = True
     realtime: bool = False
     latency: float | None = None
+    perturbation: Perturbation | None = None
 
     def __post_init__(self) -> None:
         for name in ("duration", "fall_height", "clearance_range"):
@@ -152,6 +157,8 @@ class EpisodeConfig:
                 raise InvalidInputError(f"EpisodeConfig.latency={self.latency!r} needs realtime=True")
             if not (_finite_number(self.latency) and self.latency >= 0):
                 raise InvalidInputError(f"EpisodeConfig.latency must be a finite time >= 0 in s or None, got {self.latency!r}")
+        if self.perturbation is not None and not isinstance(self.perturbation, Perturbation):
+            raise InvalidInputError(f"EpisodeConfig.perturbation must be a Perturbation or None, got {self.perturbation!r}")
 
 
 def _finite_number(value) -> bool:
@@ -234,10 +241,26 @@ def run_episode(
     trajectory: Trajectory | None,
     config: EpisodeConfig | None = None,
 ) -> EpisodeRecord:
-    """Simulate one episode from the home keyframe; ``trajectory=None`` keeps the obstacle parked."""
+    """Simulate one episode from the home keyframe; ``trajectory=None`` keeps the obstacle parked.
+
+    With ``config.perturbation`` the episode's draws (:func:`~wbc_avoid.perturbation.episode_effects`)
+    come from its seed and the trajectory's index: the simulator runs a perturbed copy of the MuJoCo
+    model, pushes the pelvis, or hands the controller a delayed or noisy obstacle state; a controller
+    with ``set_skin_faults`` gets the episode's skin faults (None without a skin perturbation)
+    before :meth:`reset`, and a skin perturbation is refused for one without it.
+    """
     config = config or EpisodeConfig()
-    mj = robot.mj_model
+    effects = episode_effects(config.perturbation, robot, -1 if trajectory is None else trajectory.index)
+    if hasattr(controller, "set_skin_faults"):
+        controller.set_skin_faults(effects.skin_faults)
+    elif effects.skin_faults is not None:
+        raise InvalidInputError(
+            f"EpisodeConfig.perturbation {config.perturbation.name} acts on the skin model, which "
+            f"{type(controller).__name__} has not (no set_skin_faults)"
+        )
+    mj = effects.model
     scene = Scene(robot)
+    channel, push = effects.channel, effects.push
     d = mujoco.MjData(mj)
     mujoco.mj_resetDataKeyframe(mj, d, mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_KEY, "home"))
     d.ctrl[robot.mj_actuators] = robot.u_home
@@ -254,7 +277,7 @@ def run_episode(
     fromto = np.zeros(6)
     adr = robot.mj_root_qpos
     start = time.perf_counter()
-    controller.reset(_observe(robot, scene, d))
+    controller.reset(_observe(robot, scene, d) if channel is None else channel(_observe(robot, scene, d), 0))
     realtime = config.realtime and isinstance(controller, Planner)
     timestep = float(mj.opt.timestep)
     pending = None  # (plan, step at which it takes effect)
@@ -265,6 +288,8 @@ def run_episode(
             _launch(d, scene, trajectory)
             launched = True
         observation = _observe(robot, scene, d)
+        if channel is not None:
+            observation = channel(observation, step)
         if realtime:
             if pending is not None and step >= pending[1]:
                 if pending[0] is not None:  # a failed plan kept the planner busy, and the old plan acting
@@ -290,6 +315,8 @@ def run_episode(
         d.ctrl[robot.mj_actuators] = u
         if targets is not None:
             targets[step] = u
+        if push is not None:
+            push.apply(d, step)
         mujoco.mj_step(mj, d)
 
         if trajectory is not None and launched:

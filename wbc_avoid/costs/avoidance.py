@@ -73,6 +73,16 @@ when the obstacle leaves a zone. With ``smooth=True``, with w = smooth_width:
 
 The CPS floor ``max(0.01, d)`` of the code form stays a hard max (deep
 contact only).
+
+Skin faults (``faults=True``; :class:`~wbc_avoid.perturbation.SkinFaults`, set per episode with
+:func:`set_skin_faults`): the terms take per-site parameters, exact (no fault) until set.
+``cps_offset`` o_i (units of the reading at the range edge, 1 / r) adds to the capacitance
+reading 1 / d_i, and the CPS terms read the distance the nominal model gives for the faulty
+reading, ``d_i / (1 + o_i d_i / r)`` (no reading where it is <= 0); ``tof_error`` e_i moves each
+ToF range (or, smooth, its surface distance) by e_i times the VL53L5CX accuracy at that range
+(:func:`~wbc_avoid.perturbation.tof_sigma`; a ToF without a hit keeps none); ``cps_alive`` and
+``tof_alive`` (0 or 1) multiply every entry and centroid weight of their sites, so a dead site
+reads zero. ``faults=False`` (default) builds the expressions without them.
 """
 
 from __future__ import annotations
@@ -83,6 +93,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from ..perturbation import SkinFaults, tof_sigma
 from ..robot import Robot
 from ..sensors.tof import MAX_RANGE
 from . import CostConfigError
@@ -109,6 +120,7 @@ __all__ = [
     "ObstacleResidual",
     "avoidance_terms",
     "set_obstacle",
+    "set_skin_faults",
 ]
 
 SENSOR_SETS = ("cps", "tof", "cps+tof", "cps_unnormalized")
@@ -119,6 +131,7 @@ _WEIGHTS = {
     "code": {"cps_proximity": 2.0, "cps_com_offset": 1.0, "tof_proximity": 100.0, "tof_com_offset": 50.0},
 }
 
+FAR_AWAY_DISTANCE = 1e3  # [m] the distance a CPS site without a reading reads (skin faults)
 _W_FLOOR = 1e-12  # floor of the sum of centroid weights before dividing
 _D_EPS2 = 1e-18  # inside the sqrt of the CoM distance (finite gradient at 0)
 _D_MIN = 1e-6  # floor of the CoM distance in the direction's denominator [m]
@@ -148,6 +161,8 @@ class AvoidanceConfig:
             "signed" (default) its signed surface distance (<= 0, so its entry is >= 1 and grows
             with the penetration), "none" no hit (entry 0: a predicted collision would cost less
             than a near miss). See :class:`~wbc_avoid.costs.skin_features.ToFRanges`.
+        faults: build per-site skin-fault parameters into the terms (module docstring;
+            :func:`set_skin_faults`); False (default): the nominal expressions.
     """
 
     sensors: str = "cps"
@@ -165,6 +180,7 @@ class AvoidanceConfig:
     tof_fov: float = float(np.deg2rad(45.0))
     tof_inside: str = "signed"
     cps_inside: str = "linear"
+    faults: bool = False
 
     def __post_init__(self) -> None:
         if self.sensors not in SENSOR_SETS:
@@ -188,6 +204,8 @@ class AvoidanceConfig:
             raise CostConfigError(f"AvoidanceConfig: tof_inside must be 'signed' or 'none', got {self.tof_inside!r}")
         if self.cps_inside not in ("linear", "floor"):
             raise CostConfigError(f"AvoidanceConfig: cps_inside must be 'linear' or 'floor', got {self.cps_inside!r}")
+        if not isinstance(self.faults, bool):
+            raise CostConfigError(f"AvoidanceConfig: faults must be True or False, got {self.faults!r}")
         if int(self.tof_resolution) != self.tof_resolution or self.tof_resolution < 1:
             raise CostConfigError(f"AvoidanceConfig: tof_resolution must be an integer >= 1, got {self.tof_resolution!r}")
 
@@ -276,6 +294,27 @@ class ObstacleResidual(SymbolicResidual):
 _OBSTACLE_RESIDUALS = (ObstacleResidual, ClearanceResidual)
 
 
+_FAULT_PARAMS = {"cps": ("cps_offset", "cps_alive"), "tof": ("tof_error", "tof_alive")}
+
+
+def set_skin_faults(terms: Iterable[CostTerm], faults: SkinFaults) -> None:
+    """Set the skin faults of an episode on every avoidance term of a knot built with
+    ``AvoidanceConfig(faults=True)`` (others are skipped)."""
+    if not isinstance(faults, SkinFaults):
+        raise CostConfigError(f"set_skin_faults: faults must be SkinFaults, got {type(faults).__name__}")
+    for term in terms:
+        res = term.residual
+        if not isinstance(res, ObstacleResidual):
+            continue
+        for names in _FAULT_PARAMS.values():
+            for name in names:
+                if name in res._param_slices:
+                    value = getattr(faults, name)
+                    if value.size != res._param_slices[name].stop - res._param_slices[name].start:
+                        raise CostConfigError(f"set_skin_faults: {name} has {value.size} sites, {res.name} has another count")
+                    res.set_param(name, value)
+
+
 def set_obstacle(terms: Iterable[CostTerm], p_obs: np.ndarray) -> None:
     """Set the predicted obstacle centre [m] on every term of a knot that reads it (the avoidance
     terms and the clearance oracle, :class:`~wbc_avoid.costs.safety.ClearanceResidual`); others are skipped."""
@@ -333,6 +372,27 @@ def _cps_reading(d, cfg: AvoidanceConfig):
     inside = d <= r
     zero = ca.SX.zeros(d.shape)
     return ca.if_else(inside, entry, zero), ca.if_else(inside, weight, zero), None
+
+
+def _cps_faulted(d, p, cfg: AvoidanceConfig):
+    """The distance the CPS terms read under the skin faults (module docstring); d itself without them."""
+    if not cfg.faults:
+        return d
+    den = 1.0 + p["cps_offset"] * d / cfg.sensing_range
+    return ca.if_else(den > 1e-9, d / ca.fmax(den, 1e-9), FAR_AWAY_DISTANCE)
+
+
+def _alive(values, p, name: str, cfg: AvoidanceConfig):
+    """``values`` with the dead sites' entries zero (unchanged without faults)."""
+    return [v * p[name] for v in values] if cfg.faults else list(values)
+
+
+def _tof_faulted(rng, p, cfg: AvoidanceConfig, hit=None):
+    """ToF ranges (or surface distances) moved by the episode's errors; ``hit``: where a range counts."""
+    if not cfg.faults:
+        return rng
+    moved = rng + p["tof_error"] * tof_sigma(ca.fmax(rng, 0.0))
+    return moved if hit is None else ca.if_else(hit, moved, rng)
 
 
 def _tof_cone(pos, axes, p_obs, cfg: AvoidanceConfig, radius: float):
@@ -395,20 +455,27 @@ def avoidance_terms(
     if cfg.uses_cps:
         n_cps = len(robot.cps_sites)
 
+        def cps_read(phi, p):
+            entry, weight, ref = _cps_reading(_cps_faulted(phi["d"], p, cfg), cfg)
+            entry, weight = _alive((entry, weight), p, "cps_alive", cfg)
+            return entry, weight, ref
+
         def cps_prox(phi, p, u):
-            return _cps_reading(phi["d"], cfg)[0]
+            return cps_read(phi, p)[0]
+
+        cps_params = {"cps_offset": np.zeros(n_cps), "cps_alive": np.ones(n_cps)} if cfg.faults else None
 
         cps_d = CPSDistances("d", robot, radius, active_range=r, kinematics=kin)  # shared by both CPS terms
-        make("cps_proximity", [cps_d], cps_prox, None, Norm(NormKind.QUADRATIC))
+        make("cps_proximity", [cps_d], cps_prox, cps_params, Norm(NormKind.QUADRATIC))
 
         def cps_com(phi, p, u):
-            _, weight, ref = _cps_reading(phi["d"], cfg)
+            _, weight, ref = cps_read(phi, p)
             points = _rows(phi["p"], n_cps)[:, :2]
             return _com_offset(weight, points, phi["com"], cfg.d_des, ref)
 
         com = CenterOfMass("com", model)
         feats = [cps_d, SitePositions("p", model, robot.cps_frame_ids, radius, active_range=r, kinematics=kin), com]
-        make("cps_com_offset", feats, cps_com, None, com_norm)
+        make("cps_com_offset", feats, cps_com, cps_params, com_norm)
 
     if cfg.uses_tof:
         com = com if cfg.uses_cps else CenterOfMass("com", model)
@@ -420,6 +487,9 @@ def avoidance_terms(
             def tof_read(phi, p):
                 pos, axes = _rows(phi["p"], n_tof), _rows(phi["a"], n_tof)
                 s, gate = _tof_cone(pos, axes, p["p_obs"], cfg, radius)
+                s = _tof_faulted(s, p, cfg)
+                if cfg.faults:
+                    gate = gate * p["tof_alive"]
                 entry = (1.0 - s / r) * gate
                 weight = gate / ca.fmax(s, floor)
                 hits = pos[:, :2] + ca.repmat(s, 1, 2) * axes[:, :2]
@@ -439,11 +509,13 @@ def avoidance_terms(
 
             def tof_read(phi, p):
                 rng = phi["range"]
+                rng = _tof_faulted(rng, p, cfg, hit=rng < r)  # no hit (range r) stays none
                 # a sensor inside the sphere reads its signed distance (<= 0) with tof_inside="signed"
                 active = (rng < r) if signed else (rng > 0.0) * (rng < r)
                 zero = ca.SX.zeros(n_tof)
                 entry = ca.if_else(active, 1.0 - rng / r, zero)
                 weight = ca.if_else(active, 1.0 / ca.fmax(rng, floor), zero)
+                entry, weight = _alive((entry, weight), p, "tof_alive", cfg)
                 hits = None
                 if "p" in phi:
                     pos, axes = _rows(phi["p"], n_tof), _rows(phi["a"], n_tof)
@@ -458,6 +530,8 @@ def avoidance_terms(
                 ]
 
             params = None
+        if cfg.faults:
+            params = {**(params or {}), "tof_error": np.zeros(n_tof), "tof_alive": np.ones(n_tof)}
 
         def tof_prox(phi, p, u):
             return tof_read(phi, p)[0]

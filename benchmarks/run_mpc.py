@@ -4,6 +4,7 @@
     python benchmarks/run_mpc.py --limit 100     # the same on all 100 (~1 h on 2 cores)
     python benchmarks/run_mpc.py --full          # {CPS, ToF, CPS+ToF, unnormalized CPS} x 8 ranges x 100
     python benchmarks/run_mpc.py --config tof --range 1.0 --limit 10 --workers 2 --out results/tof
+    python benchmarks/run_mpc.py --range 0.15 --limit 10 --video 2   # also OUT/video/*.gif of the first 2 episodes
 
 Each episode is stored in OUT/results.sqlite under everything that determines it
 (controller and options, sensor set, range, trajectory set and index, duration,
@@ -13,7 +14,11 @@ OUT/summary.md holds this run's success table beside the paper's figures (and li
 every run the folder holds), OUT/*.png the plots. AvoidMPC runs at ~0.1x real time per worker (issue 5), so the
 default run stops after the first 10 trajectories (a few minutes on 2 cores);
 ``--limit 100`` (or ``--full``) evaluates the whole set. ``--controller hold``
-evaluates the PD loop at home (every aimed obstacle hits).
+evaluates the PD loop at home (every aimed obstacle hits). ``--video K`` renders the first K
+episodes of the run (in the summary's order) into OUT/video/ with benchmarks/render_episode.py,
+simulated again (a synchronous episode repeats itself exactly; a measured real-time one may not, and
+the line printed says whether the outcome matched the stored one). Where the folder holds the same
+grid in another timing (``--realtime`` beside synchronous), the figures plot both.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ from pathlib import Path
 # One BLAS thread per worker process (small matrices; workers already use the cores).
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+# --video renders offscreen: EGL unless told otherwise (mujoco picks its GL backend at import).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_LIMIT = 10
@@ -82,6 +89,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         metavar="SECONDS",
         help="with --realtime: charge this fixed planning time instead of the measured one (deterministic)",
     )
+    p.add_argument("--video", type=int, default=0, metavar="K", help="also render the first K episodes of the run into OUT/video/")
+    p.add_argument("--video-format", choices=("gif", "mp4"), default="gif", help="with --video: gif (default) or mp4 (needs ffmpeg)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.full:
@@ -98,6 +107,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.limit = DEFAULT_LIMIT
     if args.workers < 1:
         p.error(f"--workers must be >= 1, got {args.workers}")
+    if args.video < 0:
+        p.error(f"--video must be >= 0, got {args.video}")
+    if args.video and args.video_format == "mp4":
+        try:
+            render_module().check_output(Path("video.mp4"))
+        except ValueError as exc:
+            p.error(f"--video-format mp4: {exc}")
     if args.trajectories is not None and args.seed is not None:
         p.error("give either --trajectories or --seed, not both")
     if args.seed is not None and args.seed < 0:
@@ -117,6 +133,37 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     except InvalidInputError as exc:
         p.error(str(exc).replace("EpisodeConfig.duration", "--duration").replace("EpisodeConfig.latency", "--latency"))
     return args
+
+
+def render_module():
+    """benchmarks/render_episode.py as a module (the renderer of ``--video``)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("render_episode", HERE / "render_episode.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def render_videos(args: argparse.Namespace, robot, rows: list[dict], trajectories, make_controller) -> list[Path]:
+    """Render the first ``args.video`` episodes of ``rows`` (the run's, in key order) into ``args.out / "video"``,
+    each simulated again with a fresh controller; prints each file and whether its outcome is the stored one."""
+    render = render_module()
+    by_index = {t.index: t for t in trajectories.trajectories}
+    paths = []
+    for row in rows[: args.video]:
+        config, rng, index = row["config"], float(row["sensing_range"]), int(row["trajectory"])
+        controller = make_controller(robot, args.controller, config, rng, args.options)
+        out = args.out / "video" / f"{args.controller}_{config}_{rng:g}_traj{index}.{args.video_format}"
+        label = render.episode_label(args.controller, config, rng, index)
+        rendered = render.render_episode(
+            robot, controller, by_index[index], args.episode, out, rng, label=label, progress=not args.no_progress
+        )
+        same = int(rendered.record.success) == int(row["success"]) and int(rendered.record.hit) == int(row["hit"])
+        stored = "success" if int(row["success"]) else ("hit" if int(row["hit"]) else "fall")
+        print(f"video {out}: {render.outcome_text(rendered.record)} ({'as stored' if same else f'stored: {stored}'})")
+        paths.append(out)
+    return paths
 
 
 def timing_of(episode) -> dict:
@@ -167,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     from wbc_avoid.errors import InvalidInputError
     from wbc_avoid.evaluation import make_controller, provenance, run_grid, validate_cell
     from wbc_avoid.launcher import load_trajectories, sample_trajectories, save_trajectories
-    from wbc_avoid.report import summarize, summary_markdown, write_figures
+    from wbc_avoid.report import companion_runs, summarize, summary_markdown, write_figures
     from wbc_avoid.results import EXPORT_NAME, STORE_NAME, CodeVersion, ResultsStore, RunKey, TrajectorySet
 
     # Everything is checked before the first file is written.
@@ -196,6 +243,11 @@ def main(argv: list[str] | None = None) -> int:
         except InvalidInputError as exc:
             sys.exit(f"--mpc: {exc}")
     check_folder(args.out)
+    if args.video:
+        try:
+            render_module().check_gl(robot)  # before the grid, not after it
+        except RuntimeError as exc:
+            sys.exit(f"--video: {exc}")
     if controller == "mpc" and len(trajectories) < 100:
         print(f"AvoidMPC on the first {len(trajectories)} trajectories (~0.1x real time per worker, issue 5); --limit 100 for all.")
 
@@ -237,12 +289,14 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - start
     with ResultsStore(args.out / STORE_NAME) as store:
         run_rows, runs = store.rows(run), store.runs()
+        # The same grid in another timing (--realtime beside synchronous), plotted beside this run.
+        beside = {other.timing_text(): store.rows(other) for other in companion_runs([i.run for i in runs], run)}
     _log_run(args.out, {**record, "event": "end", "episodes_after": len(run_rows), "wall_s": round(wall, 1)})
     # The summary and figures: every episode of this run the folder holds (all its cells), the
     # other runs listed by their identity.
     markdown = summary_markdown(run_rows, controller, timing_text(timing), period, runs=runs, current=run)
     (args.out / "summary.md").write_text(markdown)
-    figures = write_figures(run_rows, args.out)
+    figures = write_figures(run_rows, args.out, label=run.timing_text(), beside=beside)
     print(markdown)
     sim_seconds = sum(int(r["steps"]) for r in rows) * robot.mj_model.opt.timestep
     episode_wall = sum(float(r["wall_time"]) for r in rows)
@@ -252,6 +306,8 @@ def main(argv: list[str] | None = None) -> int:
         f"this invocation: {wall:.1f} s wall; results {args.out / STORE_NAME} (flat: {EXPORT_NAME}); "
         f"figures {', '.join(p.name for p in figures)}"
     )
+    if args.video:
+        render_videos(args, robot, rows, trajectories, make_controller)
     summary = summarize(rows)
     return 0 if summary else 1
 

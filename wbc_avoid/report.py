@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +12,35 @@ import numpy as np
 from .evaluation import PAPER_ACTION_MAGNITUDE, PAPER_MPC_SUCCESS
 from .results import RunInfo, RunKey
 
-__all__ = ["hit_shapes", "replan_times", "replan_time_line", "runs_markdown", "summarize", "summary_markdown", "write_figures"]
+__all__ = [
+    "PAPER_MPC_MEAN",
+    "PAPER_MPC_POINTS",
+    "PAPER_RL_BEST",
+    "PAPER_RL_BOUNDS",
+    "companion_runs",
+    "hit_shapes",
+    "replan_times",
+    "replan_time_line",
+    "runs_markdown",
+    "summarize",
+    "summary_markdown",
+    "write_figures",
+]
+
+# The paper's success figures, only as its text states them (Sec. IV-A, the abstract); Fig. 3a's and
+# Fig. 4's curves are not given as numbers.
+PAPER_MPC_POINTS = {"cps": {0.15: 0.23, 0.25: 0.31}, "tof": {1.0: 0.11}, "cps+tof": {0.15: 0.25}, "cps_unnormalized": {0.2: 0.27}}
+"""MPC success per configuration and range [m] (Sec. IV-A.1): CPS 31 % at 0.25 m and 23 % at 0.15 m;
+the other configurations' best range only."""
+PAPER_MPC_MEAN = {"cps": 0.154}
+"""MPC success averaged over the eight ranges (Sec. IV-A.1: CPS 15.4 %)."""
+PAPER_RL_BOUNDS = {"cps+tof": (0.15, 0.5, 0.75), "cps": (1.0, 4.0, 0.90)}
+"""RL success lower bounds: (range from [m], to [m], success above). Sec. IV-A.2: CPS+ToF (ToF at 4 m)
+"greater than 75 % in the 0.15-0.5 m CPS sensing range"; CPS "above 90 %" for "detection ranges greater
+than 1 cm", read as from 1 m (the next paragraph: "neither CPS or ToF sensors performed particularly
+well in ranges under 1 m"), up to the 4 m of the grid."""
+PAPER_RL_BEST = (0.96, 0.97)
+"""The RL policy's top success: 96 % (Sec. IV-A.2), 97 % with CPS+ToF (abstract); range not stated."""
 
 
 def summarize(rows: list[dict[str, str]]) -> dict[tuple[str, float], dict[str, float]]:
@@ -141,8 +169,48 @@ def _hit_shape_lines(rows: list[dict[str, str]]) -> list[str]:
     return lines
 
 
-def write_figures(rows: list[dict[str, str]], out_dir: str | Path) -> list[Path]:
-    """Fig. 3a (success vs range), Fig. 3b (mean action magnitude, first 50 steps), Fig. 7 (first 220 steps)."""
+def companion_runs(runs: Sequence[RunKey], current: RunKey) -> list[RunKey]:
+    """The runs that differ from ``current`` only in their timing (``realtime``, ``latency``): same
+    controller, options, trajectory set and other episode settings; ``current`` itself excluded."""
+
+    def untimed(run: RunKey) -> tuple:
+        settings = {k: v for k, v in run.settings.items() if k not in ("realtime", "latency")}
+        return run.controller, run.options, run.trajectory_set, json.dumps(settings, sort_keys=True)
+
+    return sorted(r for r in dict.fromkeys(runs) if r != current and untimed(r) == untimed(current))
+
+
+_STYLES = ("-", "--", ":", "-.")
+
+
+def _colours(configs: Sequence[str]) -> dict[str, str]:
+    """A fixed colour per sensor configuration (the grid's order first), so the paper's marks match ours."""
+    from .evaluation import SENSOR_CONFIGS
+
+    order = list(SENSOR_CONFIGS) + sorted(set(configs) - set(SENSOR_CONFIGS))
+    return {c: f"C{order.index(c) % 10}" for c in configs}
+
+
+def write_figures(
+    rows: list[dict[str, str]],
+    out_dir: str | Path,
+    label: str = "",
+    beside: Mapping[str, list[dict[str, str]]] | None = None,
+) -> list[Path]:
+    """Fig. 3a (success vs range), Fig. 3b (mean action magnitude, first 50 steps), Fig. 7 (first 220 steps).
+
+    Args:
+        rows: the run's episodes (text rows).
+        label: the run's name in the legends where ``beside`` is given (e.g. its timing, ``synchronous``).
+        beside: other runs to plot beside it, by name (e.g. the same grid in real time,
+            :func:`companion_runs`): dashed and dotted where the run's lines are solid.
+
+    The paper's figures drawn for reference, only those its text states: Fig. 3a its MPC success
+    where it gives a range (:data:`PAPER_MPC_POINTS`, crosses), the CPS mean over its eight ranges,
+    its RL lower bounds over their ranges (:data:`PAPER_RL_BOUNDS`) and its best RL success (a band,
+    range not stated); Fig. 3b and Fig. 7 its mean action magnitudes over the first 220 steps
+    (:data:`~wbc_avoid.evaluation.PAPER_ACTION_MAGNITUDE`; the paper gives no 50-step value).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,55 +218,104 @@ def write_figures(rows: list[dict[str, str]], out_dir: str | Path) -> list[Path]
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    summary = summarize(rows)
-    configs = sorted({c for c, _ in summary})
+    runs = [(label, rows), *(beside or {}).items()]
+    named = len(runs) > 1
+    summaries = [(name, summarize(rs)) for name, rs in runs]
+    configs = sorted({c for _, s in summaries for c, _ in s})
+    colour = _colours(configs)
     paths = []
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    def tag(name: str) -> str:
+        return f" ({name or 'this run'})" if named else ""
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    shown = [r for _, s in summaries for _, r in s]
+    for i, (name, summary) in enumerate(summaries):
+        for config in configs:
+            pts = sorted((r, s["success"]) for (c, r), s in summary.items() if c == config)
+            if pts:
+                style = _STYLES[i % len(_STYLES)]
+                ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "o" + style, color=colour[config], label=config + tag(name))
     for config in configs:
-        pts = sorted((r, s["success"]) for (c, r), s in summary.items() if c == config)
-        ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "o-", label=config)
+        points = PAPER_MPC_POINTS.get(config, {})
+        if points:
+            xs = sorted(points)
+            ax.plot(xs, [100 * points[x] for x in xs], "x", ms=9, mew=2, color=colour[config], label=f"paper MPC {config}")
+            shown += xs
+        if config in PAPER_MPC_MEAN:
+            ax.axhline(100 * PAPER_MPC_MEAN[config], color=colour[config], ls=":", lw=1, label=f"paper MPC {config}, mean of 8 ranges")
+        if config in PAPER_RL_BOUNDS:
+            lo, hi, rate = PAPER_RL_BOUNDS[config]
+            ax.plot([lo, hi], [100 * rate] * 2, "^-", color=colour[config], lw=4, alpha=0.35, label=f"paper RL {config} > {rate:.0%}")
+            shown += [lo, hi]
+    best = PAPER_RL_BEST
+    ax.axhspan(100 * best[0], 100 * best[1], color="0.5", alpha=0.3, label=f"paper RL best {best[0]:.0%}-{best[1]:.0%} (range not stated)")
     ax.set_xscale("log")
+    if shown:
+        ax.set_xlim(min(shown) / 1.4, max(shown) * 1.4)
+        ticks = sorted(set(shown))
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel("sensing range [m]")
     ax.set_ylabel("success [%]")
     ax.set_title("Avoidance success vs sensing range (Fig. 3a)")
     ax.set_ylim(0, 100)
     ax.grid(True, alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     paths.append(out_dir / "fig3a_success_vs_range.png")
     fig.tight_layout()
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
 
-    series: dict[str, list[np.ndarray]] = defaultdict(list)
-    for r in rows:
-        series[r["config"]].append(np.asarray(json.loads(r["action_magnitude"])))
+    series = []
+    for _, rs in runs:
+        per_config: dict[str, list[np.ndarray]] = defaultdict(list)
+        for r in rs:
+            per_config[r["config"]].append(np.asarray(json.loads(r["action_magnitude"])))
+        series.append(per_config)
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    means = [np.mean([m[:50].mean() for m in series[c] if m.size]) if series[c] else 0.0 for c in configs]
-    ax.bar(configs, means)
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    width = 0.8 / len(runs)
+    x = np.arange(len(configs))
+    for i, ((name, _), per_config) in enumerate(zip(runs, series, strict=True)):
+        means = [np.mean([m[:50].mean() for m in per_config[c] if m.size]) if per_config[c] else 0.0 for c in configs]
+        ax.bar(x - 0.4 + (i + 0.5) * width, means, width, color=[colour[c] for c in configs], alpha=1.0 - 0.3 * i,
+               hatch=("", "//", "..", "xx")[i % 4], label=(name or "this run") if named else None)  # fmt: skip
+    reference = [(i, PAPER_ACTION_MAGNITUDE[c][0]) for i, c in enumerate(configs) if c in PAPER_ACTION_MAGNITUDE]
+    for j, (i, mean) in enumerate(reference):
+        ax.hlines(mean, i - 0.45, i + 0.45, colors="k", linestyles="--", label="paper mean, first 220 steps" if j == 0 else None)
+    ax.set_xticks(x, configs)
     ax.set_ylabel("mean action magnitude, first 50 steps")
     ax.set_title("Action magnitude (Fig. 3b)")
+    if named or reference:
+        ax.legend(fontsize=7, loc="best")
     paths.append(out_dir / "fig3b_action_magnitude_50.png")
     fig.tight_layout()
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(7, 4))
+    for i, ((name, _), per_config) in enumerate(zip(runs, series, strict=True)):
+        for config in configs:
+            curves = [m for m in per_config[config] if m.size]
+            if not curves:
+                continue
+            length = min(220, max(len(m) for m in curves))
+            stacked = np.full((len(curves), length), np.nan)
+            for k, m in enumerate(curves):
+                stacked[k, : min(length, len(m))] = m[:length]
+            ax.plot(
+                np.arange(length), np.nanmean(stacked, axis=0), _STYLES[i % len(_STYLES)], color=colour[config], label=config + tag(name)
+            )
     for config in configs:
-        curves = [m for m in series[config] if m.size]
-        if not curves:
-            continue
-        length = min(220, max(len(m) for m in curves))
-        stacked = np.full((len(curves), length), np.nan)
-        for i, m in enumerate(curves):
-            stacked[i, : min(length, len(m))] = m[:length]
-        ax.plot(np.arange(length), np.nanmean(stacked, axis=0), label=config)
+        if config in PAPER_ACTION_MAGNITUDE:
+            mean = PAPER_ACTION_MAGNITUDE[config][0]
+            ax.axhline(mean, color=colour[config], ls=(0, (6, 3)), lw=1, alpha=0.7, label=f"paper mean {config} ({mean:.3f})")
     ax.set_xlabel("step (0.002 s)")
     ax.set_ylabel("action magnitude")
     ax.set_title("Action magnitude over the first 220 steps (Fig. 7)")
     ax.grid(True, alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=7)
     paths.append(out_dir / "fig7_action_magnitude_220.png")
     fig.tight_layout()
     fig.savefig(paths[-1], dpi=120)

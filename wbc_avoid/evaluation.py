@@ -6,6 +6,9 @@ interrupted run resumes where it stopped and a run with another duration, timing
 controller option or trajectory set adds its own episodes beside the others.
 Never a duplicate (even with two processes on one folder), never a lost episode.
 ``OUT/results.csv`` is the flat export, rewritten from the store after each run.
+The episodes run on a backend (:mod:`wbc_avoid.backends`: this machine's processes, or Ray
+on one machine or a cluster); on every backend the workers only return their episodes and
+this process writes them into the store.
 """
 
 from __future__ import annotations
@@ -13,14 +16,15 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import multiprocessing as mp
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
+from .backends import Backend, ControllerFactory, EpisodeResult, GridTask, LocalBackend
 from .errors import InvalidInputError
 from .launcher import Trajectory
 from .results import (
@@ -30,20 +34,20 @@ from .results import (
     STORE_NAME,
     CodeVersion,
     EpisodeKey,
-    Outcome,
     ResultsStore,
     RunKey,
     TrajectorySet,
     action_magnitude,
 )
 from .robot import Robot, load_h12
-from .sim import Controller, EpisodeConfig, run_episode
+from .sim import Controller, EpisodeConfig
 
 __all__ = [
     "PAPER_MPC_SUCCESS",
     "SENSOR_CONFIGS",
     "LEGACY_FIELDS",
     "EpisodeKey",
+    "GridProgress",
     "action_magnitude",
     "episode_arguments",
     "episode_controller",
@@ -141,30 +145,6 @@ def load_results(path: str | Path) -> list[dict[str, str]]:
     return rows
 
 
-ControllerFactory = Callable[[Robot, str, str, float, dict], Controller]
-"""(robot, controller, sensor set, range [m], options) -> controller; :func:`make_controller` is one."""
-_WORKER: dict = {}
-
-
-def _init_worker(factory: ControllerFactory, episode: EpisodeConfig) -> None:
-    _WORKER["robot"] = load_h12()
-    _WORKER["factory"] = factory
-    _WORKER["episode"] = episode
-    _WORKER["controllers"] = {}
-
-
-def _run_one(job: tuple[EpisodeKey, Trajectory]) -> tuple[EpisodeKey, Outcome]:
-    key, trajectory = job
-    robot = _WORKER["robot"]
-    cache = _WORKER["controllers"]
-    cell = (key.run.controller, key.run.options, key.config, key.sensing_range)
-    if cell not in cache:
-        options = json.loads(key.run.options)
-        cache[cell] = _WORKER["factory"](robot, key.run.controller, key.config, key.sensing_range, options)
-    record = run_episode(robot, cache[cell], trajectory, _WORKER["episode"])
-    return key, Outcome.of(record, robot.u_home)
-
-
 def run_grid(
     out: str | Path,
     factory: ControllerFactory,
@@ -172,11 +152,12 @@ def run_grid(
     configs: Sequence[str],
     ranges: Sequence[float],
     trajectories: TrajectorySet | Sequence[Trajectory],
-    workers: int = 1,
+    workers: int | None = 1,
     episode: EpisodeConfig | None = None,
-    progress: bool = True,
+    progress: bool | GridProgress = True,
     options: dict | None = None,
     code: CodeVersion | None = None,
+    backend: Backend | None = None,
 ) -> list[dict[str, str]]:
     """Run every episode of the grid the results folder ``out`` does not hold yet; return the grid's rows.
 
@@ -185,71 +166,120 @@ def run_grid(
             ``out/results.csv`` is rewritten from it at the end (all runs, even after an interruption).
         factory: makes the controller of a cell, given ``options``.
         trajectories: the launches, with their set's digest (a plain sequence is its own set).
+        workers: worker processes (None: one per CPU of the backend: this machine's, the Ray cluster's).
+        progress: print progress lines on stderr (a :class:`GridProgress` to choose the stream and
+            read the workers' start-up costs after the run).
         options: the controller's keyword options (part of each episode's identity).
         code: the code version recorded beside each new episode (default: :func:`provenance`'s).
+        backend: where the episodes run (:mod:`wbc_avoid.backends`): :class:`LocalBackend` (default:
+            this process, or a pool of processes) or :class:`RayBackend` (a local Ray or a cluster).
 
     Returns:
         The grid's rows (configs x ranges x trajectories) as text (:data:`~wbc_avoid.results.EXPORT_FIELDS`),
-        in key order; the parent process writes every episode, workers only simulate.
+        in key order. Workers only simulate and return their episodes; this process writes every
+        one into the store, on any backend.
     """
     out = Path(out)
     if out.suffix == ".csv":
         raise InvalidInputError(f"run_grid takes the results folder, not a CSV path: {out}")
+    if workers is not None and workers < 1:
+        raise InvalidInputError(f"workers must be >= 1 (or None: one per CPU), got {workers}")
+    backend = backend or LocalBackend()
+    if not isinstance(backend, Backend):
+        raise InvalidInputError(f"backend must be a wbc_avoid.backends.Backend (LocalBackend, RayBackend), got {backend!r}")
     trajectories = trajectories if isinstance(trajectories, TrajectorySet) else TrajectorySet.of(trajectories)
     episode = episode or EpisodeConfig()
     run = RunKey.of(controller, options, trajectories.digest, episode)
     cells = [(c, float(r)) for c in dict.fromkeys(configs) for r in dict.fromkeys(float(x) for x in ranges)]
     wanted = {EpisodeKey(run, c, r, t.index): t for c, r in cells for t in trajectories.trajectories}
     code = code or CodeVersion.of(provenance())
+    bar = progress if isinstance(progress, GridProgress) else GridProgress(enabled=progress)
     out.mkdir(parents=True, exist_ok=True)
     with ResultsStore(out / STORE_NAME) as store:
         try:
             held = store.keys(run)
             jobs = [(key, t) for key, t in wanted.items() if key not in held]
-            bar = _Progress(len(wanted), len(wanted) - len(jobs), enabled=progress)
-            if jobs and workers <= 1:
-                _init_worker(factory, episode)
-                for key, outcome in map(_run_one, jobs):
-                    store.add(key, outcome, code, trajectories.source)
-                    bar.step(outcome)
-            elif jobs:
-                ctx = mp.get_context("spawn")
-                with ctx.Pool(workers, initializer=_init_worker, initargs=(factory, episode)) as pool:
-                    for key, outcome in pool.imap_unordered(_run_one, jobs):
-                        store.add(key, outcome, code, trajectories.source)
-                        bar.step(outcome)
+            bar.start(len(wanted), len(wanted) - len(jobs), backend.name)
+            results = backend.run(GridTask(factory, episode), jobs, workers, bar.note)
+            try:
+                for result in results:
+                    if result.key in wanted:  # a backend yields only what it was given; the store refuses a repeat
+                        store.add(result.key, result.outcome, code, trajectories.source)
+                        bar.step(result)
+            finally:
+                getattr(results, "close", lambda: None)()  # a generator's: stops the workers when the loop ends early
             bar.close()
         finally:
             store.export_csv(out / EXPORT_NAME)
         return [row for row in store.rows(run) if EpisodeKey.of_row(row) in wanted]
 
 
-class _Progress:
-    """A one-line progress bar with ETA on stderr."""
+class GridProgress:
+    """The driver's progress lines on stderr (both backends): done / total, episodes per minute and
+    ETA, after each finished episode but at most every ``every`` seconds (and after the last one);
+    at the end, the workers' start-up costs.
 
-    def __init__(self, total: int, done: int, enabled: bool) -> None:
-        self.total, self.done, self.enabled = total, done, enabled
-        self.start, self.new, self.successes = time.perf_counter(), 0, 0
+    After a run: ``startup`` (worker -> seconds it spent building its robot model and controllers),
+    ``episodes`` (worker -> episodes it ran), ``new`` (episodes this run), ``elapsed`` [s],
+    ``notes`` (what the backend reported: a lost worker, the cluster joined).
+    """
 
-    def step(self, outcome: Outcome) -> None:
+    def __init__(self, enabled: bool = True, stream: TextIO | None = None, every: float = 5.0) -> None:
+        self.enabled, self.stream, self.every = enabled, stream, every
+        self.start(0, 0, "local")
+
+    def start(self, total: int, done: int, backend: str) -> None:
+        self.total, self.done, self.backend = total, done, backend
+        self.t0, self.new, self.successes, self.last = time.perf_counter(), 0, 0, -float("inf")
+        self.startup: dict[str, float] = {}
+        self.episodes: dict[str, int] = {}
+        self.notes: list[str] = []
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def _write(self, line: str) -> None:
+        if self.enabled:
+            stream = self.stream or sys.stderr
+            stream.write(line + "\n")
+            stream.flush()
+
+    def note(self, message: str) -> None:
+        self.notes.append(message)
+        self._write(f"[{self.backend}] {message}")
+
+    def step(self, result: EpisodeResult) -> None:
         self.done += 1
         self.new += 1
-        self.successes += int(outcome.success)
-        if not self.enabled:
+        self.successes += int(result.outcome.success)
+        self.startup[result.worker] = self.startup.get(result.worker, 0.0) + result.startup
+        self.episodes[result.worker] = self.episodes.get(result.worker, 0) + 1
+        now = time.perf_counter()
+        if now - self.last < self.every and self.done < self.total:
             return
-        elapsed = time.perf_counter() - self.start
-        remaining = (self.total - self.done) * elapsed / self.new
-        width = 30
-        filled = int(width * self.done / self.total)
-        sys.stderr.write(
-            f"\r[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} "
-            f"success {self.successes}/{self.new} elapsed {elapsed:5.0f}s ETA {remaining:5.0f}s"
+        self.last = now
+        elapsed = now - self.t0
+        rate = 60.0 * self.new / elapsed if elapsed > 0 else float("inf")
+        eta = (self.total - self.done) * elapsed / self.new
+        self._write(
+            f"[{self.backend}] {self.done}/{self.total} episodes ({self.new} this run, {self.successes} successes), "
+            f"{rate:.1f} episodes/min, elapsed {_duration(elapsed)}, ETA {_duration(eta)}"
         )
-        sys.stderr.flush()
 
     def close(self) -> None:
-        if self.enabled and self.new:
-            sys.stderr.write("\n")
+        if self.startup:
+            costs = sorted(self.startup.values())
+            self._write(
+                f"[{self.backend}] {len(costs)} worker(s), start-up (robot model, compiled functions, controllers) "
+                f"per worker: mean {np.mean(costs):.1f} s, max {costs[-1]:.1f} s"
+            )
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    hours, rest = divmod(seconds, 3600)
+    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
 
 
 CONTROLLERS = ("mpc", "hold")

@@ -1,0 +1,135 @@
+"""Grid backends (issue 21): the same records on the local pool and on Ray, a Ray worker killed
+mid-episode is rerun and its episode written once, Ray is an optional extra."""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import sys
+from pathlib import Path
+
+import pytest
+
+from wbc_avoid.backends import LocalBackend, RayBackend, make_backend
+from wbc_avoid.errors import InvalidInputError
+from wbc_avoid.evaluation import GridProgress, make_controller, run_grid
+from wbc_avoid.launcher import sample_trajectories
+from wbc_avoid.results import STORE_NAME, ResultsStore, TrajectorySet
+from wbc_avoid.sim import EpisodeConfig, HoldHome
+
+HOLD = EpisodeConfig(duration=0.6)
+MPC = EpisodeConfig(duration=0.05)
+CHEAP_MPC = {"n_knots": 8, "horizon": 0.3, "max_iter": 2}  # a few replans in seconds
+WALL = {"wall_time", "real_time_factor", "recorded_at"}
+STATS_WALL = {"solve_time", "max_solve_time", "prepare_time", "replan_ms"}  # controller_stats' timings
+
+
+def _comparable(rows: list[dict[str, str]]) -> list[dict]:
+    """Rows without their wall times (nor the solver's, inside controller_stats)."""
+    import json
+
+    out = []
+    for row in rows:
+        row = {k: v for k, v in row.items() if k not in WALL}
+        row["controller_stats"] = {k: v for k, v in json.loads(row["controller_stats"]).items() if k not in STATS_WALL}
+        out.append(row)
+    return out
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    """A local Ray with 2 CPUs for this module's tests, shut down after them."""
+    ray = pytest.importorskip("ray", reason='the Ray backend needs the ray extra: pip install "wbc_avoid[ray]"')
+    import ray.cloudpickle  # noqa: F811 (the submodule, not a new name)
+
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def _grid(out: Path, backend, controller, trajectories, episode, options=None, workers=None, progress=False, factory=make_controller):
+    return run_grid(
+        out, factory, controller, ["cps"], [0.25], trajectories, workers=workers, episode=episode, progress=progress, options=options,
+        backend=backend,
+    )  # fmt: skip
+
+
+def test_both_backends_give_the_same_records(h12, ray_local, tmp_path):
+    """The hold controller and two short AvoidMPC episodes: the same rows (but wall times) from
+    the local backend (in this process) and from Ray (two actors)."""
+    hold = TrajectorySet.of(sample_trajectories(h12, 3, seed=2))
+    mpc = TrajectorySet.of(sample_trajectories(h12, 2, seed=3))
+    local = _grid(tmp_path / "local", LocalBackend(), "hold", hold, HOLD, workers=1)
+    local += _grid(tmp_path / "local", LocalBackend(), "mpc", mpc, MPC, dict(CHEAP_MPC), workers=1)
+    progress = GridProgress(stream=io.StringIO(), every=0.0)
+    on_ray = _grid(tmp_path / "ray", RayBackend(), "hold", hold, HOLD, workers=2, progress=progress)
+    assert len(progress.startup) == 2 and sum(progress.episodes.values()) == 3  # two actors, each built once
+    assert all(t > 0 for t in progress.startup.values())
+    lines = progress.stream.getvalue().splitlines()
+    assert "3/3 episodes (3 this run" in lines[-2] and "episodes/min" in lines[-2] and "ETA 0m00s" in lines[-2]
+    assert "2 worker(s), start-up" in lines[-1]
+    on_ray += _grid(tmp_path / "ray", RayBackend(), "mpc", mpc, MPC, dict(CHEAP_MPC), workers=2)
+    assert len(local) == len(on_ray) == 5
+    assert _comparable(local) == _comparable(on_ray)
+    assert _grid(tmp_path / "ray", RayBackend(), "hold", hold, HOLD, workers=2) == on_ray[:3]  # resumed: nothing rerun
+    with ResultsStore(tmp_path / "ray" / STORE_NAME) as store:
+        assert len(store.rows()) == 5
+
+
+class _KillOnce:
+    """HoldHome that SIGKILLs its own process in the middle of the first episode any worker runs
+    (``marker``: a file made first, so that exactly one worker dies in the whole run)."""
+
+    def __init__(self, robot, marker: str) -> None:
+        self.inner, self.marker, self.steps = HoldHome(robot), marker, 0
+
+    def reset(self, observation) -> None:
+        self.steps = 0
+        self.inner.reset(observation)
+
+    def act(self, observation):
+        self.steps += 1
+        if self.steps == 20:
+            try:
+                fd = os.open(self.marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                pass
+            else:
+                os.close(fd)
+                os.kill(os.getpid(), signal.SIGKILL)
+        return self.inner.act(observation)
+
+
+def _killing_factory(robot, controller, config, sensing_range, options):
+    return _KillOnce(robot, options["marker"])
+
+
+def test_a_killed_ray_worker_is_rerun_and_its_episode_written_once(h12, ray_local, tmp_path):
+    trajectories = TrajectorySet.of(sample_trajectories(h12, 4, seed=4))
+    marker = tmp_path / "killed"
+    progress = GridProgress(stream=io.StringIO())
+    options = {"marker": str(marker)}
+    rows = _grid(tmp_path / "o", RayBackend(), "hold", trajectories, HOLD, options, workers=2, progress=progress, factory=_killing_factory)
+    assert marker.is_file()  # a worker process was killed mid-episode
+    assert [n for n in progress.notes if "worker was lost" in n and "try 1/3" in n]
+    assert sorted(int(r["trajectory"]) for r in rows) == [0, 1, 2, 3]
+    with ResultsStore(tmp_path / "o" / STORE_NAME) as store:
+        assert sorted(int(r["trajectory"]) for r in store.rows()) == [0, 1, 2, 3]  # exactly one record per episode
+    plain = _grid(tmp_path / "plain", LocalBackend(), "hold", trajectories, HOLD, workers=1)
+    assert [r["hit_time"] for r in rows] == [r["hit_time"] for r in plain]  # and the rerun episode is the same episode
+
+
+def test_backend_choice_and_the_missing_extra(monkeypatch, tmp_path, h12):
+    assert isinstance(make_backend("local"), LocalBackend)
+    assert make_backend("ray", "auto") == RayBackend("auto")
+    with pytest.raises(InvalidInputError, match="needs --backend ray"):
+        make_backend("local", "auto")
+    with pytest.raises(InvalidInputError, match="unknown backend"):
+        make_backend("dask")
+    with pytest.raises(InvalidInputError, match="must be a wbc_avoid.backends.Backend"):
+        _grid(tmp_path / "o", "ray", "hold", sample_trajectories(h12, 1, seed=0), HOLD)
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    with pytest.raises(ImportError, match=r'pip install "wbc_avoid\[ray\]"'):
+        _grid(tmp_path / "o", RayBackend(), "hold", sample_trajectories(h12, 1, seed=0), HOLD)

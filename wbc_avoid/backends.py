@@ -1,0 +1,285 @@
+"""Where the episodes of an evaluation grid run (:func:`wbc_avoid.evaluation.run_grid`'s ``backend``).
+
+A backend only simulates: it takes the episodes still to run and yields one
+:class:`EpisodeResult` per episode as each finishes; the driver (``run_grid``) writes every
+result into the results store itself. Resume, no-duplicate and no-loss therefore hold alike on
+every backend (and the store's UNIQUE key would refuse a second write of an episode anyway).
+
+- :class:`LocalBackend` (the default): in this process for one worker, else a pool of spawned
+  processes on this machine. Needs nothing beyond the package.
+- :class:`RayBackend`: one Ray actor per worker, on a local Ray instance or on a cluster
+  (``address="auto"``: the one ``ray start`` made). Needs the ``ray`` extra
+  (``pip install "wbc_avoid[ray]"``); Ray is imported only when such a backend runs.
+
+Every worker (a pool process, an actor) is an :class:`EpisodeWorker`: it loads the robot model
+once and builds each grid cell's controller (an AvoidMPC compiles its functions) the first time
+it meets the cell, then reuses both for all its episodes. What getting ready cost is reported
+with the episode it preceded (:attr:`EpisodeResult.startup`), so the driver can tell the
+start-up cost of each worker apart from the episodes' own wall time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, replace
+from typing import ClassVar, Protocol, runtime_checkable
+
+from .errors import InvalidInputError
+from .launcher import Trajectory
+from .results import EpisodeKey, Outcome
+from .robot import Robot, load_h12
+from .sim import Controller, EpisodeConfig, run_episode
+
+__all__ = [
+    "BACKENDS",
+    "Backend",
+    "EpisodeResult",
+    "EpisodeWorker",
+    "GridTask",
+    "LocalBackend",
+    "RayBackend",
+    "WorkerLostError",
+    "make_backend",
+]
+
+ControllerFactory = Callable[[Robot, str, str, float, dict], Controller]
+"""(robot, controller, sensor set, range [m], options) -> controller (:func:`~wbc_avoid.evaluation.make_controller`)."""
+Job = tuple[EpisodeKey, Trajectory]
+"""One episode to run: its key and its launch."""
+Note = Callable[[str], None]
+"""Where a backend tells the driver what happened beside the episodes (a lost worker, a cluster joined)."""
+
+RAY_EXTRA = 'pip install "wbc_avoid[ray]"'
+
+
+@dataclass(frozen=True)
+class GridTask:
+    """What every worker of a grid shares: the controller factory and the episode settings."""
+
+    factory: ControllerFactory
+    episode: EpisodeConfig
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One finished episode, as a worker returns it to the driver.
+
+    ``worker`` names the process (``host:pid``); ``startup`` [s] is what that worker spent
+    getting ready for this episode: before its first, its whole start-up as the driver saw it
+    (process, imports, robot model, controller); before a cell's first episode there, building
+    the cell's controller; 0 when everything was built already."""
+
+    key: EpisodeKey
+    outcome: Outcome
+    worker: str
+    startup: float
+
+
+class EpisodeWorker:
+    """Runs episodes, building the robot once and each cell's controller once (module docstring)."""
+
+    def __init__(self, task: GridTask) -> None:
+        start = time.perf_counter()
+        self.task = task
+        self.robot = load_h12()
+        self.controllers: dict[tuple, Controller] = {}
+        self.name = f"{socket.gethostname()}:{os.getpid()}"
+        self._startup = time.perf_counter() - start
+
+    def run(self, job: Job) -> EpisodeResult:
+        key, trajectory = job
+        start = time.perf_counter()
+        cell = (key.run.controller, key.run.options, key.config, key.sensing_range)
+        if cell not in self.controllers:
+            options = json.loads(key.run.options)
+            self.controllers[cell] = self.task.factory(self.robot, key.run.controller, key.config, key.sensing_range, options)
+        startup, self._startup = self._startup + time.perf_counter() - start, 0.0
+        record = run_episode(self.robot, self.controllers[cell], trajectory, self.task.episode)
+        return EpisodeResult(key, Outcome.of(record, self.robot.u_home), self.name, startup)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+class _FirstResults:
+    """Charges each worker's first episode with its whole start-up as the driver waited for it: the
+    time from asking for the worker to that episode's result, less the episode's own wall time
+    (the process, its imports, the robot model, the first controller), not only what the worker
+    measured of its building (it cannot time the imports that unpickling its task made)."""
+
+    def __init__(self) -> None:
+        self.seen: set[str] = set()
+
+    def __call__(self, result: EpisodeResult, asked: float) -> EpisodeResult:
+        if result.worker in self.seen:
+            return result
+        self.seen.add(result.worker)
+        waited = time.perf_counter() - asked - result.outcome.wall_time
+        return replace(result, startup=max(result.startup, waited))
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """Runs episodes somewhere and yields their results as they finish (in any order), each once.
+
+    ``workers``: how many workers (None: one per CPU the backend has). ``note``: messages for the
+    driver's log. A backend writes nothing: the driver stores what it yields. Closing the iterator
+    early (an error in the driver, Ctrl-C) stops the workers."""
+
+    name: ClassVar[str]
+
+    def run(self, task: GridTask, jobs: Sequence[Job], workers: int | None, note: Note) -> Iterator[EpisodeResult]: ...
+
+
+_WORKER: list[EpisodeWorker] = []  # the pool process's worker
+
+
+def _init_pool_worker(task: GridTask) -> None:
+    _WORKER[:] = [EpisodeWorker(task)]
+
+
+def _run_pool_job(job: Job) -> EpisodeResult:
+    return _WORKER[0].run(job)
+
+
+@dataclass(frozen=True)
+class LocalBackend:
+    """This machine: one worker runs in this process, more in a pool of spawned processes.
+
+    A pool worker killed mid-episode is not retried (the pool waits for it): interrupt the run and
+    start it again, it resumes from the store."""
+
+    name: ClassVar[str] = "local"
+
+    def run(self, task: GridTask, jobs: Sequence[Job], workers: int | None, note: Note) -> Iterator[EpisodeResult]:
+        import multiprocessing as mp
+
+        workers = min(workers or os.cpu_count() or 1, len(jobs))
+        if workers <= 1:
+            if jobs:
+                worker = EpisodeWorker(task)
+                yield from map(worker.run, jobs)
+            return
+        first, start = _FirstResults(), time.perf_counter()
+        with mp.get_context("spawn").Pool(workers, initializer=_init_pool_worker, initargs=(task,)) as pool:
+            for result in pool.imap_unordered(_run_pool_job, jobs):
+                yield first(result, start)
+
+
+class WorkerLostError(RuntimeError):
+    """An episode's worker was lost on every one of its tries (e.g. the episode crashes its process)."""
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError as exc:
+        raise ImportError(f"the Ray backend needs Ray, an optional extra: {RAY_EXTRA}") from exc
+    return ray
+
+
+@dataclass(frozen=True)
+class RayBackend:
+    """Ray: one actor per worker (each one CPU), an episode at a time each, results to the driver.
+
+    Args:
+        address: the cluster to join (``auto``: the one ``ray start`` made on this machine,
+            ``HOST:PORT``, ``ray://HOST:10001``); None: a local Ray instance started for the run
+            (and stopped after it). A Ray already initialized in this process is used as it is.
+        tries: runs of one episode before :class:`WorkerLostError`: when an actor dies (its process
+            killed, its node gone), its episode goes back to the queue and a new actor takes its place.
+
+    Actors rather than tasks: an actor is a process that keeps its :class:`EpisodeWorker` (robot
+    model, compiled functions, controllers) across its episodes, and the driver knows which
+    episode each runs, so a lost one is rerun (its result is yielded once: a late duplicate of a
+    rerun episode is never fetched, and the store would refuse it).
+    """
+
+    address: str | None = None
+    tries: int = 3
+    name: ClassVar[str] = "ray"
+
+    def __post_init__(self) -> None:
+        if self.tries < 1:
+            raise InvalidInputError(f"RayBackend.tries must be >= 1, got {self.tries}")
+
+    def run(self, task: GridTask, jobs: Sequence[Job], workers: int | None, note: Note) -> Iterator[EpisodeResult]:
+        if not jobs:
+            return
+        ray = _import_ray()
+        lost_errors = (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError)
+        started = not ray.is_initialized()
+        if started:
+            start = time.perf_counter()
+            if self.address is None:
+                ray.init(include_dashboard=False)
+            else:
+                ray.init(address=self.address)
+            cpus = ray.cluster_resources().get("CPU", 1)
+            where = "a local Ray instance" if self.address is None else f"the Ray cluster at {self.address}"
+            note(f"ray: {where}, {cpus:g} CPUs, {len(ray.nodes())} node(s), joined in {time.perf_counter() - start:.1f} s")
+        # One CPU per actor (Ray sets OMP_NUM_THREADS to it; the actors inherit the rest of the
+        # environment from ray start's, or from this process for a local instance).
+        actor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(EpisodeWorker)
+        workers = min(workers or int(ray.cluster_resources().get("CPU", 1)) or 1, len(jobs))
+        created: dict = {}  # actor -> when it was asked for
+        first = _FirstResults()
+
+        def new_actor():
+            worker = actor.remote(task)
+            created[worker] = time.perf_counter()
+            return worker
+
+        actors = [new_actor() for _ in range(workers)]
+        idle = list(actors)
+        queue = deque((job, 1) for job in jobs)  # (job, its try)
+        running: dict = {}  # object ref -> (actor, job, try)
+        try:
+            while queue or running:
+                while idle and queue:
+                    worker = idle.pop()
+                    job, attempt = queue.popleft()
+                    running[worker.run.remote(job)] = (worker, job, attempt)
+                (ref,), _ = ray.wait(list(running), num_returns=1)
+                worker, job, attempt = running.pop(ref)
+                try:
+                    result = first(ray.get(ref), created[worker])
+                except lost_errors as exc:
+                    key = job[0]
+                    where = f"{key.run.controller} {key.config} {key.sensing_range:g} m trajectory {key.trajectory}"
+                    if attempt >= self.tries:
+                        raise WorkerLostError(f"episode {where}: its worker was lost on all {self.tries} tries ({exc})") from exc
+                    note(f"ray: a worker was lost running episode {where} (try {attempt}/{self.tries}); rerunning it on a new worker")
+                    ray.kill(worker, no_restart=True)
+                    actors.remove(worker)
+                    worker = new_actor()
+                    actors.append(worker)
+                    queue.appendleft((job, attempt + 1))
+                    idle.append(worker)
+                    continue
+                idle.append(worker)
+                yield result
+        finally:
+            for worker in actors:
+                ray.kill(worker, no_restart=True)
+            if started:
+                ray.shutdown()
+
+
+BACKENDS = ("local", "ray")
+
+
+def make_backend(name: str, address: str | None = None) -> Backend:
+    """The backend of a command line's ``--backend NAME [--address ADDRESS]`` (address: Ray only)."""
+    if name == "local":
+        if address is not None:
+            raise InvalidInputError("--address is the Ray cluster's: it needs --backend ray")
+        return LocalBackend()
+    if name == "ray":
+        return RayBackend(address)
+    raise InvalidInputError(f"unknown backend {name!r}; choose from {BACKENDS}")

@@ -390,3 +390,51 @@ def test_robustness_script(tmp_path, capsys):
         ("dead_sites=0.1", ("cps", 0.25), True),
     ]
     assert len(robustness.rows_of(robustness.parse_args([]))) == 21
+
+
+def test_faulty_sites_read_from_beyond_the_range(h12):
+    """A CPS site beyond r whose offset brings its reading in range, and a ToF sensor beyond r whose
+    negative error does, are read, with the Jacobian of the faulty reading (the features are
+    evaluated out to fault_model_range(r), not r)."""
+    from wbc_avoid.costs.avoidance import fault_model_range
+
+    x, pd, _, _ = _cps_case(h12)
+    n_cps, n_tof = len(h12.cps_sites), len(h12.tof_sites)
+    pos = np.array([pd.oMf[int(f)].translation for f in h12.cps_frame_ids])
+    site = int(np.argmax(pos[:, 0]))
+    p_obs = pos[site] + np.array([0.15 + 1.2 * R, 0.0, 0.0])  # the site 1.2 r from the surface
+    d = np.linalg.norm(pos - p_obs, axis=1) - 0.15
+    assert d.min() == pytest.approx(1.2 * R) and fault_model_range(R) > 1.2 * R
+    far = 1.5 * R  # a nominal model that reads the site: its entry's Jacobian is -(1/far) dd/dx
+    wide = avoidance_terms(h12, AvoidanceConfig(sensing_range=far))
+    faulty = avoidance_terms(h12, AvoidanceConfig(sensing_range=R, faults=True))
+    set_obstacle(wide, p_obs)
+    set_obstacle(faulty, p_obs)
+    offset = np.zeros(n_cps)
+    offset[site] = 0.3  # reads d / (1 + 0.3 d / r) = 0.923 r
+    set_skin_faults(faulty, replace(SkinFaults.identity(n_cps, n_tof), cps_offset=offset))
+    r_wide, j_wide = _eval(wide, x, pd)["cps_proximity"]
+    r_f, j_f = _eval(faulty, x, pd)["cps_proximity"]
+    den = 1.0 + 0.3 * d[site] / R
+    assert r_f[site] == pytest.approx(1.0 - d[site] / den / R, abs=1e-12) and r_f[site] > 0
+    assert np.abs(j_wide[site]).max() > 0
+    np.testing.assert_allclose(j_f[site], j_wide[site] * far / R / den**2, rtol=1e-9, atol=1e-12)
+    assert np.all(np.delete(r_f, site) == 0.0)
+
+    true_range = 1.08 * R
+    tof = avoidance_terms(h12, AvoidanceConfig(sensors="tof", sensing_range=R, faults=True))
+    for f in h12.tof_frame_ids:  # the obstacle 1.08 r along a sensor's axis, no sensor in range
+        M = pd.oMf[int(f)]
+        p_obs = M.translation + (0.15 + true_range) * M.rotation[:, 2]
+        set_obstacle(tof, p_obs)
+        if np.all(_eval(tof, x, pd)["tof_proximity"][0] == 0.0):
+            break
+    else:
+        pytest.fail("no ToF sensor without another in range")
+    error = np.full(n_tof, -2.0)  # reads 0.9 of its range
+    set_skin_faults(tof, replace(SkinFaults.identity(n_cps, n_tof), tof_error=error))
+    entries, jac = _eval(tof, x, pd)["tof_proximity"]
+    hit = np.flatnonzero(entries > 0)
+    assert hit.size >= 1 and np.abs(jac[hit]).max() > 0
+    seen = R * (1.0 - entries[hit]) / 0.9  # the true ranges (zone depths, off-axis rays: a little longer)
+    assert np.all((seen > R) & (seen <= 1.02 * true_range))

@@ -82,7 +82,9 @@ reading, ``d_i / (1 + o_i d_i / r)`` (no reading where it is <= 0); ``tof_error`
 ToF range (or, smooth, its surface distance) by e_i times the VL53L5CX accuracy at that range
 (:func:`~wbc_avoid.perturbation.tof_sigma`; a ToF without a hit keeps none); ``cps_alive`` and
 ``tof_alive`` (0 or 1) multiply every entry and centroid weight of their sites, so a dead site
-reads zero. ``faults=False`` (default) builds the expressions without them.
+reads zero. The features are then evaluated out to :func:`fault_model_range` (1.5 r + 0.05 m),
+not r, so that a site whose faulty reading falls in range from beyond r is read, with its
+Jacobian. ``faults=False`` (default) builds the expressions without them.
 """
 
 from __future__ import annotations
@@ -120,6 +122,7 @@ __all__ = [
     "ObstacleResidual",
     "avoidance_terms",
     "set_obstacle",
+    "fault_model_range",
     "set_skin_faults",
 ]
 
@@ -132,6 +135,22 @@ _WEIGHTS = {
 }
 
 FAR_AWAY_DISTANCE = 1e3  # [m] the distance a CPS site without a reading reads (skin faults)
+FAULT_RANGE_FACTOR, FAULT_RANGE_EXTRA = 1.5, 0.05
+"""With skin faults the skin features are evaluated out to ``1.5 r + 0.05 m`` (:func:`fault_model_range`)."""
+
+
+def fault_model_range(sensing_range: float) -> float:
+    """Distance [m] out to which the skin features are evaluated when the terms take skin faults.
+
+    A faulty site can read in range from beyond the sensing range r: a CPS offset o > 0 from
+    d <= r / (1 - o), a ToF error e < 0 (in datasheet accuracies) from d (1 + 0.05 e) < r. The
+    features (distances, ToF ranges and their Jacobian rows) are therefore computed out to
+    ``1.5 r + 0.05`` m instead of r: at r = 0.25 m that covers CPS offsets up to 0.41 (the
+    coupling rows' largest are about 0.24) and ToF errors down to -8 accuracies. What reads in
+    range is still decided on the faulty reading against r; with no fault the values and
+    Jacobians of the terms are those of the nominal ones, bit for bit (tested).
+    """
+    return FAULT_RANGE_FACTOR * float(sensing_range) + FAULT_RANGE_EXTRA
 _W_FLOOR = 1e-12  # floor of the sum of centroid weights before dividing
 _D_EPS2 = 1e-18  # inside the sqrt of the CoM distance (finite gradient at 0)
 _D_MIN = 1e-6  # floor of the CoM distance in the direction's denominator [m]
@@ -395,12 +414,15 @@ def _tof_faulted(rng, p, cfg: AvoidanceConfig, hit=None):
     return moved if hit is None else ca.if_else(hit, moved, rng)
 
 
-def _tof_cone(pos, axes, p_obs, cfg: AvoidanceConfig, radius: float):
-    """Smooth ToF: (surface distance s, gate) per sensor, from positions and axes (n x 3)."""
+def _tof_cone(pos, axes, p_obs, cfg: AvoidanceConfig, radius: float, fault=None):
+    """Smooth ToF: (surface distance s, gate) per sensor, from positions and axes (n x 3);
+    ``fault(s)``: the surface distance the faulty sensor reads, which the range gate then sees."""
     n = pos.shape[0]
     rel = ca.repmat(p_obs.T, n, 1) - pos  # n x 3
     dist = ca.sqrt(ca.sum2(rel * rel) + _D_EPS2)
     s = dist - radius
+    if fault is not None:
+        s = fault(s)
     cos_theta = ca.sum2(axes * rel) / ca.fmax(dist, _D_MIN)
     sin_beta = ca.fmin(radius / ca.fmax(dist, _D_MIN), 1.0)
     cos_beta = ca.sqrt(ca.fmax(1.0 - sin_beta * sin_beta, 1e-12))
@@ -439,6 +461,7 @@ def avoidance_terms(
     nu = robot.nu if nu is None else int(nu)
     radius = float(obstacle_radius)
     r = cfg.sensing_range
+    rm = fault_model_range(r) if cfg.faults else r  # how far the features are evaluated
     weights = cfg.term_weights()
     com_norm = Norm(NormKind.SMOOTH_ABS, p=cfg.com_norm_p)
     model = robot.model
@@ -465,7 +488,7 @@ def avoidance_terms(
 
         cps_params = {"cps_offset": np.zeros(n_cps), "cps_alive": np.ones(n_cps)} if cfg.faults else None
 
-        cps_d = CPSDistances("d", robot, radius, active_range=r, kinematics=kin)  # shared by both CPS terms
+        cps_d = CPSDistances("d", robot, radius, active_range=rm, kinematics=kin)  # shared by both CPS terms
         make("cps_proximity", [cps_d], cps_prox, cps_params, Norm(NormKind.QUADRATIC))
 
         def cps_com(phi, p, u):
@@ -474,7 +497,7 @@ def avoidance_terms(
             return _com_offset(weight, points, phi["com"], cfg.d_des, ref)
 
         com = CenterOfMass("com", model)
-        feats = [cps_d, SitePositions("p", model, robot.cps_frame_ids, radius, active_range=r, kinematics=kin), com]
+        feats = [cps_d, SitePositions("p", model, robot.cps_frame_ids, radius, active_range=rm, kinematics=kin), com]
         make("cps_com_offset", feats, cps_com, cps_params, com_norm)
 
     if cfg.uses_tof:
@@ -486,8 +509,7 @@ def avoidance_terms(
             # cone model: positions, axes and the obstacle parameter
             def tof_read(phi, p):
                 pos, axes = _rows(phi["p"], n_tof), _rows(phi["a"], n_tof)
-                s, gate = _tof_cone(pos, axes, p["p_obs"], cfg, radius)
-                s = _tof_faulted(s, p, cfg)
+                s, gate = _tof_cone(pos, axes, p["p_obs"], cfg, radius, fault=lambda s: _tof_faulted(s, p, cfg))
                 if cfg.faults:
                     gate = gate * p["tof_alive"]
                 entry = (1.0 - s / r) * gate
@@ -497,19 +519,19 @@ def avoidance_terms(
 
             def prox_feats():
                 return [
-                    SitePositions("p", model, fid, radius, active_range=r, kinematics=kin),
-                    SiteAxes("a", model, fid, 2, radius, active_range=r, kinematics=kin),
+                    SitePositions("p", model, fid, radius, active_range=rm, kinematics=kin),
+                    SiteAxes("a", model, fid, 2, radius, active_range=rm, kinematics=kin),
                 ]
 
             params = {"p_obs": FAR_AWAY}
         else:
-            tof_range = min(r, MAX_RANGE)
+            tof_range = min(rm, MAX_RANGE)
 
             signed = cfg.tof_inside == "signed"
 
             def tof_read(phi, p):
                 rng = phi["range"]
-                rng = _tof_faulted(rng, p, cfg, hit=rng < r)  # no hit (range r) stays none
+                rng = _tof_faulted(rng, p, cfg, hit=rng < rm)  # no hit (range rm) stays none
                 # a sensor inside the sphere reads its signed distance (<= 0) with tof_inside="signed"
                 active = (rng < r) if signed else (rng > 0.0) * (rng < r)
                 zero = ca.SX.zeros(n_tof)
@@ -525,7 +547,7 @@ def avoidance_terms(
             def prox_feats():
                 return [
                     ToFRanges(
-                        "range", robot, radius, tof_range, cfg.tof_resolution, cfg.tof_fov, no_hit=r, kinematics=kin, inside=cfg.tof_inside
+                        "range", robot, radius, tof_range, cfg.tof_resolution, cfg.tof_fov, no_hit=rm, kinematics=kin, inside=cfg.tof_inside
                     )
                 ]
 
@@ -546,8 +568,8 @@ def avoidance_terms(
         feats = list(tof_feats)
         if not cfg.smooth:
             feats += [
-                SitePositions("p", model, fid, radius, active_range=r, kinematics=kin),
-                SiteAxes("a", model, fid, 2, radius, active_range=r, kinematics=kin),
+                SitePositions("p", model, fid, radius, active_range=rm, kinematics=kin),
+                SiteAxes("a", model, fid, 2, radius, active_range=rm, kinematics=kin),
             ]
         feats.append(com)
         make("tof_com_offset", feats, tof_com, params, com_norm)

@@ -438,3 +438,50 @@ def test_faulty_sites_read_from_beyond_the_range(h12):
     assert hit.size >= 1 and np.abs(jac[hit]).max() > 0
     seen = R * (1.0 - entries[hit]) / 0.9  # the true ranges (zone depths, off-axis rays: a little longer)
     assert np.all((seen > R) & (seen <= 1.02 * true_range))
+
+
+class FaultLog(Recorder):
+    """A Recorder that keeps the skin faults it acts under, tick by tick; with ``every`` it has a
+    replan schedule (a plan every ``every`` ticks of 0.002 s)."""
+
+    def __init__(self, robot, every: int | None = None) -> None:
+        super().__init__(robot)
+        self.log = []
+        if every is not None:
+            self.replan_due = lambda time: round(time / 0.002) % every == 0
+
+    def reset(self, observation) -> None:
+        super().reset(observation)
+        self.at_reset = self.faults
+
+    def act(self, observation):
+        self.log.append(self.faults)
+        return super().act(observation)
+
+
+def _fault_log(h12, throw, p, every=None, duration=0.1):
+    rec = FaultLog(h12, every)
+    run_episode(h12, rec, throw, EpisodeConfig(duration=duration, stop_on_failure=False, perturbation=p))
+    return rec
+
+
+@pytest.mark.parametrize("kind, amount, name", [("cps_noise", 0.05, "cps_offset"), ("tof_noise", 1.0, "tof_error")])
+def test_skin_noise_is_redrawn_for_every_plan(h12, throw, kind, amount, name):
+    p = Perturbation(kind, amount, 4)
+    rec = _fault_log(h12, throw, p)  # no schedule: a new draw at every tick
+    first = draw_skin_faults(p, h12, throw.index)
+    assert np.array_equal(getattr(rec.at_reset, name), getattr(first, name))
+    draws = np.array([getattr(f, name) for f in [rec.at_reset, *rec.log]])
+    assert len({d.tobytes() for d in draws}) == len(draws) == 51
+    assert abs(draws.std() - amount) < 0.05 * amount and abs(draws.mean()) < 0.05 * amount
+    again = _fault_log(h12, throw, p)
+    assert all(np.array_equal(getattr(a, name), getattr(b, name)) for a, b in zip(again.log, rec.log, strict=True))
+    planned = _fault_log(h12, throw, p, every=10)  # a plan every 10 ticks: a draw for each
+    changed = [n for n in range(1, 50) if planned.log[n] is not planned.log[n - 1]]
+    assert changed == [10, 20, 30, 40] and planned.log[0] is not planned.at_reset
+
+
+def test_fixed_skin_faults_are_not_redrawn(h12, throw):
+    for p in (Perturbation("dead_sites", 0.3, 2), Perturbation("cps_coupling", 0.1, 2)):
+        rec = _fault_log(h12, throw, p, duration=0.02)
+        assert all(f is rec.at_reset for f in rec.log) and not rec.at_reset.is_identity()

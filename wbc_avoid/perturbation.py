@@ -15,17 +15,21 @@ readings of its CPS and ToF sites from the observed obstacle state inside its av
 per-site errors (:class:`SkinFaults`) drawn once per episode and handed to the controller
 before :meth:`reset` through ``controller.set_skin_faults(faults)`` (a controller without that
 method cannot take a skin perturbation; AvoidMPC needs ``skin_faults=True``, which builds the
-fault parameters into its costs). The errors are static over the episode (calibration-like),
-not redrawn per reading.
+fault parameters into its costs). The two noise kinds are redrawn for every plan: each replan
+(the ticks where ``controller.replan_due(time)`` is True; every tick for a controller without
+``replan_due``) gets a new draw, as if each plan were made from a new reading, and the plan
+holds it over its horizon. The coupling and the dead sites are fixed for the episode.
 
 ``tof_noise``
     Scale of the VL53L5CX datasheet accuracy that the paper quotes (1: the datasheet): each ToF
     sensor i reads ``range_i + e_i sigma(range_i)``, ``sigma = 15 mm`` below 0.2 m and ``5 % of
-    range`` from 0.2 m (to 4 m), e_i ~ N(0, amount^2) (the accuracy taken as one standard deviation).
+    range`` from 0.2 m (to 4 m), e_i ~ N(0, amount^2) (the accuracy taken as one standard deviation),
+    redrawn per plan.
 ``cps_noise``
     Std of a per-site offset of the CPS reading z_i = 1 / d_i, as a fraction of the reading's
     scale, taken as the reading at the sensing range's edge, z_r = 1 / r (the smallest reading
-    the cost counts; 1 % of it moves the distance read at the edge by 1 % of r).
+    the cost counts; 1 % of it moves the distance read at the edge by 1 % of r, and a distance
+    d < r by about 1 % of d^2 / r), independent per site, redrawn per plan.
 ``cps_coupling``
     Strength kappa of the paper's mutual-coupling term: z_i = alpha_i / d_i + sum_{j != i} C_ij
     (alpha_i = 1), with the coupling matrix ``C_ij = kappa u_ij exp(-s_ij / 5 cm) z_r``, s_ij the
@@ -34,6 +38,10 @@ not redrawn per reading.
 ``dead_sites``
     Fraction of the CPS sites and of the ToF sensors (each rounded to the nearest count) dead for
     the episode, chosen at random: their readings are zero (no entry, no centroid weight).
+
+The skin features are evaluated out to 1.5 r + 0.05 m under faults
+(:func:`wbc_avoid.costs.avoidance.fault_model_range`), so a site whose faulty reading is in range
+from beyond r is read.
 
 With an offset o_i (in units of z_r), the site's reading is z'_i = 1 / d_i + o_i / r, and the cost
 reads the distance the nominal model gives for it, ``d'_i = d_i / (1 + o_i d_i / r)`` (no reading,
@@ -85,7 +93,9 @@ __all__ = [
     "EpisodeEffects",
     "Perturbation",
     "Push",
+    "SKIN_NOISE",
     "SkinFaults",
+    "SkinNoise",
     "draw_skin_faults",
     "episode_effects",
     "episode_rng",
@@ -245,11 +255,35 @@ def coupling_matrix(robot, kappa: float, rng: np.random.Generator) -> np.ndarray
     return kappa * u * np.exp(-s / COUPLING_LENGTH)
 
 
+SKIN_NOISE = ("tof_noise", "cps_noise")
+"""The skin kinds redrawn for every plan (:class:`SkinNoise`)."""
+
+
 def draw_skin_faults(perturbation: Perturbation, robot, index: int) -> SkinFaults:
-    """The skin faults of one episode (trajectory ``index``) under a skin perturbation."""
+    """The skin faults of one episode (trajectory ``index``) under a skin perturbation: for the
+    noise kinds the first draw (the one :meth:`reset` plans with; :class:`SkinNoise` continues)."""
     if not perturbation.acts_on_skin:
         raise InvalidInputError(f"{perturbation.kind!r} is not a skin perturbation (those are {SKIN})")
-    rng = episode_rng(perturbation, index)
+    return _draw_skin(perturbation, robot, episode_rng(perturbation, index))
+
+
+class SkinNoise:
+    """The successive draws of a skin-noise perturbation in one episode: the first is
+    :func:`draw_skin_faults`'s, each call gives the next from the same stream."""
+
+    def __init__(self, perturbation: Perturbation, robot, index: int) -> None:
+        if perturbation.kind not in SKIN_NOISE:
+            raise InvalidInputError(f"SkinNoise: {perturbation.kind!r} is not redrawn (those are {SKIN_NOISE})")
+        self.perturbation, self.robot = perturbation, robot
+        self.rng = episode_rng(perturbation, index)
+        self.draws = 0
+
+    def __call__(self) -> SkinFaults:
+        self.draws += 1
+        return _draw_skin(self.perturbation, self.robot, self.rng)
+
+
+def _draw_skin(perturbation: Perturbation, robot, rng: np.random.Generator) -> SkinFaults:
     n_cps, n_tof = len(robot.cps_sites), len(robot.tof_sites)
     faults = SkinFaults.identity(n_cps, n_tof)
     kind, amount = perturbation.kind, perturbation.amount
@@ -349,12 +383,14 @@ class ObstacleChannel:
 class EpisodeEffects:
     """What one episode's perturbation does, drawn for that episode (:func:`episode_effects`):
     the MuJoCo model to simulate, the skin faults for the controller (None: none), the obstacle
-    channel (None: the truth) and the push (None: none)."""
+    the channel (None: the truth), the push (None: none) and, for skin noise, the
+    draws after the first (``skin_noise()``: the next; None: the faults are fixed)."""
 
     model: mujoco.MjModel
     skin_faults: SkinFaults | None = None
     channel: ObstacleChannel | None = None
     push: Push | None = None
+    skin_noise: SkinNoise | None = None
 
 
 def episode_effects(perturbation: Perturbation | None, robot, index: int) -> EpisodeEffects:
@@ -362,6 +398,9 @@ def episode_effects(perturbation: Perturbation | None, robot, index: int) -> Epi
     model = perturbed_model(robot, perturbation)
     if perturbation is None or perturbation.kind in MODEL:
         return EpisodeEffects(model)
+    if perturbation.kind in SKIN_NOISE:
+        noise = SkinNoise(perturbation, robot, index)
+        return EpisodeEffects(model, skin_faults=noise(), skin_noise=noise)
     if perturbation.acts_on_skin:
         return EpisodeEffects(model, skin_faults=draw_skin_faults(perturbation, robot, index))
     rng = episode_rng(perturbation, index)

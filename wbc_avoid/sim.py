@@ -247,7 +247,9 @@ def run_episode(
     come from its seed and the trajectory's index: the simulator runs a perturbed copy of the MuJoCo
     model, pushes the pelvis, or hands the controller a delayed or noisy obstacle state; a controller
     with ``set_skin_faults`` gets the episode's skin faults (None without a skin perturbation)
-    before :meth:`reset`, and a skin perturbation is refused for one without it.
+    before :meth:`reset`, and a skin perturbation is refused for one without it. Under skin noise
+    it gets a new draw before every plan: at the ticks where ``controller.replan_due(time)`` is
+    True (every tick for a controller without ``replan_due``).
     """
     config = config or EpisodeConfig()
     effects = episode_effects(config.perturbation, robot, -1 if trajectory is None else trajectory.index)
@@ -260,7 +262,8 @@ def run_episode(
         )
     mj = effects.model
     scene = Scene(robot)
-    channel, push = effects.channel, effects.push
+    channel, push, noise = effects.channel, effects.push, effects.skin_noise
+    has_schedule = hasattr(controller, "replan_due")
     d = mujoco.MjData(mj)
     mujoco.mj_resetDataKeyframe(mj, d, mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_KEY, "home"))
     d.ctrl[robot.mj_actuators] = robot.u_home
@@ -296,6 +299,8 @@ def run_episode(
                     controller.apply(pending[0])
                 pending = None
             if pending is None and controller.replan_due(observation.time):
+                if noise is not None:
+                    controller.set_skin_faults(noise())
                 t0 = time.perf_counter()
                 plan = controller.plan(observation)
                 charge = time.perf_counter() - t0 if config.latency is None else config.latency
@@ -307,6 +312,8 @@ def run_episode(
                     controller.apply(plan)
             u = np.asarray(controller.control(observation), dtype=float)
         else:
+            if noise is not None and (not has_schedule or controller.replan_due(observation.time)):
+                controller.set_skin_faults(noise())
             u = np.asarray(controller.act(observation), dtype=float)
         if u.shape != (robot.nu,) or not np.all(np.isfinite(u)):
             raise InvalidInputError(

@@ -485,3 +485,19 @@ def test_fixed_skin_faults_are_not_redrawn(h12, throw):
     for p in (Perturbation("dead_sites", 0.3, 2), Perturbation("cps_coupling", 0.1, 2)):
         rec = _fault_log(h12, throw, p, duration=0.02)
         assert all(f is rec.at_reset for f in rec.log) and not rec.at_reset.is_identity()
+
+
+def test_avoid_mpc_with_fault_parameters_and_no_fault_plans_as_without(h12, throw):
+    """The skin rows' controller (skin_faults=True) plans exactly as the baseline's until a fault
+    is set (targets equal bit for bit through a hit), and a fault reaches its plans."""
+    from wbc_avoid.mpc import AvoidMPC
+
+    kw = dict(n_knots=6, horizon=0.09, dt=0.015)
+    config = EpisodeConfig(duration=0.6, stop_on_failure=False)
+    plain = run_episode(h12, AvoidMPC(h12, **kw), throw, config)
+    ready = run_episode(h12, AvoidMPC(h12, skin_faults=True, **kw), throw, config)
+    assert plain.min_clearance < 0.0  # the obstacle came into range (and hit)
+    assert np.array_equal(plain.targets, ready.targets)
+    faulty = run_episode(h12, AvoidMPC(h12, skin_faults=True, **kw), throw, replace(config, perturbation=Perturbation("cps_noise", 0.05)))
+    assert not np.array_equal(plain.targets, faulty.targets)
+    np.testing.assert_array_equal(plain.targets[:100], faulty.targets[:100])  # the same until the obstacle is in reach

@@ -10,10 +10,11 @@ seed) is a field of the episode settings, so it is part of every episode's key i
 OUT/results.sqlite, and an interrupted run resumes. Every draw of an episode comes from the seed
 (``--seed``) and the trajectory index alone, so a figure can be repeated with any worker count.
 
-Rows: skin noise (the planner's skin model: ToF depth at the VL53L5CX datasheet accuracy, CPS
-reading offsets of 1 % and 5 % of the reading at the range edge, the paper's CPS mutual-coupling
-term; AvoidMPC is built with ``skin_faults=True`` for those, which with no fault gives the
-baseline's targets bit for bit), 10 % and 30 % of the skin sites dead, obstacle-state latency
+Rows: skin noise (the planner's skin model: ToF depth errors at the VL53L5CX datasheet accuracy
+and CPS reading errors of 1 % and 5 % of the reading at the range edge, both redrawn for every
+plan; the paper's CPS mutual-coupling term, fixed per episode; AvoidMPC is built with
+``skin_faults=True`` for those, which with no fault gives the baseline's targets bit for bit),
+10 % and 30 % of the skin sites dead, obstacle-state latency
 (10, 20, 40 ms) and noise (1 / 5 cm, 0.1 / 0.5 m/s), model mismatch in MuJoCo only (link masses
 x0.9 and x1.1, sole friction x0.5 and x1.5, joint damping x2) and a 50 N, 0.1 s push on the pelvis
 at a random time in the first second. ToF noise needs a sensor set with ToF: it runs on ``--config``
@@ -174,6 +175,16 @@ def table(results: list[tuple[dict, list[dict[str, str]]]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def versions(results: list[tuple[dict, list[dict[str, str]]]]) -> set[str]:
+    """The code versions (short commit, "(dirty)" for local changes) the table's episodes name."""
+    out = set()
+    for _, rows in results:
+        for r in rows:
+            if r.get("code_version"):
+                out.add(str(r["code_version"])[:10] + (" (dirty)" if r.get("dirty") == "1" else ""))
+    return out
+
+
 def figure(results: list[tuple[dict, list[dict[str, str]]]], path: Path) -> Path:
     """Success per perturbation (bars) beside its baseline's (a grey bar behind each)."""
     import matplotlib
@@ -253,10 +264,13 @@ def main(argv: list[str] | None = None) -> int:
             code=code,
         )
         results.append((spec, rows))
+    m = len(trajectories)
+    few = f" (the paper evaluates 100; at {m} one episode is {100 / m:.0f} points of success)" if m < 100 else ""
     text = (
         f"Robustness of {args.controller} ({args.config} at {args.sensing_range:g} m; options "
-        f"{json.dumps(args.options, sort_keys=True) or '{}'}), {len(trajectories)} trajectories of "
-        f"{trajectories.source}, {args.duration:g} s episodes, perturbation seed {args.seed}.\n\n" + table(results)
+        f"{json.dumps(args.options, sort_keys=True) or '{}'}), the first {m} trajectories of "
+        f"{trajectories.source}{few}, {args.duration:g} s episodes, perturbation seed {args.seed}; "
+        f"code {', '.join(sorted(versions(results))) or code.text()}.\n\n" + table(results)
     )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "robustness.md").write_text(text)

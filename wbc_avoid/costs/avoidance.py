@@ -151,6 +151,8 @@ def fault_model_range(sensing_range: float) -> float:
     Jacobians of the terms are those of the nominal ones, bit for bit (tested).
     """
     return FAULT_RANGE_FACTOR * float(sensing_range) + FAULT_RANGE_EXTRA
+
+
 _W_FLOOR = 1e-12  # floor of the sum of centroid weights before dividing
 _D_EPS2 = 1e-18  # inside the sqrt of the CoM distance (finite gradient at 0)
 _D_MIN = 1e-6  # floor of the CoM distance in the direction's denominator [m]

@@ -501,3 +501,33 @@ def test_avoid_mpc_with_fault_parameters_and_no_fault_plans_as_without(h12, thro
     faulty = run_episode(h12, AvoidMPC(h12, skin_faults=True, **kw), throw, replace(config, perturbation=Perturbation("cps_noise", 0.05)))
     assert not np.array_equal(plain.targets, faulty.targets)
     np.testing.assert_array_equal(plain.targets[:100], faulty.targets[:100])  # the same until the obstacle is in reach
+
+
+class PlanLog(FaultLog):
+    """A Planner (plan / apply / control, a plan every 10 ticks) that keeps the faults each plan was made under."""
+
+    def __init__(self, robot) -> None:
+        super().__init__(robot, every=10)
+        self.plans = []
+
+    def plan(self, observation):
+        self.plans.append(self.faults)
+        return len(self.plans)
+
+    def apply(self, plan) -> None:
+        pass
+
+    def control(self, observation):
+        return self.targets
+
+
+def test_skin_noise_is_redrawn_for_every_real_time_plan(h12, throw):
+    p = Perturbation("cps_noise", 0.01, 3)
+    rec = PlanLog(h12)
+    config = EpisodeConfig(duration=0.1, stop_on_failure=False, realtime=True, latency=0.004, perturbation=p)
+    record = run_episode(h12, rec, throw, config)
+    assert len(rec.plans) == 5 and record.plan_delays == [2] * 5
+    assert len({id(f) for f in [rec.at_reset, *rec.plans]}) == 6  # a new draw for each plan
+    noise = episode_effects(p, h12, throw.index).skin_noise
+    for f in rec.plans:
+        np.testing.assert_array_equal(f.cps_offset, noise().cps_offset)

@@ -16,10 +16,14 @@ robot and the obstacle's flight. Drawn over the scene:
   position (the true one: no perturbation is rendered);
 * the obstacle's predicted path over the controller's horizon (its obstacle model, ballistic;
   yellow), from the tick's observation;
-* the plan's ghost (translucent blue): the planned pose at the plan's knot of closest approach
+* the plan's ghost (translucent magenta): the planned pose at the plan's knot of closest approach
   (the knot where the predicted obstacle comes nearest to a planned CPS site), with the obstacle
-  where it is predicted then (translucent orange);
-* the time, the controller and the outcome (success / hit, with the collision shape / fall).
+  where it is predicted then (a translucent magenta ball); none once the obstacle recedes;
+* the controller, the sim time (red, naming the shape, from a hit or fall on) and the episode's
+  outcome (success with its minimum clearance / hit, with the collision shape and body / fall).
+
+The sky is a gradient skybox added to the rendering's copy of the scene (the scene has none).
+Progress bars (tqdm) on stderr while it simulates and while it renders; ``--no-progress``: none.
 
 MuJoCo renders through EGL (``MUJOCO_GL=egl``, set here unless already set; ``osmesa`` is the
 software fallback). ``.mp4`` needs an ``ffmpeg`` binary on PATH; a ``.gif`` needs only Pillow.
@@ -37,7 +41,6 @@ import argparse  # noqa: E402
 import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
-import time  # noqa: E402
 from collections.abc import Sequence  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -203,7 +206,7 @@ class CameraPose:
 
 
 def framing_camera(
-    points: np.ndarray, approach: np.ndarray, aspect: float, fovy: float = 45.0, elevation: float = -12.0, margin: float = 1.08
+    points: np.ndarray, approach: np.ndarray, aspect: float, fovy: float = 45.0, elevation: float = -12.0, margin: float = 1.15
 ) -> CameraPose:
     """A fixed camera that sees every point, looking across the obstacle's approach.
 
@@ -242,13 +245,26 @@ def framing_camera(
 
 
 def outcome_text(record) -> str:
-    """``success``, ``hit: <shape> (<body>) at 0.42 s`` and/or ``fall at 1.10 s`` of an EpisodeRecord."""
+    """``success (min clearance 0.02 m)``, ``hit on <shape> at 0.42 s`` (the collision shape; its body
+    where the record names no shape) and/or ``fall at 1.10 s`` of an EpisodeRecord."""
     parts = []
     if record.hit:
-        parts.append(f"hit: {record.hit_geom or record.hit_link} ({record.hit_link}) at {record.hit_time:.2f} s")
+        parts.append(f"hit on {record.hit_geom or record.hit_link} at {record.hit_time:.2f} s")
     if record.fell:
         parts.append(f"fall at {record.fell_time:.2f} s")
     return "; ".join(parts) if parts else f"success (min clearance {record.min_clearance:.2f} m)"
+
+
+def time_line(record, t: float) -> tuple[str, tuple[int, int, int]]:
+    """The frame's sim-time line at ``t`` [s] with its RGB colour: white, then red from the hit or fall on,
+    naming it (``t = 0.50 s   HIT torso_box``)."""
+    events = []
+    if record.hit and t + 1e-9 >= record.hit_time:
+        events.append(f"HIT {record.hit_geom or record.hit_link}")
+    if record.fell and t + 1e-9 >= record.fell_time:
+        events.append("FELL")
+    text = f"t = {t:.2f} s" + (f"   {', '.join(events)}" if events else "")
+    return text, ((255, 110, 110) if events else (255, 255, 255))
 
 
 def episode_label(controller: str, config: str, sensing_range: float, trajectory: int) -> str:
@@ -339,14 +355,41 @@ def predicted_path_at(controller, observation, times: np.ndarray) -> np.ndarray:
     return ballistic(observation.obstacle_position, observation.obstacle_velocity, np.asarray(times, dtype=float)[:, None])[0]
 
 
+SKY = ((0.62, 0.74, 0.86), (0.18, 0.22, 0.28))
+"""Sky gradient (RGB, top and bottom) of the rendered scene: the scene has no skybox (black)."""
+
+
+def render_model(robot):
+    """The robot's MuJoCo scene recompiled with a gradient skybox (:data:`SKY`) for rendering; the
+    same bodies, joints, geoms and sites in the same order (checked), so ``qpos`` and ids carry over.
+    The simulation's own model where the scene file cannot be read back (a robot built in memory)."""
+    import mujoco
+
+    mj = robot.mj_model
+    path = getattr(robot, "scene_path", None) or getattr(robot, "description_path", None)
+    if path is None or not Path(path).is_file():
+        return mj
+    spec = mujoco.MjSpec.from_file(str(path))
+    top, bottom = SKY
+    spec.add_texture(
+        name="render_sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+        rgb1=list(top), rgb2=list(bottom), width=256, height=256,
+    )  # fmt: skip
+    model = spec.compile()
+    same = all(getattr(model, n) == getattr(mj, n) for n in ("nq", "nv", "nbody", "njnt", "ngeom", "nsite"))
+    return model if same else mj
+
+
 class FrameRenderer:
     """MuJoCo's offscreen renderer of the scene at recorded ticks, with the overlays drawn in.
 
     Raises NoGLError (what to install) when no OpenGL context can be made.
     """
 
-    GHOST_RGBA = (0.35, 0.65, 1.0, 0.3)
-    GHOST_OBSTACLE_RGBA = (1.0, 0.55, 0.1, 0.35)
+    GHOST_RGBA = (1.0, 0.25, 0.9, 0.3)
+    """The plan's ghost robot: translucent magenta (the robot is grey, the skin green to red)."""
+    GHOST_OBSTACLE_RGBA = (1.0, 0.25, 0.9, 0.45)
+    """The predicted obstacle at the ghost's knot: the ghost's magenta (the obstacle itself is red)."""
     PATH_RGBA = (1.0, 0.85, 0.1, 0.9)
     OFF = ("mjRND_SHADOW", "mjRND_REFLECTION")
     """Scene flags turned off: shadows and the floor's reflection cost ~10x under software GL (llvmpipe)."""
@@ -354,7 +397,7 @@ class FrameRenderer:
     def __init__(self, robot, width: int, height: int, camera: CameraPose) -> None:
         import mujoco
 
-        mj = robot.mj_model
+        mj = render_model(robot)
         if width > mj.vis.global_.offwidth or height > mj.vis.global_.offheight:
             buffer = f"{mj.vis.global_.offwidth}x{mj.vis.global_.offheight}"
             raise ValueError(f"--size {width}x{height} exceeds the scene's offscreen buffer {buffer}")
@@ -425,7 +468,7 @@ class FrameRenderer:
         for sid, c, rgba in zip(self.site_ids, overlay.readings, colours, strict=True):
             if scn.ngeom >= scn.maxgeom:
                 break
-            size = np.full(3, 0.014 + 0.02 * c)
+            size = np.full(3, 0.014 + 0.03 * c)  # radius [m]: 14 mm, up to 44 mm at a full reading
             pos, mat = self.data.site_xpos[sid], np.eye(3).ravel()
             mujoco.mjv_initGeom(scn.geoms[scn.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, size, pos, mat, rgba.astype(np.float32))
             scn.ngeom += 1
@@ -442,16 +485,23 @@ def check_gl(robot) -> None:
 
 
 def draw_text(image: np.ndarray, lines: TextLines, bottom: TextLines) -> np.ndarray:
-    """The image with text lines (text, RGB colour) at the top left and ``bottom`` lines at the bottom left (Pillow)."""
+    """The image with text lines (text, RGB colour) at the top left and ``bottom`` lines at the bottom left
+    (Pillow), in the largest font up to 1/22 of the image height that fits the widest line in its width."""
     from PIL import Image, ImageDraw, ImageFont
 
     img = Image.fromarray(image)
     draw = ImageDraw.Draw(img)
+    texts = [t for t, _ in (*lines, *bottom)]
     size = max(9, img.height // 22)
-    try:
-        font = ImageFont.load_default(size=size)
-    except (TypeError, OSError):  # Pillow without FreeType: the fixed bitmap font
-        font = ImageFont.load_default()
+    while True:  # the largest size up to height / 22 [px] at which the widest line fits the width
+        try:
+            font = ImageFont.load_default(size=size)
+        except (TypeError, OSError):  # Pillow without FreeType: the fixed bitmap font
+            font = ImageFont.load_default()
+            break
+        if size <= 8 or max(draw.textlength(t, font=font) for t in texts) <= img.width - 2 * max(2, size // 3):
+            break
+        size -= 1
     step = int(size * 1.25)
     pad = max(2, size // 3)
     rows = [(pad + i * step, t, c) for i, (t, c) in enumerate(lines)]
@@ -463,11 +513,28 @@ def draw_text(image: np.ndarray, lines: TextLines, bottom: TextLines) -> np.ndar
 
 
 # --------------------------------------------------------------------------- output
-def write_gif(frames: Sequence[np.ndarray], path: Path, frame_s: float, hold_s: float = 1.0) -> None:
-    """An animated GIF, each frame shown ``frame_s`` [s] (GIF keeps 10 ms units), the last one ``hold_s`` longer; loops."""
+def gif_palette(frames: Sequence[np.ndarray], colours: int = 256, swatches: Sequence[Sequence[float]] = ()):
+    """One palette (a Pillow "P" image) for every frame of a GIF: median cut over up to 12 of the
+    frames side by side and a strip of ``swatches`` (RGB in [0, 1]: the overlays' colours, which
+    cover too few pixels to win a palette entry by count; per-frame palettes turned the yellow path pink)."""
     from PIL import Image
 
-    images = [Image.fromarray(f).quantize(colors=128, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE) for f in frames]
+    picked = list(frames)[:: max(1, len(frames) // 12)][:12]
+    strip = np.repeat(np.asarray(swatches, dtype=float).reshape(-1, 1, 3) * 255, 8, axis=1).astype(np.uint8)
+    strip = np.repeat(strip, 8, axis=0)  # 8x8 pixels per swatch
+    mosaic = np.concatenate([f.reshape(-1, 1, 3) for f in picked] + [np.repeat(strip.reshape(-1, 1, 3), 200, axis=0)])
+    return Image.fromarray(mosaic).quantize(colors=colours, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+
+
+def write_gif(frames: Sequence[np.ndarray], path: Path, frame_s: float, hold_s: float = 1.0) -> None:
+    """An animated GIF, each frame shown ``frame_s`` [s] (GIF keeps 10 ms units), the last one ``hold_s``
+    [s] longer; loops. One palette for all frames (:func:`gif_palette`) with the overlays' colours kept."""
+    from PIL import Image
+
+    swatches = [FrameRenderer.PATH_RGBA[:3], FrameRenderer.GHOST_RGBA[:3], *reading_colours(np.linspace(0, 1, 6))[:, :3]]
+    swatches += [(1.0, 1.0, 1.0), (0.47, 1.0, 0.47), (1.0, 0.43, 0.43)]  # the text
+    palette = gif_palette(frames, swatches=swatches)
+    images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
     ms = max(20, int(round(100 * frame_s)) * 10)
     durations = [ms] * len(images)
     durations[-1] += int(round(1000 * hold_s))
@@ -499,28 +566,14 @@ def write_video(frames: Sequence[np.ndarray], path: Path, fps: float, speed: flo
     return path
 
 
-class _ProgressLine:
-    """A one-line progress bar on stderr: ``label [#####.....] done/total``."""
+def progress_bar(desc: str, total: float, unit: str, enabled: bool):
+    """A tqdm progress bar on stderr over ``total``: simulated seconds (a float, shown to 0.01 s) or a
+    count of frames (an int); ``enabled=False``: silent."""
+    from tqdm import tqdm
 
-    def __init__(self, label: str, total: float, unit: str, enabled: bool) -> None:
-        self.label, self.total, self.unit, self.enabled = label, total, unit, enabled
-        self.last = -1.0
-        self.start = time.perf_counter()
-
-    def update(self, done: float) -> None:
-        if not self.enabled or (done - self.last < 0.02 * self.total and done < self.total):
-            return
-        self.last = done
-        width = 30
-        filled = int(width * min(done / self.total, 1.0)) if self.total > 0 else width
-        elapsed = time.perf_counter() - self.start
-        sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {done:.2f}/{self.total:g} {self.unit} {elapsed:4.0f}s")
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
+    count = "{n:.2f}/{total:.2f}" if isinstance(total, float) else "{n_fmt}/{total_fmt}"
+    fmt = "{desc}: {percentage:3.0f}%|{bar}| " + count + " {unit} [{elapsed}<{remaining}{postfix}]"
+    return tqdm(total=total, desc=desc, unit=unit, disable=not enabled, file=sys.stderr, dynamic_ncols=True, bar_format=fmt)
 
 
 # --------------------------------------------------------------------------- one episode
@@ -557,7 +610,8 @@ def render_episode(
         out: a .gif, or an .mp4 where ffmpeg is found.
         sensing_range: r_max [m] of the skin colours (the controller's range).
         label: the first text line (e.g. ``mpc cps 0.15 m, trajectory 0``).
-        fps: frames per second of simulated time.
+        fps: frames per second of simulated time (frames at 0, 1/fps, ... up to the last tick; an
+            episode that ends at a hit or fall gets one more frame at that time).
         size: (width, height) [px].
         speed: playback speed relative to simulated time (0.5: twice as slow).
     Raises:
@@ -575,14 +629,19 @@ def render_episode(
     width, height = size
     check_gl(robot)  # NoGLError now, not after a minute of simulation
 
-    sim_bar = _ProgressLine("simulating", episode.duration, "s", progress)
-    recorder = recorder_for(controller, sim_bar.update)
-    record = run_episode(robot, recorder, trajectory, episode)
-    sim_bar.update(episode.duration)
-    sim_bar.close()
+    with progress_bar("simulating", episode.duration, "s sim", progress) as sim_bar:
+        recorder = recorder_for(controller, lambda t: sim_bar.update(t - sim_bar.n))
+        record = run_episode(robot, recorder, trajectory, episode)
+        if record.hit or record.fell:
+            sim_bar.set_postfix_str("ended at the " + ("hit" if record.hit else "fall"))
     ticks = recorder.ticks
     tick_times = np.array([float(t.observation.time) for t in ticks])
     times = frame_times(float(tick_times[-1]), fps)
+    failed_at = [t for t in (record.hit_time, record.fell_time) if t is not None]
+    if failed_at and min(failed_at) > times[-1] + 1e-9:
+        # The episode ends at the hit or fall, up to 1/fps after the last frame: one more frame then,
+        # showing the last tick (one 0.002 s step before it) with the event named.
+        times = np.r_[times, min(failed_at)]
     chosen = [ticks[i] for i in tick_indices(tick_times, times)]
 
     points = _framing_points(robot, ticks, record)
@@ -591,27 +650,25 @@ def render_episode(
     pin_data = robot.model.createData()
     horizon = float(getattr(controller, "horizon", 1.0))
     knot_times = getattr(controller, "knot_times", None)
-    outcome = outcome_text(record)
-    colour = (120, 255, 120) if record.success else (255, 110, 110)
-    bar = _ProgressLine("rendering ", len(chosen), "frames", progress)
+    outcome = (f"outcome: {outcome_text(record)}", (120, 255, 120) if record.success else (255, 110, 110))
     frames = []
     try:
-        for j, (t, tick) in enumerate(zip(times, chosen, strict=True)):
-            obs = tick.observation
-            renderer.pose(renderer.data, obs.q, obs.obstacle_position)
-            overlay = Overlay(readings=cps_readings(renderer.site_distances(), sensing_range))
-            if _in_flight(obs):
-                overlay.path = predicted_path(controller, obs, horizon)
-                if tick.plan is not None and knot_times is not None:
-                    found = closest_approach(robot, pin_data, tick.plan, np.asarray(knot_times), controller, obs)
-                    if found is not None:
-                        overlay.ghost_q, overlay.ghost_obstacle = tick.plan.xs[found[0], : robot.nq], found[1]
-            image = renderer.render(overlay)
-            frames.append(draw_text(image, [(label, (255, 255, 255)), (f"t = {t:.2f} s", (255, 255, 255))], [(outcome, colour)]))
-            bar.update(j + 1)
+        with progress_bar("rendering", len(chosen), "frames", progress) as bar:
+            for t, tick in zip(times, chosen, strict=True):
+                obs = tick.observation
+                renderer.pose(renderer.data, obs.q, obs.obstacle_position)
+                overlay = Overlay(readings=cps_readings(renderer.site_distances(), sensing_range))
+                if _in_flight(obs):
+                    overlay.path = predicted_path(controller, obs, horizon)
+                    if tick.plan is not None and knot_times is not None:
+                        found = closest_approach(robot, pin_data, tick.plan, np.asarray(knot_times), controller, obs)
+                        if found is not None:
+                            overlay.ghost_q, overlay.ghost_obstacle = tick.plan.xs[found[0], : robot.nq], found[1]
+                image = renderer.render(overlay)
+                frames.append(draw_text(image, [(label, (255, 255, 255)), time_line(record, float(t))], [outcome]))
+                bar.update(1)
     finally:
         renderer.close()
-        bar.close()
     write_video(frames, out, fps, speed)
     return Rendered(record, out, len(frames), (width, height))
 
@@ -626,22 +683,27 @@ def _approach(trajectory) -> np.ndarray:
     return np.array([1.0, 0.0, 0.0]) if trajectory is None else np.asarray(trajectory.velocity, dtype=float)
 
 
-def _framing_points(robot, ticks: Sequence[Tick], record, after: float = 0.3, reach: float = 4.0) -> np.ndarray:
-    """Points [m] the camera keeps in view: the robot's body origins at the first and last ticks,
-    and the obstacle's centre while in flight up to ``after`` [s] past its closest approach to the
+def _framing_points(robot, ticks: Sequence[Tick], record, after: float = 0.3, reach: float = 4.0, every: float = 0.1) -> np.ndarray:
+    """Points [m] the camera keeps in view: the robot's geoms (each centre +- its bounding radius
+    along the world axes) every ``every`` [s] of the episode and at its last tick, and the
+    obstacle's centre (+- 0.15 m) while in flight up to ``after`` [s] past its closest approach to the
     pelvis (or the hit), within ``reach`` [m] of the robot's start."""
     import mujoco
 
     mj = robot.mj_model
     d = mujoco.MjData(mj)
-    bodies = [b for b in range(mj.nbody) if mj.body_rootid[b] == mj.body_rootid[robot.mj_root_body]]
+    root = mj.body_rootid[robot.mj_root_body]
+    geoms = np.flatnonzero(mj.body_rootid[mj.geom_bodyid] == root)
+    radius = np.minimum(mj.geom_rbound[geoms], 0.4)[:, None]  # a plane's rbound is 0; no geom of a humanoid is wider
+    times = np.array([float(t.observation.time) for t in ticks])
+    sampled = sorted(set(tick_indices(times, np.arange(0.0, times[-1] + 1e-9, every)).tolist()) | {len(ticks) - 1})
     pts = []
-    for tick in (ticks[0], ticks[-1]):
-        d.qpos[:] = robot.q_to_mujoco(tick.observation.q, d.qpos)
+    for i in sampled:
+        d.qpos[:] = robot.q_to_mujoco(ticks[i].observation.q, d.qpos)
         mujoco.mj_kinematics(mj, d)
-        pts.append(d.xpos[bodies])
+        centres = d.geom_xpos[geoms]
+        pts += [centres + sign * radius * e for e in np.eye(3) for sign in (1.0, -1.0)]
     body = np.concatenate(pts)
-    body = np.concatenate([body + r * e for e in np.eye(3) for r in (0.12, -0.12)])  # the limbs' volume around their origins
     floor = body.copy()
     floor[:, 2] = 0.0  # the feet on the floor, whatever their origins
     start = ticks[0].observation.q[:3]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -56,3 +57,45 @@ def test_companion_runs_differ_in_timing_only(other, companion):
     run = RunKey.of("mpc", {"n_knots": 16}, "set", other)
     unrelated = [RunKey.of("mpc", {"n_knots": 24}, "set", other), RunKey.of("mpc", {"n_knots": 16}, "other set", other)]
     assert companion_runs([sync, run, *unrelated], sync) == ([run] if companion else [])
+
+
+def test_paper_figures_are_the_texts():
+    """The figures as the paper's text states them (Sec. IV-A.1: CPS 31 % at 0.25 m, 23 % at 0.15 m,
+    15.4 % over all ranges; ToF 11 % at 1 m; CPS+ToF 25 % at 0.15 m; unnormalized CPS 27 % at 0.2 m;
+    (mu, sigma) of the action magnitude over 220 steps: (0.029, 0.022), (0.056, 0.036), (0.039, 0.029))."""
+    from wbc_avoid.evaluation import PAPER_ACTION_MAGNITUDE
+    from wbc_avoid.report import PAPER_MPC_MEAN
+
+    points = {"cps": {0.15: 0.23, 0.25: 0.31}, "tof": {1.0: 0.11}, "cps+tof": {0.15: 0.25}, "cps_unnormalized": {0.2: 0.27}}
+    assert PAPER_MPC_POINTS == points
+    assert PAPER_MPC_MEAN == {"cps": 0.154}
+    assert PAPER_ACTION_MAGNITUDE == {"cps": (0.029, 0.022), "tof": (0.056, 0.036), "cps+tof": (0.039, 0.029)}
+    assert PAPER_RL_BOUNDS == {"cps+tof": (0.15, 0.5, 0.75), "cps": (1.0, 4.0, 0.90)}
+
+
+def test_figures_draw_the_papers_figures(tmp_path, monkeypatch):
+    """What each figure draws of the paper's, read from the axes as they are saved: Fig. 3a its MPC points
+    [%] at their ranges, the CPS mean and the RL bounds; Fig. 3b and Fig. 7 its 220-step means."""
+    from matplotlib.figure import Figure
+
+    drawn = {}
+
+    def capture(fig, path, *args, **kwargs):
+        ax = fig.axes[0]
+        lines = {ln.get_label(): (list(ln.get_xdata()), list(ln.get_ydata())) for ln in ax.lines}
+        drawn[Path(path).name] = (lines, [c.get_label() for c in ax.collections], [c.get_segments() for c in ax.collections])
+
+    monkeypatch.setattr(Figure, "savefig", capture)
+    write_figures(_rows("cps", [0.15], 1) + _rows("tof", [1.0], 0), tmp_path)
+    lines, _, _ = drawn["fig3a_success_vs_range.png"]
+    assert lines["paper MPC cps"] == ([0.15, 0.25], [23.0, 31.0])
+    assert lines["paper MPC tof"] == ([1.0], [11.0])
+    assert lines["paper MPC cps, mean of 8 ranges"][1] == [15.4, 15.4]
+    rl = next(v for k, v in lines.items() if k.startswith("paper RL cps >"))
+    assert rl == ([1.0, 4.0], [90.0, 90.0])
+    assert lines["cps"] == ([0.15], [100.0]) and lines["tof"] == ([1.0], [0.0])
+    _, labels, segments = drawn["fig3b_action_magnitude_50.png"]  # the reference lines: one LineCollection per configuration
+    assert labels[0] == "paper mean, first 220 steps"
+    assert sorted(seg[0][0][1] for seg in segments) == pytest.approx([0.029, 0.056])
+    lines, _, _ = drawn["fig7_action_magnitude_220.png"]
+    assert lines["paper mean cps (0.029)"][1] == [0.029, 0.029] and lines["paper mean tof (0.056)"][1] == [0.056, 0.056]

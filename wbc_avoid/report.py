@@ -228,7 +228,7 @@ def write_figures(
     def tag(name: str) -> str:
         return f" ({name or 'this run'})" if named else ""
 
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    fig, ax = plt.subplots(figsize=(8.5, 4.5))
     shown = [r for _, s in summaries for _, r in s]
     for i, (name, summary) in enumerate(summaries):
         for config in configs:
@@ -246,7 +246,8 @@ def write_figures(
             ax.axhline(100 * PAPER_MPC_MEAN[config], color=colour[config], ls=":", lw=1, label=f"paper MPC {config}, mean of 8 ranges")
         if config in PAPER_RL_BOUNDS:
             lo, hi, rate = PAPER_RL_BOUNDS[config]
-            ax.plot([lo, hi], [100 * rate] * 2, "^-", color=colour[config], lw=4, alpha=0.35, label=f"paper RL {config} > {rate:.0%}")
+            text = f"paper RL {config} > {rate:.0%}, {lo:g}-{hi:g} m" + (" (text: > '1 cm', read as 1 m)" if config == "cps" else "")
+            ax.plot([lo, hi], [100 * rate] * 2, "^-", color=colour[config], lw=4, alpha=0.35, label=text)
             shown += [lo, hi]
     best = PAPER_RL_BEST
     ax.axhspan(100 * best[0], 100 * best[1], color="0.5", alpha=0.3, label=f"paper RL best {best[0]:.0%}-{best[1]:.0%} (range not stated)")
@@ -254,7 +255,7 @@ def write_figures(
     if shown:
         ax.set_xlim(min(shown) / 1.4, max(shown) * 1.4)
         ticks = sorted(set(shown))
-        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks], rotation=45, fontsize=8)  # 0.15, 0.2, 0.25 sit close on a log axis
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel("sensing range [m]")
     ax.set_ylabel("success [%]")
@@ -274,7 +275,7 @@ def write_figures(
             per_config[r["config"]].append(np.asarray(json.loads(r["action_magnitude"])))
         series.append(per_config)
 
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    fig, ax = plt.subplots(figsize=(8, 4))
     width = 0.8 / len(runs)
     x = np.arange(len(configs))
     for i, ((name, _), per_config) in enumerate(zip(runs, series, strict=True)):
@@ -288,13 +289,13 @@ def write_figures(
     ax.set_ylabel("mean action magnitude, first 50 steps")
     ax.set_title("Action magnitude (Fig. 3b)")
     if named or reference:
-        ax.legend(fontsize=7, loc="best")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: the bars and lines stay in view
     paths.append(out_dir / "fig3b_action_magnitude_50.png")
     fig.tight_layout()
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = plt.subplots(figsize=(9, 4))
     for i, ((name, _), per_config) in enumerate(zip(runs, series, strict=True)):
         for config in configs:
             curves = [m for m in per_config[config] if m.size]
@@ -315,7 +316,7 @@ def write_figures(
     ax.set_ylabel("action magnitude")
     ax.set_title("Action magnitude over the first 220 steps (Fig. 7)")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     paths.append(out_dir / "fig7_action_magnitude_220.png")
     fig.tight_layout()
     fig.savefig(paths[-1], dpi=120)

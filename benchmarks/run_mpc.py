@@ -5,6 +5,7 @@
     python benchmarks/run_mpc.py --full          # {CPS, ToF, CPS+ToF, unnormalized CPS} x 8 ranges x 100
     python benchmarks/run_mpc.py --config tof --range 1.0 --limit 10 --workers 2 --out results/tof
     python benchmarks/run_mpc.py --range 0.15 --limit 10 --video 2   # also OUT/video/*.gif of the first 2 episodes
+    python benchmarks/run_mpc.py --full --backend ray --address auto  # on the Ray cluster ray start made (pip install ".[ray]")
 
 Each episode is stored in OUT/results.sqlite under everything that determines it
 (controller and options, sensor set, range, trajectory set and index, duration,
@@ -60,7 +61,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=None,
         help=f"only the first N trajectories (default: {DEFAULT_LIMIT} for the MPC without --full, else all)",
     )
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
+    p.add_argument(
+        "--workers", type=int, default=None, help="worker processes (default: all cores; with --backend ray, one per CPU Ray has)"
+    )
+    p.add_argument(
+        "--backend",
+        default="local",
+        help="where the episodes run: local (this machine's processes, the default) or ray (a local Ray instance, or --address)",
+    )
+    p.add_argument("--address", default=None, help="with --backend ray: the cluster to join (auto: the one ray start made; HOST:PORT)")
     p.add_argument("--out", type=Path, default=Path("results") / "run_mpc", help="output folder")
     p.add_argument(
         "--controller",
@@ -105,8 +114,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.limit_given = args.limit is not None
     if args.limit is None and args.controller == "mpc" and not args.full:
         args.limit = DEFAULT_LIMIT
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         p.error(f"--workers must be >= 1, got {args.workers}")
+    from wbc_avoid.backends import make_backend
+
+    try:
+        args.grid_backend = make_backend(args.backend, args.address)
+    except InvalidInputError as exc:
+        p.error(str(exc))
+    if args.workers is None and args.backend == "local":
+        args.workers = os.cpu_count() or 1
     if args.video < 0:
         p.error(f"--video must be >= 0, got {args.video}")
     if args.video and args.video_format == "mp4":
@@ -251,6 +268,11 @@ def main(argv: list[str] | None = None) -> int:
     if controller == "mpc" and len(trajectories) < 100:
         print(f"AvoidMPC on the first {len(trajectories)} trajectories (~0.1x real time per worker, issue 5); --limit 100 for all.")
 
+    if hasattr(args.grid_backend, "connect"):  # join the Ray cluster before the first file is written
+        try:
+            args.grid_backend.connect(args.workers, note=lambda message: print(f"[{args.backend}] {message}"))
+        except InvalidInputError as exc:
+            sys.exit(f"--address: {exc}")
     args.out.mkdir(parents=True, exist_ok=True)
     if args.seed is not None:
         save_trajectories(args.out / f"trajectories_seed{args.seed}.json", trajectories.trajectories, {"seed": args.seed})
@@ -260,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
         before = len(store.keys(run))
     n = len(args.config) * len(args.ranges) * len(trajectories)
     grid = f"{len(args.config)} config(s) x {len(args.ranges)} range(s) x {len(trajectories)} trajectories"
-    print(f"{controller}: {grid} = {n} episodes, {args.workers} worker(s)")
+    workers = f"{args.workers} worker(s)" if args.workers else "a worker per CPU"
+    print(f"{controller}: {grid} = {n} episodes, {workers} on the {args.backend} backend")
     start = time.perf_counter()
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     # Two lines per invocation (which code made which episodes of a resumed folder): one now, so a
@@ -285,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
         progress=not args.no_progress,
         options=args.options,
         code=CodeVersion.of(source),
+        backend=args.grid_backend,
     )
     wall = time.perf_counter() - start
     with ResultsStore(args.out / STORE_NAME) as store:

@@ -1,8 +1,10 @@
-"""Grid backends (issue 21): the same records on the local pool and on Ray, a Ray worker killed
-mid-episode is rerun and its episode written once, Ray is an optional extra."""
+"""Grid backends (issue 21): the same records on the local backend and on Ray, a Ray worker killed
+mid-episode is rerun and its episode written once, run_mpc.py --backend / --address, Ray is an
+optional extra (the Ray tests skip without it; CI installs ".[dev,ray]")."""
 
 from __future__ import annotations
 
+import importlib.util
 import io
 import os
 import signal
@@ -10,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import load_benchmark
 
 from wbc_avoid.backends import LocalBackend, RayBackend, make_backend
 from wbc_avoid.errors import InvalidInputError
@@ -19,8 +22,8 @@ from wbc_avoid.results import STORE_NAME, ResultsStore, TrajectorySet
 from wbc_avoid.sim import EpisodeConfig, HoldHome
 
 HOLD = EpisodeConfig(duration=0.6)
-MPC = EpisodeConfig(duration=0.05)
-CHEAP_MPC = {"n_knots": 8, "horizon": 0.3, "max_iter": 2}  # a few replans in seconds
+MPC = EpisodeConfig(duration=0.3)  # 15 replans
+CHEAP_MPC = {"n_knots": 8, "horizon": 0.3, "max_iter": 2}  # about 1 s per episode
 WALL = {"wall_time", "real_time_factor", "recorded_at"}
 STATS_WALL = {"solve_time", "max_solve_time", "prepare_time", "replan_ms"}  # controller_stats' timings
 
@@ -35,6 +38,42 @@ def _comparable(rows: list[dict[str, str]]) -> list[dict]:
         row["controller_stats"] = {k: v for k, v in json.loads(row["controller_stats"]).items() if k not in STATS_WALL}
         out.append(row)
     return out
+
+
+def test_run_mpc_on_a_ray_instance_of_its_own(tmp_path):
+    """``run_mpc.py --backend ray`` (no --address): a local Ray instance sized by --workers,
+    stopped after the run; the same rows as --backend local."""
+    ray = pytest.importorskip("ray", reason='the Ray backend needs the ray extra: pip install "wbc_avoid[ray]"')
+    if ray.is_initialized():
+        pytest.skip("a Ray instance is already running in this process (this test starts its own)")
+    run_mpc = load_benchmark("run_mpc")
+    argv = ["--controller", "hold", "--limit", "3", "--duration", "0.3", "--no-progress"]
+    assert run_mpc.main([*argv, "--backend", "ray", "--workers", "2", "--out", str(tmp_path / "ray")]) == 0
+    assert not ray.is_initialized()  # the instance it started is stopped
+    run_mpc.main([*argv, "--workers", "1", "--out", str(tmp_path / "local")])
+    rows = {}
+    for name in ("ray", "local"):
+        with ResultsStore(tmp_path / name / STORE_NAME) as store:
+            rows[name] = store.rows()
+    assert len(rows["ray"]) == 3
+    assert _comparable(rows["ray"]) == _comparable(rows["local"])
+
+
+def test_bad_backend_or_address_stops_before_any_file(tmp_path, capsys):
+    run_mpc = load_benchmark("run_mpc")
+    out = tmp_path / "o"
+    for argv, named in [
+        (["--backend", "dask"], "unknown backend 'dask'"),
+        (["--address", "auto"], "--address 'auto' is a Ray cluster's"),
+        (["--backend", "ray", "--address", "not an address"], "Ray address 'not an address'"),
+        (["--backend", "ray", "--address", "127.0.0.1:1"], "Ray address '127.0.0.1:1': nothing answers"),  # in seconds
+    ]:
+        if "127.0.0.1:1" in argv and importlib.util.find_spec("ray") is None:
+            named = "needs Ray, an optional extra"
+        with pytest.raises(SystemExit) as stop:
+            run_mpc.main(["--controller", "hold", "--out", str(out), *argv])
+        assert named in capsys.readouterr().err + str(stop.value.code)  # a parser error, or sys.exit's message
+        assert not out.exists()
 
 
 @pytest.fixture(scope="module")
@@ -68,9 +107,11 @@ def test_both_backends_give_the_same_records(h12, ray_local, tmp_path):
     assert len(progress.startup) == 2 and sum(progress.episodes.values()) == 3  # two actors, each built once
     assert all(t > 0 for t in progress.startup.values())
     lines = progress.stream.getvalue().splitlines()
-    assert "3/3 episodes (3 this run" in lines[-2] and "episodes/min" in lines[-2] and "ETA 0m00s" in lines[-2]
+    assert "[ray] 3/3 episodes" in lines[-2] and "3 this run" in lines[-2] and "episodes/min" in lines[-2] and "ETA 00:00" in lines[-2]
     assert "2 worker(s), start-up" in lines[-1]
-    on_ray += _grid(tmp_path / "ray", RayBackend(), "mpc", mpc, MPC, dict(CHEAP_MPC), workers=2)
+    progress = GridProgress(stream=io.StringIO())
+    on_ray += _grid(tmp_path / "ray", RayBackend(), "mpc", mpc, MPC, dict(CHEAP_MPC), workers=3, progress=progress)
+    assert progress.notes == ["ray: 3 workers asked, but Ray has 2 CPU(s): 2 worker(s)"]  # not a third actor waiting forever
     assert len(local) == len(on_ray) == 5
     assert _comparable(local) == _comparable(on_ray)
     assert _grid(tmp_path / "ray", RayBackend(), "hold", hold, HOLD, workers=2) == on_ray[:3]  # resumed: nothing rerun
@@ -123,13 +164,21 @@ def test_a_killed_ray_worker_is_rerun_and_its_episode_written_once(h12, ray_loca
 
 def test_backend_choice_and_the_missing_extra(monkeypatch, tmp_path, h12):
     assert isinstance(make_backend("local"), LocalBackend)
-    assert make_backend("ray", "auto") == RayBackend("auto")
+    if importlib.util.find_spec("ray") is not None:  # else: the missing extra below
+        assert make_backend("ray", "auto") == RayBackend("auto")
     with pytest.raises(InvalidInputError, match="needs --backend ray"):
         make_backend("local", "auto")
     with pytest.raises(InvalidInputError, match="unknown backend"):
         make_backend("dask")
+    for bad in ("", "localhost", "ray://", "host:port", "a b:1"):
+        with pytest.raises(InvalidInputError, match=f"Ray address '{bad}'"):
+            RayBackend(bad)
+    for good in ("auto", "10.0.0.1:6379", "head:6379", "ray://head:10001"):
+        assert RayBackend(good).address == good
     with pytest.raises(InvalidInputError, match="must be a wbc_avoid.backends.Backend"):
         _grid(tmp_path / "o", "ray", "hold", sample_trajectories(h12, 1, seed=0), HOLD)
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    with pytest.raises(InvalidInputError, match=r'--backend ray: .*pip install "wbc_avoid\[ray\]"'):
+        make_backend("ray")
     with pytest.raises(ImportError, match=r'pip install "wbc_avoid\[ray\]"'):
         _grid(tmp_path / "o", RayBackend(), "hold", sample_trajectories(h12, 1, seed=0), HOLD)

@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import ClassVar, Protocol, runtime_checkable
 
 from .errors import InvalidInputError
@@ -44,6 +45,7 @@ __all__ = [
     "LocalBackend",
     "RayBackend",
     "WorkerLostError",
+    "WorkerStartError",
     "make_backend",
 ]
 
@@ -175,6 +177,11 @@ class WorkerLostError(RuntimeError):
     """An episode's worker was lost on every one of its tries (e.g. the episode crashes its process)."""
 
 
+class WorkerStartError(RuntimeError):
+    """A Ray worker could not start: building its :class:`EpisodeWorker` raised (e.g. wbc_avoid is
+    not installed on the node it was placed on). Not retried: every new worker would fail alike."""
+
+
 def _import_ray():
     try:
         import ray
@@ -183,50 +190,91 @@ def _import_ray():
     return ray
 
 
-@dataclass(frozen=True)
+_ADDRESS = re.compile(r"(ray://)?[^\s:/]+:[0-9]{1,5}")
+
+
+@dataclass
 class RayBackend:
     """Ray: one actor per worker (each one CPU), an episode at a time each, results to the driver.
 
     Args:
         address: the cluster to join (``auto``: the one ``ray start`` made on this machine,
-            ``HOST:PORT``, ``ray://HOST:10001``); None: a local Ray instance started for the run
-            (and stopped after it). A Ray already initialized in this process is used as it is.
+            ``HOST:PORT``, ``ray://HOST:10001``); None: a new local Ray instance for the run, with
+            as many CPUs as ``workers`` (default: this machine's), stopped after the run. A Ray
+            already initialized in this process is used as it is, and left running.
         tries: runs of one episode before :class:`WorkerLostError`: when an actor dies (its process
             killed, its node gone), its episode goes back to the queue and a new actor takes its place.
 
-    Actors rather than tasks: an actor is a process that keeps its :class:`EpisodeWorker` (robot
-    model, compiled functions, controllers) across its episodes, and the driver knows which
-    episode each runs, so a lost one is rerun (its result is yielded once: a late duplicate of a
-    rerun episode is never fetched, and the store would refuse it).
+    Actors rather than plain tasks: an actor is a process that keeps its :class:`EpisodeWorker`
+    (robot model, compiled functions, controllers) across its episodes (each episode is one task
+    of it), and the driver knows which episode each runs, so a lost one is rerun (its result is
+    yielded once: the lost try returns nothing, and the store would refuse a second write anyway).
+    On a cluster, wbc_avoid (with its robot files: a plain ``pip install``) must be importable on
+    every node; the controller factory is sent by reference, the launches with each episode.
+    Workers beyond the CPUs Ray has are not started (their actors would wait for a CPU forever):
+    the run notes how many it got.
     """
 
     address: str | None = None
     tries: int = 3
     name: ClassVar[str] = "ray"
+    _started: bool = field(default=False, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.tries < 1:
             raise InvalidInputError(f"RayBackend.tries must be >= 1, got {self.tries}")
+        if self.address is not None and self.address != "auto" and not _ADDRESS.fullmatch(self.address):
+            raise InvalidInputError(
+                f"Ray address {self.address!r}: give auto (the cluster ray start made here), HOST:PORT or ray://HOST:PORT"
+            )
+
+    def connect(self, workers: int | None = None, note: Note = print) -> None:
+        """Start or join Ray now (``run`` does it when it has not been done): ``workers`` sizes a new
+        local instance. Raises InvalidInputError naming the address when no cluster answers there
+        (a ``HOST:PORT`` is first tried with a plain TCP connection, 10 s at most)."""
+        ray = _import_ray()
+        if ray.is_initialized():
+            return
+        start = time.perf_counter()
+        if self.address is None:
+            ray.init(address="local", num_cpus=workers, include_dashboard=False)
+        else:
+            if self.address != "auto":  # Ray itself retries an address where nothing listens for minutes
+                host, _, port = self.address.removeprefix("ray://").rpartition(":")
+                try:
+                    socket.create_connection((host, int(port)), timeout=10.0).close()
+                except OSError as exc:
+                    raise InvalidInputError(f"Ray address {self.address!r}: nothing answers at {host}:{port} ({exc})") from exc
+            try:
+                ray.init(address=self.address)
+            except ConnectionError as exc:
+                raise InvalidInputError(f"Ray address {self.address!r}: no Ray cluster answers there ({exc})") from exc
+        self._started = True
+        cpus = ray.cluster_resources().get("CPU", 0)
+        where = "a local Ray instance" if self.address is None else f"the Ray cluster at {self.address}"
+        note(f"ray: {where}, {cpus:g} CPUs, {len(ray.nodes())} node(s), joined in {time.perf_counter() - start:.1f} s")
 
     def run(self, task: GridTask, jobs: Sequence[Job], workers: int | None, note: Note) -> Iterator[EpisodeResult]:
-        if not jobs:
-            return
         ray = _import_ray()
         lost_errors = (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError)
-        started = not ray.is_initialized()
-        if started:
-            start = time.perf_counter()
-            if self.address is None:
-                ray.init(include_dashboard=False)
-            else:
-                ray.init(address=self.address)
-            cpus = ray.cluster_resources().get("CPU", 1)
-            where = "a local Ray instance" if self.address is None else f"the Ray cluster at {self.address}"
-            note(f"ray: {where}, {cpus:g} CPUs, {len(ray.nodes())} node(s), joined in {time.perf_counter() - start:.1f} s")
-        # One CPU per actor (Ray sets OMP_NUM_THREADS to it; the actors inherit the rest of the
-        # environment from ray start's, or from this process for a local instance).
+        try:
+            if jobs:
+                self.connect(workers, note)
+                yield from self._run(ray, lost_errors, task, jobs, workers, note)
+        finally:
+            if self._started:
+                ray.shutdown()
+                self._started = False
+
+    def _run(self, ray, lost_errors, task: GridTask, jobs: Sequence[Job], workers: int | None, note: Note) -> Iterator[EpisodeResult]:
+        # One CPU per actor: Ray sets OMP_NUM_THREADS=1 in its process, which OpenBLAS and MKL follow
+        # unless ray start's environment sets their own variables. (A runtime_env setting them
+        # costs about a second per worker: Ray can no longer hand it a process it started ahead.)
         actor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(EpisodeWorker)
-        workers = min(workers or int(ray.cluster_resources().get("CPU", 1)) or 1, len(jobs))
+        cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        if workers is not None and workers > cpus:
+            note(f"ray: {workers} workers asked, but Ray has {cpus} CPU(s): {cpus} worker(s)")
+        workers = min(workers or cpus, cpus, len(jobs))
         created: dict = {}  # actor -> when it was asked for
         first = _FirstResults()
 
@@ -250,6 +298,8 @@ class RayBackend:
                 try:
                     result = first(ray.get(ref), created[worker])
                 except lost_errors as exc:
+                    if getattr(exc, "actor_init_failed", False):
+                        raise WorkerStartError(f"a Ray worker could not build its EpisodeWorker: {exc}") from exc
                     key = job[0]
                     where = f"{key.run.controller} {key.config} {key.sensing_range:g} m trajectory {key.trajectory}"
                     if attempt >= self.tries:
@@ -267,19 +317,26 @@ class RayBackend:
         finally:
             for worker in actors:
                 ray.kill(worker, no_restart=True)
-            if started:
-                ray.shutdown()
 
 
 BACKENDS = ("local", "ray")
 
 
 def make_backend(name: str, address: str | None = None) -> Backend:
-    """The backend of a command line's ``--backend NAME [--address ADDRESS]`` (address: Ray only)."""
+    """The backend of a command line's ``--backend NAME [--address ADDRESS]`` (address: Ray only).
+
+    Raises InvalidInputError naming the value for an unknown backend, an address without
+    ``--backend ray`` or a malformed address, and for ``ray`` when Ray is not installed; nothing
+    is started (:meth:`RayBackend.connect` joins the cluster)."""
     if name == "local":
         if address is not None:
-            raise InvalidInputError("--address is the Ray cluster's: it needs --backend ray")
+            raise InvalidInputError(f"--address {address!r} is a Ray cluster's: it needs --backend ray")
         return LocalBackend()
     if name == "ray":
-        return RayBackend(address)
+        backend = RayBackend(address)
+        try:
+            _import_ray()
+        except ImportError as exc:
+            raise InvalidInputError(f"--backend ray: {exc}") from None
+        return backend
     raise InvalidInputError(f"unknown backend {name!r}; choose from {BACKENDS}")

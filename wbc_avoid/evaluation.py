@@ -208,78 +208,100 @@ def run_grid(
                         bar.step(result)
             finally:
                 getattr(results, "close", lambda: None)()  # a generator's: stops the workers when the loop ends early
-            bar.close()
+                bar.close()
         finally:
             store.export_csv(out / EXPORT_NAME)
         return [row for row in store.rows(run) if EpisodeKey.of_row(row) in wanted]
 
 
 class GridProgress:
-    """The driver's progress lines on stderr (both backends): done / total, episodes per minute and
-    ETA, after each finished episode but at most every ``every`` seconds (and after the last one);
-    at the end, the workers' start-up costs.
+    """The driver's progress bar on stderr (both backends), a tqdm bar: done / total, this run's
+    episodes, successes and episodes per minute, elapsed time and ETA, redrawn at most every
+    ``every`` seconds (and at the end); the backend's notes (a lost worker, the cluster joined)
+    printed above it; at the end, one line with the workers' start-up costs.
 
-    After a run: ``startup`` (worker -> seconds it spent building its robot model and controllers),
-    ``episodes`` (worker -> episodes it ran), ``new`` (episodes this run), ``elapsed`` [s],
-    ``notes`` (what the backend reported: a lost worker, the cluster joined).
+    After a run: ``startup`` (worker -> seconds it spent getting ready: process, imports, robot
+    model, controllers), ``episodes`` (worker -> episodes it ran), ``new`` (episodes this run),
+    ``elapsed`` [s], ``notes`` (the backend's messages).
     """
 
     def __init__(self, enabled: bool = True, stream: TextIO | None = None, every: float = 5.0) -> None:
         self.enabled, self.stream, self.every = enabled, stream, every
-        self.start(0, 0, "local")
+        self._bar = None
+        self._reset(0, 0, "local")
 
-    def start(self, total: int, done: int, backend: str) -> None:
+    def _reset(self, total: int, done: int, backend: str) -> None:
         self.total, self.done, self.backend = total, done, backend
-        self.t0, self.new, self.successes, self.last = time.perf_counter(), 0, 0, -float("inf")
+        self.t0, self.new, self.successes = time.perf_counter(), 0, 0
         self.startup: dict[str, float] = {}
         self.episodes: dict[str, int] = {}
         self.notes: list[str] = []
 
+    def start(self, total: int, done: int, backend: str) -> None:
+        """A run of ``total`` episodes of which ``done`` are in the store already, on ``backend``."""
+        from tqdm import tqdm
+
+        self._reset(total, done, backend)
+        self._bar = tqdm(
+            total=total,
+            initial=done,
+            desc=self._counts(),
+            file=self._stream,
+            disable=not self.enabled,
+            mininterval=self.every,
+            miniters=1,
+            smoothing=0.0,  # the ETA from this run's mean rate
+            dynamic_ncols=True,
+            bar_format=f"[{backend}] {{n_fmt}}/{{total_fmt}} episodes |{{bar:16}}| {{desc}}, elapsed {{elapsed}}, ETA {{remaining}}",
+        )
+
+    @property
+    def _stream(self) -> TextIO:
+        return self.stream or sys.stderr
+
     @property
     def elapsed(self) -> float:
+        """Seconds since :meth:`start` [s]."""
         return time.perf_counter() - self.t0
 
-    def _write(self, line: str) -> None:
-        if self.enabled:
-            stream = self.stream or sys.stderr
-            stream.write(line + "\n")
-            stream.flush()
+    def _counts(self) -> str:
+        elapsed = self.elapsed
+        rate = 60.0 * self.new / elapsed if elapsed > 0 else 0.0
+        return f"{self.new} this run, {self.successes} successes, {rate:.1f} episodes/min"
 
     def note(self, message: str) -> None:
+        """A backend's message: kept in ``notes`` and printed above the bar."""
         self.notes.append(message)
-        self._write(f"[{self.backend}] {message}")
+        if self.enabled:
+            from tqdm import tqdm
+
+            tqdm.write(f"[{self.backend}] {message}", file=self._stream)
 
     def step(self, result: EpisodeResult) -> None:
+        """One episode stored."""
         self.done += 1
         self.new += 1
         self.successes += int(result.outcome.success)
         self.startup[result.worker] = self.startup.get(result.worker, 0.0) + result.startup
         self.episodes[result.worker] = self.episodes.get(result.worker, 0) + 1
-        now = time.perf_counter()
-        if now - self.last < self.every and self.done < self.total:
-            return
-        self.last = now
-        elapsed = now - self.t0
-        rate = 60.0 * self.new / elapsed if elapsed > 0 else float("inf")
-        eta = (self.total - self.done) * elapsed / self.new
-        self._write(
-            f"[{self.backend}] {self.done}/{self.total} episodes ({self.new} this run, {self.successes} successes), "
-            f"{rate:.1f} episodes/min, elapsed {_duration(elapsed)}, ETA {_duration(eta)}"
-        )
+        if self._bar is not None:
+            self._bar.set_description_str(self._counts(), refresh=False)
+            self._bar.update(1)
 
     def close(self) -> None:
-        if self.startup:
+        """The bar's last state, then the workers' start-up costs."""
+        if self._bar is not None:
+            self._bar.set_description_str(self._counts(), refresh=False)
+            self._bar.close()
+            self._bar = None
+        if self.startup and self.enabled:
             costs = sorted(self.startup.values())
-            self._write(
-                f"[{self.backend}] {len(costs)} worker(s), start-up (robot model, compiled functions, controllers) "
-                f"per worker: mean {np.mean(costs):.1f} s, max {costs[-1]:.1f} s"
+            stream = self._stream
+            stream.write(
+                f"[{self.backend}] {len(costs)} worker(s), start-up (process, robot model, compiled functions, controllers) "
+                f"per worker: mean {np.mean(costs):.1f} s, max {costs[-1]:.1f} s\n"
             )
-
-
-def _duration(seconds: float) -> str:
-    seconds = int(round(seconds))
-    hours, rest = divmod(seconds, 3600)
-    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
+            stream.flush()
 
 
 CONTROLLERS = ("mpc", "hold")

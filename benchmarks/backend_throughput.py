@@ -91,7 +91,13 @@ def main(argv: list[str] | None = None) -> int:
                 + (f" ({notes})" if notes else "")
             )
     names = list(rows)
-    same = all(comparable(rows[names[0]]) == comparable(rows[other]) for other in names[1:])
+    same = True
+    for other in names[1:]:
+        for a, b in zip(comparable(rows[names[0]]), comparable(rows[other]), strict=True):
+            if a != b:
+                same = False
+                fields = sorted(k for k in a if a[k] != b[k])
+                print(f"trajectory {a['trajectory']}: {names[0]} and {other} differ in {', '.join(fields)}")
     print(f"same records on {', '.join(names)} (but wall times): {'yes' if same else 'NO'}")
     return 0 if same else 1
 

@@ -9,7 +9,7 @@ per knot, over a horizon of ``--knots`` knots:
 * the library's path for the same quantities: Pinocchio kinematics and the site Jacobians
   (``framesForwardKinematics``, ``computeJointJacobians``, one ``getFrameJacobian`` per site);
 * the CasADi function evaluated by its virtual machine, one ``map`` call over the horizon;
-* the same, compiled with the C compiler (``-O2``, :func:`wbc_avoid.costs.symbolic.compile_function`),
+* the same, compiled with the C compiler (``-O1``, :func:`wbc_avoid.costs.symbolic.compile_function`),
   where one is found.
 
 Then the Gauss-Newton blocks of the same residual with unit weights per site (its gradient
@@ -174,8 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             build = time.perf_counter() - t
             difference = np.abs(np.array(compiled(Q, C)[1]) - np.array(horizon(Q, C)[1])).max()
-            print(f"compiled vs virtual machine: {difference:.1e}; the C compiler (-O2) took {build:.1f} s for both functions")
-            rows.append(("the same, compiled (C compiler, -O2)", best(lambda: compiled(Q, C))))
+            print(f"compiled vs virtual machine: {difference:.1e}; the C compiler (-O1) took {build:.1f} s for both functions")
+            rows.append(("the same, compiled (C compiler, -O1)", best(lambda: compiled(Q, C))))
             value, jacobian = compiled(Q, C)
             jac = np.ascontiguousarray(np.asarray(ca.densify(jacobian))[3 * n :].reshape(n, T, nv).transpose(1, 0, 2))  # (T, n, nv)
             r = np.asarray(value)[3 * n :].T  # (T, n)

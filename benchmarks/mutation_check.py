@@ -131,6 +131,55 @@ DEFAULT_MUTATIONS: tuple[Mutation, ...] = (
         ("tests/test_symbolic.py::test_symbolic_residual_end_to_end",),
         "frame velocity's d/dq wrong by a term perpendicular to v (invisible through sumsqr(v))",
     ),
+    # The compiled knot (issue 19): wrong changes its tests must catch.
+    Mutation(
+        "symbolic-base-rotation-sign",
+        "wbc_avoid/costs/symbolic_kinematics.py",
+        "base_rotation = rot0 @ (ca.SX.eye(3) + skew(dq[3:6]))",
+        "base_rotation = rot0 @ (ca.SX.eye(3) - skew(dq[3:6]))",
+        ("tests/test_compiled_knot.py::test_every_feature_equals_pinocchio",),
+        "the free flyer's rotation perturbed the wrong way round",
+    ),
+    Mutation(
+        "symbolic-base-twist-world",
+        "wbc_avoid/costs/symbolic_kinematics.py",
+        "base_position = q[0:3] + rot0 @ dq[0:3]",
+        "base_position = q[0:3] + dq[0:3]",
+        ("tests/test_compiled_knot.py::test_every_feature_equals_pinocchio",),
+        "the free flyer's linear perturbation taken in the world frame, not the base frame",
+    ),
+    Mutation(
+        "symbolic-velocity-ignores-dv",
+        "wbc_avoid/costs/symbolic_kinematics.py",
+        "self.v = v + dv",
+        "self.v = v + 0 * dv",
+        ("tests/test_compiled_knot.py::test_every_feature_equals_pinocchio",),
+        "velocities without their derivative in v",
+    ),
+    Mutation(
+        "compiled-knot-hessian-without-norm",
+        "wbc_avoid/costs/compiled_knot.py",
+        "parts.append((value, weight * (jac.T @ g), weight * (jac.T @ hess @ jac)))",
+        "parts.append((value, weight * (jac.T @ g), weight * (jac.T @ jac)))",
+        ("tests/test_compiled_knot.py::test_compiled_knot_equals_the_cost_sum",),
+        "the Gauss-Newton Hessian without the norm's Hessian",
+    ),
+    Mutation(
+        "compiled-horizon-drops-skipped-hessian",
+        "wbc_avoid/costs/compiled_knot.py",
+        "L[:, 1:, 1:] += w[:, None, None] * (Z.transpose(0, 2, 1) @ HZ)",
+        "L[:, 1:, 1:] += 0.0 * (Z.transpose(0, 2, 1) @ HZ)",
+        ("tests/test_compiled_knot.py::test_the_compiled_horizon_equals_the_numeric_batch",),
+        "the skipped (contact-force) terms' Hessian left out of the horizon's blocks",
+    ),
+    Mutation(
+        "norm-rectify-expression",
+        "wbc_avoid/costs/norms.py",
+        "return p * ca.sum1(ca.fmax(x, 0.0) + ca.log1p(ca.exp(-ca.fabs(x))))",
+        "return p * ca.sum1(ca.fmax(x, 0.0) + ca.log1p(ca.exp(ca.fabs(x))))",
+        ("tests/test_compiled_knot.py::test_norm_expressions_equal_their_values",),
+        "rectify's CasADi softplus with the wrong sign",
+    ),
 )
 
 

@@ -407,6 +407,12 @@ class AvoidMPC:
             :meth:`set_skin_faults` can give each episode its faults (the robustness figures'
             skin perturbations, :mod:`wbc_avoid.perturbation`). False (default): the nominal
             terms, which take no faults.
+        compiled_costs: evaluate the running knots' costs as one CasADi function of the state
+            per knot, mapped over the horizon (:mod:`wbc_avoid.costs.compiled_knot`; the
+            features from symbolic kinematics instead of Pinocchio, the contact-force terms
+            numerically): "vm" in CasADi's virtual machine, "c" C-compiled (gcc, cached on disk;
+            the first build takes minutes). None (default): the numeric batch. Same plans up to
+            rounding.
     """
 
     def __init__(
@@ -453,6 +459,7 @@ class AvoidMPC:
         standing_after: str = "pass",
         targets: str = "hold",
         skin_faults: bool = False,
+        compiled_costs: str | None = None,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -465,6 +472,9 @@ class AvoidMPC:
             raise InvalidInputError(f"skin_faults must be True or False, got {skin_faults!r}")
         if targets not in ("hold", "smooth"):
             raise InvalidInputError(f"targets must be 'hold' or 'smooth', got {targets!r}")
+        if compiled_costs not in (None, "vm", "c"):
+            raise InvalidInputError(f"compiled_costs must be None, 'vm' or 'c', got {compiled_costs!r}")
+        self.compiled_costs = compiled_costs
         if standing_iter is not None:
             _check_iterations("standing_iter", standing_iter)
         if effort_bounds is None:
@@ -638,7 +648,7 @@ class AvoidMPC:
     def _knot(self, terminal: bool, dt: float, start: float) -> tuple[IntegratedActionModel, list]:
         model = IntegratedActionModel.from_robot(self.robot, dt=dt, actuation="pd", pd_theta=self.pd_theta)
         ndx, nu = model.state.ndx, model.nu
-        costs = CostSum(model.state, nu, terminal=terminal)
+        costs = CostSum(model.state, nu, terminal=terminal, compiled=None if terminal else self.compiled_costs)
         # the terminal knot is the horizon's end, at or after every capture_after in [0, horizon]
         # (its start, T dt, falls short of the horizon when dt does not divide it: 0.99 s for 1 s)
         capture = self.capture_weight if terminal or start >= self.capture_after - 1e-9 else 0.0

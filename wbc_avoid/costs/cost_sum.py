@@ -393,14 +393,24 @@ class CostSum:
         state: ``StateMultibody`` or ``StateVector`` (gives nx and ndx).
         nu: control dimension.
         terminal: a terminal cost: terms whose residual uses u are refused.
+        compiled: how a horizon of knots with this sum evaluates it (:class:`~wbc_avoid.dynamics.integrated._KnotBatch`):
+            None (default) the numeric batch (:class:`~wbc_avoid.costs.horizon.HorizonCostBatch`,
+            features from Pinocchio); "vm" or "c" the compiled knot
+            (:class:`~wbc_avoid.costs.compiled_knot.CompiledHorizonCosts`, one CasADi function of
+            the state for the terms it can write) in CasADi's virtual machine or C-compiled with
+            the system compiler (cached on disk). The same numbers up to rounding. A sum evaluated
+            alone (:meth:`calc`, :meth:`calc_diff`) always takes the numeric path.
     """
 
-    def __init__(self, state, nu: int, *, terminal: bool = False) -> None:
+    def __init__(self, state, nu: int, *, terminal: bool = False, compiled: str | None = None) -> None:
         if int(nu) != nu or nu < 0:
             raise CostConfigError(f"CostSum: nu must be an integer >= 0, got {nu!r}")
+        if compiled not in (None, "vm", "c"):
+            raise CostConfigError(f"CostSum: compiled must be None, 'vm' or 'c', got {compiled!r}")
         self.state = state
         self.nx, self.ndx, self.nu = int(state.nx), int(state.ndx), int(nu)
         self.terminal = bool(terminal)
+        self.compiled = compiled
         self._terms: dict[str, CostTerm] = {}
 
     # ------------------------------------------------------------ containers

@@ -76,6 +76,12 @@ class Feature(ABC):
     def jacobian_u(self, pin_data: pin.Data, x: np.ndarray, out: np.ndarray) -> None:  # noqa: B027
         """Write d phi / du into ``out`` (size, nu); a feature that does not use u leaves it untouched (zero)."""
 
+    def expression(self, kin):
+        """phi (size) as a CasADi expression of a :class:`~wbc_avoid.costs.symbolic_kinematics.SymbolicKinematics`
+        (the compiled knot, :mod:`wbc_avoid.costs.compiled_knot`); NotImplementedError for a feature
+        without one (its terms stay on the Pinocchio path)."""
+        raise NotImplementedError(f"{type(self).__name__} has no symbolic form")
+
 
 class FramePosition(Feature):
     """World position [m] of a frame: J = (R J_local)[:3] (world-aligned linear Jacobian)."""
@@ -86,6 +92,9 @@ class FramePosition(Feature):
 
     def value(self, pin_data, x, out):
         out[:] = pin_data.oMf[self.frame_id].translation
+
+    def expression(self, kin):
+        return kin.frame_placement(self.frame_id)[1]
 
     def jacobian(self, pin_data, x, out):
         jac = pin.getFrameJacobian(self.model, pin_data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
@@ -103,6 +112,9 @@ class FrameAxis(Feature):
     def value(self, pin_data, x, out):
         out[:] = pin_data.oMf[self.frame_id].rotation[:, self.axis]
 
+    def expression(self, kin):
+        return kin.frame_placement(self.frame_id)[0][:, self.axis]
+
     def jacobian(self, pin_data, x, out):
         jac = pin.getFrameJacobian(self.model, pin_data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
         a = pin_data.oMf[self.frame_id].rotation[:, self.axis]
@@ -117,6 +129,9 @@ class CenterOfMass(Feature):
 
     def value(self, pin_data, x, out):
         out[:] = pin_data.com[0]
+
+    def expression(self, kin):
+        return kin.com()
 
     def jacobian(self, pin_data, x, out):
         out[:, : self.nv] = pin_data.Jcom
@@ -136,6 +151,9 @@ class CenterOfMassVelocity(Feature):
 
     def value(self, pin_data, x, out):
         out[:] = pin_data.vcom[0]
+
+    def expression(self, kin):
+        return kin.com_velocity()
 
     def jacobian(self, pin_data, x, out):
         pin.centerOfMass(self.model, pin_data, x[: self.nq], x[self.nq :], True)
@@ -158,6 +176,9 @@ class FrameLinearVelocity(Feature):
 
     def value(self, pin_data, x, out):
         out[:] = pin.getFrameVelocity(self.model, pin_data, self.frame_id, pin.LOCAL_WORLD_ALIGNED).linear
+
+    def expression(self, kin):
+        return kin.frame_velocity(self.frame_id)
 
     def jacobian(self, pin_data, x, out, derivatives_ready: bool = False):
         """``derivatives_ready``: ``computeForwardKinematicsDerivatives`` already ran on ``pin_data`` at x (a group does it once)."""
@@ -183,6 +204,9 @@ class JointPositions(Feature):
     def value(self, pin_data, x, out):
         out[:] = x[7 : self.nq]
 
+    def expression(self, kin):
+        return kin.q_joints
+
     def jacobian(self, pin_data, x, out):
         out[:, 6 : self.nv] = self._eye
 
@@ -198,6 +222,9 @@ class JointVelocities(Feature):
 
     def value(self, pin_data, x, out):
         out[:] = x[self.nq + 6 :]
+
+    def expression(self, kin):
+        return kin.v[6:]
 
     def jacobian(self, pin_data, x, out):
         out[:, self.nv + 6 :] = self._eye

@@ -179,6 +179,40 @@ class Norm:
         """
         return _DERIVS[self.kind](r, self.p, self.q, g, hd, u)
 
+    def expression(self, r):
+        """The value at a CasADi column ``r`` as a CasADi expression (the compiled knot,
+        :mod:`wbc_avoid.costs.compiled_knot`, whose derivatives CasADi takes from it): the formulas
+        of the table above, with rectify's stable softplus and cosh's clamp at
+        :data:`COSH_ARG_MAX`. Equal to :meth:`value` (tested). The norms whose Hessian is singular at
+        0 (power loss p < 2, L22 and smooth abs 2 q < 2) have none: NotImplementedError.
+        """
+        import casadi as ca
+
+        k, p, q = self.kind, self.p, self.q
+        if k == NormKind.NULL:
+            return r[0]
+        if k == NormKind.QUADRATIC:
+            return 0.5 * ca.sumsqr(r)
+        if k == NormKind.L2:
+            return ca.sqrt(ca.sumsqr(r) + p * p) - p
+        if k == NormKind.L22 and q >= 2.0:
+            return (ca.sumsqr(r) ** (0.5 * q) + p**q) ** (1.0 / q) - p
+        if k == NormKind.COSH:
+            x = ca.fmin(ca.fmax(r / p, -COSH_ARG_MAX), COSH_ARG_MAX)
+            return 2.0 * p * p * ca.sumsqr(ca.sinh(0.5 * x))
+        if k == NormKind.POWER_LOSS and p >= 2.0:
+            return ca.sum1((r * r) ** (0.5 * p))
+        if k == NormKind.SMOOTH_ABS:
+            return ca.sum1(ca.sqrt(r * r + p * p) - p)
+        if k == NormKind.SMOOTH_ABS2 and q >= 2.0:
+            return ca.sum1(((r * r) ** (0.5 * q) + p**q) ** (1.0 / q) - p)
+        if k == NormKind.RECTIFY:
+            if p <= 0.0:
+                return ca.sum1(ca.fmax(r, 0.0))
+            x = r / p
+            return p * ca.sum1(ca.fmax(x, 0.0) + ca.log1p(ca.exp(-ca.fabs(x))))
+        raise NotImplementedError(f"{self!r} has no CasADi form (its Hessian is singular at 0)")
+
     def _eval(self, r: np.ndarray, g: np.ndarray | None, H: np.ndarray | None) -> float:
         value = _VALUE[self.kind](r, self.p, self.q)
         if g is not None:

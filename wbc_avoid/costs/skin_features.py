@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import casadi as ca
 import numpy as np
 import pinocchio as pin
 
@@ -267,6 +268,9 @@ class SitePositions(ObstacleFeature):
         self._read(pin_data, x)
         out[:] = self.positions.reshape(-1)
 
+    def expression(self, kin):
+        return ca.vertcat(*(kin.frame_placement(f)[1] for f in self.frame_ids))
+
     def jacobian(self, pin_data, x, out):
         self._read(pin_data, x)
         if self.active_range is not None:
@@ -300,6 +304,9 @@ class SiteAxes(ObstacleFeature):
     def value(self, pin_data, x, out):
         self._read(pin_data, x)
         out[:] = self.kin.rotations[self._kin_rows, :, self.axis].reshape(-1)
+
+    def expression(self, kin):
+        return ca.vertcat(*(kin.frame_placement(f)[0][:, self.axis] for f in self.frame_ids))
 
     def jacobian(self, pin_data, x, out):
         self._read(pin_data, x)
@@ -345,6 +352,9 @@ class CPSDistances(ObstacleFeature):
             out[:, : self.nv] = 0.0
         sensors = self._gate()
         out[sensors, : self.nv] = self._surface_distance_rows(pin_data, x, sensors)
+
+    def expression(self, kin):
+        return ca.vertcat(*(ca.norm_2(kin.frame_placement(f)[1] - kin.obstacle) - self.obstacle_radius for f in self.frame_ids))
 
 
 class ToFRanges(ObstacleFeature):

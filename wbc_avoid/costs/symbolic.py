@@ -10,7 +10,7 @@ control (``Feature.uses_u``, e.g. the knot's contact forces) add their part,
 
 Evaluation goes through CasADi's buffer interface (no Python-side conversion,
 ~0.3 us per call for small functions). With ``compile=True`` the function is
-turned into C, compiled once with the system C compiler and cached on disk
+turned into C, compiled once with the system C compiler (``-O1``) and cached on disk
 (``$WBC_AVOID_CACHE`` or ``~/.cache/wbc_avoid/casadi``), so a second start
 loads the shared library directly.
 
@@ -89,7 +89,9 @@ def compile_function(function: ca.Function, folder: Path | None = None) -> ca.Fu
             generator.add(function)
             generator.generate(tmp + os.sep)
             built = Path(tmp) / library.name
-            cmd = [compiler, "-O2", "-fPIC", "-shared", str(Path(tmp) / source), "-o", str(built)]
+            # -O1: as fast as -O2 on the compiled knot (0.043 against 0.045 ms per evaluation) and
+            # compiled in 109 s instead of 190 s (-O0: 29 s, but 4x slower to run)
+            cmd = [compiler, "-O1", "-fPIC", "-shared", str(Path(tmp) / source), "-o", str(built)]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
                 raise CostConfigError(f"compiling {name} failed: {proc.stderr[-2000:]}")

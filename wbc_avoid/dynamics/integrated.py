@@ -583,7 +583,12 @@ class _KnotBatch:
             ):
                 return None
         costs, cdatas = [m.costs for m in models], [d.costs for d in datas]
-        cost_batch = CostSumBatch.create(costs, cdatas, L) or HorizonCostBatch.create(costs, cdatas, L)
+        cost_batch = None
+        if getattr(costs[0], "compiled", None) is not None:
+            from ..costs.compiled_knot import CompiledHorizonCosts
+
+            cost_batch = CompiledHorizonCosts.create(costs, cdatas, L)
+        cost_batch = cost_batch or CostSumBatch.create(costs, cdatas, L) or HorizonCostBatch.create(costs, cdatas, L)
         if cost_batch is None:
             return None
         return cls(list(models), list(datas), F, L, cost_batch)
@@ -667,6 +672,9 @@ class _KnotBatch:
         cost sums cache theirs the same way)."""
         from ..costs.cost_sum import _edits
 
+        own = getattr(self.cost_batch, "kinematic_needs", None)
+        if own is not None:  # a batch that reads less than the sums declare (the compiled knot)
+            return own()
         cached = self.__dict__.get("_needs_cache")
         if cached is None or cached[0] != _edits[0]:
             cached = self._needs_cache = (_edits[0], [m.costs.kinematic_needs() for m in self.models])

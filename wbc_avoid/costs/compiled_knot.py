@@ -1,0 +1,462 @@
+"""A knot's costs and Gauss-Newton blocks as one CasADi function of the state (the compiled knot).
+
+:class:`CompiledKnotCosts` takes a knot's :class:`~wbc_avoid.costs.cost_sum.CostSum` and writes
+every term it can (a :class:`~wbc_avoid.costs.symbolic.SymbolicResidual` whose features have a
+symbolic form, :meth:`Feature.expression <wbc_avoid.costs.features.Feature.expression>`, and whose
+norm has one, :meth:`Norm.expression <wbc_avoid.costs.norms.Norm.expression>`) as one expression of
+the knot's state and control: the features from :class:`~wbc_avoid.costs.symbolic_kinematics.SymbolicKinematics`
+(no Pinocchio call), the terms' own residual expressions on them, their norms and weights. One
+evaluation gives, with z = (dx, u) the tangent of the state (2 nv) and the control (nu) at the point:
+
+* ``cost``: the weighted value ``w n(r)`` of every compiled term;
+* the Gauss-Newton blocks of their sum: ``L_z = Σ w J_rᵀ ∇n(r)`` and ``L_zz = Σ w J_rᵀ ∇²n(r) J_r``
+  (J_r = dr/dz), split into ``Lx, Lu, Lxx, Lxu, Luu``: what
+  :meth:`CostSum.calc_diff <wbc_avoid.costs.cost_sum.CostSum.calc_diff>` writes for those terms.
+
+CasADi's symbolic sparsity skips every zero of the chain rule (a skin site's Jacobian touches only
+its chain's joints; a posture residual only the joint columns), which the library's numeric path
+pays for as dense products. The weights (0 for a term switched off) and every residual parameter
+and the obstacle centre are inputs, read from the terms and the features at each call, so edits
+and per-knot obstacle predictions need no rebuild.
+
+The terms it cannot write (contact forces, ToF ranges, any other residual) are listed in
+:attr:`CompiledKnotCosts.skipped`; their costs stay on the numeric path. ``compile=True`` turns the
+function into C with the system compiler (:func:`~wbc_avoid.costs.symbolic.compile_function`,
+cached on disk); without one the same function runs in CasADi's virtual machine, with the same
+numbers.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from . import CostConfigError
+from .cost_sum import CostSum
+from .skin_features import ObstacleFeature
+from .symbolic import SymbolicResidual, compile_function
+from .symbolic_kinematics import SymbolicKinematics
+
+__all__ = ["CompiledHorizonCosts", "CompiledKnotCosts", "CompiledKnotData", "evaluate", "gather_inputs"]
+
+
+def _feature_signature(f) -> tuple:
+    """What a feature's expression depends on besides the state and the obstacle."""
+    ids = getattr(f, "frame_ids", None)
+    return (
+        type(f),
+        f.name,
+        f.size,
+        getattr(f, "frame_id", None),
+        None if ids is None else tuple(ids),
+        getattr(f, "axis", None),
+        getattr(f, "obstacle_radius", None),
+    )
+
+
+def _term_signature(term) -> tuple | None:
+    """Everything a compiled term's expression depends on besides its inputs (None: cannot tell,
+    the residual has no cache key, so two knots' terms cannot be shown to share one function)."""
+    res = term.residual
+    key = getattr(res, "_key", None)
+    if key is None:
+        return None
+    norm = term.norm
+    return (term.name, type(res), key, (norm.kind, norm.p, norm.q), res.params.size, tuple(_feature_signature(f) for f in res.features))
+
+
+class CompiledKnotCosts:
+    """The compilable terms of a knot's CostSum as one CasADi function (module docstring).
+
+    Args:
+        costs: the knot's cost sum (its terms are read, not changed).
+        with_u: the knot has a control (a running knot); False: terminal, terms using u are skipped.
+        compile: C-compile the functions (cached on disk).
+
+    The function's inputs are ``(q, v, u, params, obstacle, weights)``: the state (nq + nv), the
+    control (nu, 0 when ``with_u`` is False), every compiled term's residual parameters in
+    order, the obstacle centre [m] and one weight per compiled term; its outputs the terms'
+    unweighted norm values, ``L_z`` (ndx + nu) and ``L_zz`` (dense, ndx + nu square).
+    ``values_function`` gives the values alone (the line search's need).
+
+    Attributes:
+        terms, names: the compiled terms (the cost sum's term objects) and their names, in order.
+        skipped: the other terms (name -> why), left to the numeric path.
+        signature: per compiled term, what its expression depends on (another knot whose terms
+            have the same signature shares these functions), None where it cannot be told.
+    """
+
+    def __init__(self, costs: CostSum, *, with_u: bool = True, compile: bool = False) -> None:
+        if not isinstance(costs, CostSum):
+            raise CostConfigError(f"CompiledKnotCosts takes a CostSum, got {type(costs).__name__}")
+        model = getattr(costs.state, "model", None)
+        if model is None:
+            raise CostConfigError("CompiledKnotCosts needs a cost sum on a multibody state (StateMultibody)")
+        nq, nv = model.nq, model.nv
+        self.model, self.nq, self.nv, self.ndx = model, nq, nv, 2 * nv
+        self.nu = costs.nu if with_u else 0
+        q, v, dx = ca.SX.sym("q", nq), ca.SX.sym("v", nv), ca.SX.sym("dx", 2 * nv)
+        u = ca.SX.sym("u", self.nu)
+        obstacle = ca.SX.sym("obstacle", 3)
+        kin = SymbolicKinematics(model, q, v, dx, obstacle)
+        self.terms, self.skipped = [], {}
+        norms, residuals, params, cache = [], [], [], {}
+        for term in costs:
+            why = self._why_not(term, with_u)
+            if why is None:
+                res = term.residual
+                try:
+                    feats = {}
+                    for f in res.features:
+                        if id(f) not in cache:
+                            cache[id(f)] = ca.vec(f.expression(kin))
+                        feats[f.name] = cache[id(f)]
+                    p = ca.SX.sym(f"p_{term.name}", res.params.size)
+                    blocks = {k: p[s] for k, s in res._param_slices.items()}
+                    r = ca.vec(ca.SX(res._expression(feats, blocks, u if res._expr_u else None)))
+                    r_sym = ca.SX.sym(f"r_{term.name}", r.numel())
+                    norm = term.norm.expression(r_sym)
+                except NotImplementedError as exc:
+                    why = str(exc)
+            if why is not None:
+                self.skipped[term.name] = why
+                continue
+            self.terms.append(term)
+            norms.append((norm, r_sym))
+            residuals.append(r)
+            params.append(p)
+        self.names = tuple(t.name for t in self.terms)
+        self.signature = tuple(_term_signature(t) for t in self.terms)
+        self.param_sizes = tuple(int(p.numel()) for p in params)
+        w = ca.SX.sym("w", len(self.terms))
+        P = ca.vertcat(*params) if params else ca.SX(0, 1)  # noqa: N806
+        z = ca.vertcat(dx, u)
+        nz = int(z.numel())
+        # Gauss-Newton: the norms' exact derivatives in r, the residuals' first derivatives in z
+        parts = []  # per term: value, its L_z and L_zz contributions
+        for (norm, r_sym), weight, r in zip(norms, ca.vertsplit(w) if norms else [], residuals, strict=True):
+            g, hess = ca.gradient(norm, r_sym), ca.hessian(norm, r_sym)[0]
+            value, g, hess = ca.substitute([norm, g, hess], [r_sym], [r])
+            jac = ca.jacobian(r, z)
+            parts.append((value, weight * (jac.T @ g), weight * (jac.T @ hess @ jac)))
+        self.nz = nz
+        self.compiled = bool(compile)
+        inputs = [q, v, u, P, obstacle, w]
+        # the terms that read the obstacle (the avoidance terms); a knot where none of them is on
+        # runs the variant without them (values 0 there), about half the work on the H12
+        self.reads_obstacle = tuple(any(isinstance(f, ObstacleFeature) for f in t.residual.features) for t in self.terms)
+        self.function, self.values_function = self._functions("compiled_knot", inputs, parts, dx, range(len(parts)))
+        clear = [j for j, reads in enumerate(self.reads_obstacle) if not reads]
+        if len(clear) < len(parts):
+            self.clear_function, self.clear_values_function = self._functions("compiled_knot_clear", inputs, parts, dx, clear)
+        else:
+            self.clear_function, self.clear_values_function = self.function, self.values_function
+
+    def _functions(self, name: str, inputs, parts, dx, which) -> tuple[ca.Function, ca.Function]:
+        """(values, L_z, L_zz) and (values) of the terms ``which`` (the others' values are 0)."""
+        which = set(which)
+        nz = self.nz
+        vals = [p[0] if j in which else ca.SX(1, 1) for j, p in enumerate(parts)]
+        lz, lzz = ca.SX.zeros(nz), ca.SX(nz, nz)
+        for j in sorted(which):
+            lz += parts[j][1]
+            lzz += parts[j][2]
+        vals = ca.vertcat(*vals) if vals else ca.SX(0, 1)
+        zero = ca.SX.zeros(dx.numel())
+        outs = ca.cse([ca.densify(ca.substitute(e, dx, zero)) for e in (vals, lz, lzz)])
+        function = ca.Function(name, inputs, outs)
+        values = ca.Function(name + "_values", inputs, [outs[0]])
+        if self.compiled:
+            return compile_function(function), compile_function(values)
+        return function, values
+
+    @staticmethod
+    def _why_not(term, with_u: bool) -> str | None:
+        res = term.residual
+        if not isinstance(res, SymbolicResidual):
+            return f"{type(res).__name__} is not a SymbolicResidual"
+        if any(f.uses_u for f in res.features):
+            return "a feature uses the control (contact forces come from the dynamics)"
+        if res.uses_u and not with_u:
+            return "uses the control on a terminal knot"
+        return None
+
+    def matches(self, costs: CostSum) -> bool:
+        """``costs`` (another knot's sum) has, in the same order, terms of this signature where this
+        knot has compiled terms, and the same other terms: its terms can share these functions."""
+        terms = list(costs)
+        if [t.name for t in terms if t.name not in self.skipped] != list(self.names):
+            return False
+        if any(t.name not in self.names and t.name not in self.skipped for t in terms):
+            return False
+        mine = iter(self.signature)
+        return all(_term_signature(t) == next(mine) for t in terms if t.name in self.names) and None not in self.signature
+
+
+class CompiledKnotData:
+    """Inputs and outputs of one evaluation of a :class:`CompiledKnotCosts` at one knot (buffers bound once).
+
+    Attributes:
+        values: the compiled terms' unweighted norm values.
+        Lz, Lzz: the Gauss-Newton gradient (ndx + nu) and Hessian of their weighted sum; ``Lx``,
+            ``Lu``, ``Lxx``, ``Lxu``, ``Luu`` are views of them.
+    """
+
+    def __init__(self, knot: CompiledKnotCosts) -> None:
+        nt, ndx, nz = len(knot.terms), knot.ndx, knot.nz
+        self.q, self.v, self.u = np.zeros(knot.nq), np.zeros(knot.nv), np.zeros(knot.nu)
+        self.params = np.zeros(sum(knot.param_sizes))
+        self.obstacle, self.weights = np.zeros(3), np.zeros(nt)
+        self.values = np.zeros(nt)
+        self.Lz = np.zeros(nz)
+        self.Lzz = np.zeros((nz, nz))
+        self.Lx, self.Lu = self.Lz[:ndx], self.Lz[ndx:]
+        self.Lxx, self.Lxu, self.Luu = self.Lzz[:ndx, :ndx], self.Lzz[:ndx, ndx:], self.Lzz[ndx:, ndx:]
+        args = (self.q, self.v, self.u, self.params, self.obstacle, self.weights)
+        self._diff, self._run_diff = knot.function.buffer()
+        self._calc, self._run_calc = knot.values_function.buffer()
+        for i, a in enumerate(args):
+            self._diff.set_arg(i, memoryview(a))
+            self._calc.set_arg(i, memoryview(a))
+        self._diff.set_res(0, memoryview(self.values))
+        self._diff.set_res(1, memoryview(self.Lz))
+        self._diff.set_res(2, memoryview(self.Lzz.reshape(-1)))  # symmetric: column-major = row-major
+        self._calc.set_res(0, memoryview(self.values))
+
+
+def gather_inputs(knot: CompiledKnotCosts, terms, x: np.ndarray, u: np.ndarray | None, params, obstacle, weights) -> None:
+    """Write a knot's inputs into the given arrays: its compiled terms' (``terms``, in the order of
+    ``knot.terms``) parameters, weights (0 where switched off) and the obstacle centre of their
+    skin features (CostConfigError where two differ)."""
+    offset, seen = 0, None
+    for j, (term, n) in enumerate(zip(terms, knot.param_sizes, strict=True)):
+        res = term.residual
+        params[offset : offset + n] = res.params
+        offset += n
+        weights[j] = term.weight if term.active else 0.0
+        for f in res.features:
+            if isinstance(f, ObstacleFeature):
+                if seen is None:
+                    seen = f.p_obs
+                    obstacle[:] = seen
+                elif not np.array_equal(f.p_obs, seen):
+                    raise CostConfigError(f"{f.name}: the skin features of one knot must share one obstacle centre")
+    if seen is None:
+        obstacle[:] = 0.0
+
+
+def evaluate(knot: CompiledKnotCosts, data: CompiledKnotData, terms, x: np.ndarray, u: np.ndarray | None, derivatives: bool = True) -> None:
+    """Evaluate a knot's compiled terms (``terms``: its cost sum's terms in the order of
+    ``knot.terms``) at (x, u) into ``data``: the values, and with ``derivatives`` the blocks."""
+    data.q[:] = x[: knot.nq]
+    data.v[:] = x[knot.nq :]
+    if knot.nu:
+        data.u[:] = u
+    gather_inputs(knot, terms, x, u, data.params, data.obstacle, data.weights)
+    (data._run_diff if derivatives else data._run_calc)()
+
+
+class CompiledHorizonCosts:
+    """The costs of T running knots through one :class:`CompiledKnotCosts` call per knot and
+    sweep: the cost batch of :class:`~wbc_avoid.dynamics.integrated._KnotBatch` (the protocol of
+    :class:`~wbc_avoid.costs.horizon.HorizonCostBatch`: ``prepare``, ``calc_residuals``,
+    ``finish_calc``, ``calc_diff_residuals``, ``finish``) for sums that ask for it
+    (:attr:`CostSum.compiled <wbc_avoid.costs.cost_sum.CostSum>`).
+
+    Knot 0's sum is compiled; every other knot must have terms of the same signatures
+    (:meth:`CompiledKnotCosts.matches`), whose parameters, obstacle centre (read at each call),
+    weights and activity (read after an edit) are the inputs. A knot where no term that reads
+    the obstacle is on runs the variant without those terms. The skipped terms (the contact
+    forces' wrench cone) are evaluated knot by knot by their residuals, their norms and
+    Gauss-Newton products batched over the knots. The knots then need from Pinocchio only what
+    the skipped terms read (:meth:`kinematic_needs`: nothing for the wrench cone). The cost datas
+    get their ``cost`` and per-term values (as :meth:`CostSum.calc`); the compiled terms'
+    residual datas are not written.
+    """
+
+    lxu_zero = False
+
+    def __init__(self, knot: CompiledKnotCosts, costs: list[CostSum], cdatas: list, L: np.ndarray) -> None:  # noqa: N803
+        self.knot, self.costs, self.cdatas, self.L = knot, costs, cdatas, L
+        T, nt = len(costs), len(knot.terms)
+        self.T = T
+        self.names = tuple(costs[0].names)
+        index = {n: j for j, n in enumerate(self.names)}
+        self._compiled_cols = np.array([index[n] for n in knot.names], dtype=np.intp)
+        self._skipped_cols = [index[n] for n in self.names if n in knot.skipped]
+        self._terms = [[c[n] for n in knot.names] for c in costs]
+        self._residuals = [[t.residual for t in ts] for ts in self._terms]
+        self._obstacle_feature = [
+            next((f for r in rs for f in r.features if isinstance(f, ObstacleFeature)), None) for rs in self._residuals
+        ]
+        self._skipped = [[c[self.names[j]] for j in self._skipped_cols] for c in costs]
+        self._skipped_rdatas = [[cd.terms[t.name].rdata for t in ts] for cd, ts in zip(cdatas, self._skipped, strict=True)]
+        self._tdatas = [tuple(cd.terms[n] for n in self.names) for cd in cdatas]
+        nq, nv, nu, nz = knot.nq, knot.nv, knot.nu, knot.nz
+        self.Q, self.V, self.U = np.zeros((T, nq)), np.zeros((T, nv)), np.zeros((T, nu))
+        self.P, self.O, self.Wc = np.zeros((T, sum(knot.param_sizes))), np.zeros((T, 3)), np.zeros((T, nt))
+        self.values = np.zeros((T, nt))
+        self.LZ, self.LZZ = np.zeros((T, nz)), np.zeros((T, nz, nz))
+        # per knot, the buffers of both variants bound to its rows (C-order rows are contiguous)
+        self._runs = []
+        for k in range(T):
+            args = (self.Q[k], self.V[k], self.U[k], self.P[k], self.O[k], self.Wc[k])
+            runs = []
+            for diff, values in ((knot.function, knot.values_function), (knot.clear_function, knot.clear_values_function)):
+                bd, rd = diff.buffer()
+                bc, rc = values.buffer()
+                for i, a in enumerate(args):
+                    bd.set_arg(i, memoryview(a))
+                    bc.set_arg(i, memoryview(a))
+                bd.set_res(0, memoryview(self.values[k]))
+                bd.set_res(1, memoryview(self.LZ[k]))
+                bd.set_res(2, memoryview(self.LZZ[k].reshape(-1)))  # symmetric: column-major = row-major
+                bc.set_res(0, memoryview(self.values[k]))
+                runs.append(((bd, rd), (bc, rc)))
+            self._runs.append(runs)
+        self._plan: list = []  # per knot, (diff run, values run) of the variant its activity needs
+        n_all = len(self.names)
+        self.W, self._A = np.zeros((T, n_all)), np.zeros((T, n_all))
+        self._Vall, self._C, self._tot = np.zeros_like(self.W), np.zeros_like(self.W), np.zeros(T)
+        # the skipped terms' residuals and Jacobians [Rx Ru], stacked over the knots
+        self._skip_r = [np.zeros((T, t.residual.nr)) for t in self._skipped[0]]
+        self._skip_z = [np.zeros((T, t.residual.nr, nz)) for t in self._skipped[0]]
+        self._stamp, self._ok = -1, False
+        self._needs = self._skipped_needs()
+
+    @classmethod
+    def create(cls, costs, cdatas, L) -> CompiledHorizonCosts | None:  # noqa: N803
+        """The batch, or None when these knots do not fit it (then another batch or the per-knot path)."""
+        if not costs or any(type(c) is not CostSum or c.terminal for c in costs):
+            return None
+        if any(not np.shares_memory(cd.Lxx, L) for cd in cdatas):
+            return None
+        try:
+            knot = CompiledKnotCosts(costs[0], compile=costs[0].compiled == "c")
+        except CostConfigError:
+            return None
+        if None in knot.signature or not all(knot.matches(c) for c in costs):
+            return None
+        return cls(knot, list(costs), list(cdatas), L)
+
+    def _skipped_needs(self) -> tuple[str, tuple[int, ...] | None]:
+        from ..kinematics import NONE, highest_level
+        from .residuals import kinematic_frames, kinematic_level
+
+        residuals = [t.residual for t in self._skipped[0]]
+        levels = [kinematic_level(r) for r in residuals]
+        frames: set[int] | None = set()
+        for r, level in zip(residuals, levels, strict=True):
+            if level != NONE:
+                f = kinematic_frames(r)
+                if f is None:
+                    frames = None
+                    break
+                frames.update(f)
+        return highest_level(levels), None if frames is None else tuple(sorted(frames))
+
+    def kinematic_needs(self) -> list:
+        """Per knot, the Pinocchio kinematics the skipped terms read (``(level, frames)``)."""
+        return [self._needs] * self.T
+
+    def prepare(self) -> bool:
+        """True when every knot still holds the compiled structure; after an edit, gathers the
+        weights and activity and picks each knot's variant."""
+        from .cost_sum import _edits
+
+        if self._stamp == _edits[0]:
+            return self._ok
+        self._stamp = _edits[0]
+        ok = all(c.names == self.names and self.knot.matches(c) for c in self.costs)
+        ok = ok and all(
+            all(c[t.name] is t and t.residual is r for t, r in zip(ts, rs, strict=True))
+            for c, ts, rs in zip(self.costs, self._terms, self._residuals, strict=True)
+        )
+        norms = [(t.norm.kind, t.norm.p, t.norm.q) for t in self._skipped[0]]
+        ok = ok and all([(t.norm.kind, t.norm.p, t.norm.q) for t in ts] == norms for ts in self._skipped)
+        self._ok = ok
+        if ok:
+            reads = np.array(self.knot.reads_obstacle, dtype=bool)
+            self._plan = []
+            for k, c in enumerate(self.costs):
+                for j, t in enumerate(c):
+                    self.W[k, j] = t.weight if t.active else 0.0
+                    self._A[k, j] = 1.0 if t.active else 0.0
+                self.Wc[k] = self.W[k, self._compiled_cols]
+                on = self._A[k, self._compiled_cols] > 0.0
+                variant = 0 if (on & reads).any() else 1
+                (_, diff), (_, values) = self._runs[k][variant]
+                self._plan.append((diff, values))
+        return ok
+
+    def _gather(self, xs: np.ndarray, us: np.ndarray) -> None:
+        nq, T = self.knot.nq, self.T  # noqa: N806
+        self.Q[:] = xs[:T, :nq]
+        self.V[:] = xs[:T, nq:]
+        self.U[:] = us[:T]
+        P, O = self.P, self.O  # noqa: N806, E741
+        concatenate = np.concatenate
+        for k, (rs, f) in enumerate(zip(self._residuals, self._obstacle_feature, strict=True)):
+            concatenate([r.params for r in rs], out=P[k])
+            if f is not None:
+                O[k] = f.p_obs
+
+    def calc_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:
+        """The compiled terms' values at every knot and the skipped terms' residuals."""
+        self._gather(xs, us)
+        for _, values in self._plan:
+            values()
+        for k, (terms, rdatas) in enumerate(zip(self._skipped, self._skipped_rdatas, strict=True)):
+            for t, rd in zip(terms, rdatas, strict=True):
+                if t.active:
+                    t.residual.calc(rd, xs[k], us[k], pin_datas[k])
+
+    def finish_calc(self) -> list[float]:
+        """Every knot's cost (returned) and per-term values into its cost data (as :meth:`CostSum.calc`)."""
+        from .cost_sum import _knot_costs
+
+        V = self._Vall  # noqa: N806
+        V[:, self._compiled_cols] = self.values
+        for k, (terms, rdatas) in enumerate(zip(self._skipped, self._skipped_rdatas, strict=True)):
+            for j, t, rd in zip(self._skipped_cols, terms, rdatas, strict=True):
+                V[k, j] = t.norm.value(rd.r) if t.active else 0.0
+        V *= self._A
+        return _knot_costs(V, self.W, self._C, self._tot, self.cdatas, self.names, self._tdatas)
+
+    def calc_diff_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:
+        """The compiled terms' blocks at every knot and the skipped terms' Jacobians."""
+        self._gather(xs, us)
+        for diff, _ in self._plan:
+            diff()
+        ndx = self.knot.ndx
+        for k, (terms, rdatas) in enumerate(zip(self._skipped, self._skipped_rdatas, strict=True)):
+            for i, (t, rd) in enumerate(zip(terms, rdatas, strict=True)):
+                if t.active:
+                    t.residual.calc_diff(rd, xs[k], us[k], pin_datas[k])
+                    self._skip_r[i][k] = rd.r
+                    z = self._skip_z[i][k]
+                    z[:, :ndx] = rd.Rx
+                    if rd.Ru.size:
+                        z[:, ndx:] = rd.Ru
+
+    def mark_dirty(self) -> None:
+        """Another writer fills the L blocks: nothing to do, :meth:`finish` assigns every block."""
+
+    def finish(self) -> None:
+        """Lx, Lu, Lxx, Lxu, Luu of every knot into L: the compiled blocks plus the skipped terms'."""
+        from .norms import derivatives_rows
+
+        L = self.L  # noqa: N806
+        L[:, 0, 1:] = self.LZ
+        L[:, 1:, 1:] = self.LZZ
+        for i, (t0, R, Z) in enumerate(zip(self._skipped[0], self._skip_r, self._skip_z, strict=True)):  # noqa: N806
+            j = self._skipped_cols[i]
+            w = self.W[:, j]  # 0 where off (the knot's stale rows are finite)
+            n = R.shape[1]
+            G, Hd, U, beta = np.zeros((self.T, n)), np.zeros((self.T, n)), np.zeros((self.T, n)), np.zeros(self.T)  # noqa: N806
+            derivatives_rows(t0.norm, R, G, Hd, U, beta)
+            L[:, 0, 1:] += np.einsum("k,kr,krz->kz", w, G, Z)
+            HZ = Hd[:, :, None] * Z  # noqa: N806
+            if beta.any():
+                HZ += beta[:, None, None] * U[:, :, None] * np.einsum("kr,krz->kz", U, Z)[:, None, :]
+            L[:, 1:, 1:] += w[:, None, None] * (Z.transpose(0, 2, 1) @ HZ)

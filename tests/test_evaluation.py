@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,16 @@ import pytest
 from conftest import load_benchmark
 
 from wbc_avoid import InvalidInputError
-from wbc_avoid.evaluation import FIELDS, LEGACY_FIELDS, action_magnitude, load_results, make_controller, parse_options, run_grid
+from wbc_avoid.evaluation import (
+    FIELDS,
+    LEGACY_FIELDS,
+    GridProgress,
+    action_magnitude,
+    load_results,
+    make_controller,
+    parse_options,
+    run_grid,
+)
 from wbc_avoid.launcher import sample_trajectories
 from wbc_avoid.report import hit_shapes, summary_markdown, write_figures
 from wbc_avoid.results import EXPORT_FIELDS, STORE_NAME, ResultsStore, RunKey, TrajectorySet
@@ -77,11 +87,18 @@ def test_records_are_deterministic(h12, tmp_path):
 
 
 def test_two_workers_match_one(h12, tmp_path):
+    """The local pool of two processes gives the one-process records; its progress bar and the
+    start-up of each pool worker (issue 21: progress on both backends)."""
     trajectories = sample_trajectories(h12, 2, seed=6)
     one = _grid(h12, tmp_path / "one", trajectories)
-    two = run_grid(tmp_path / "two", make_controller, "hold", ["cps"], [0.25], trajectories, workers=2, episode=SHORT, progress=False)
+    progress = GridProgress(stream=io.StringIO(), every=0.0)
+    two = run_grid(tmp_path / "two", make_controller, "hold", ["cps"], [0.25], trajectories, workers=2, episode=SHORT, progress=progress)
     key = lambda r: int(r["trajectory"])  # noqa: E731
     assert [r["hit_time"] for r in sorted(one, key=key)] == [r["hit_time"] for r in sorted(two, key=key)]
+    assert len(progress.startup) == 2 and all(t > 0.1 for t in progress.startup.values())  # two spawned processes, each built once
+    lines = progress.stream.getvalue().splitlines()
+    assert "[local] 2/2 episodes" in lines[-2] and "2 this run, 0 successes" in lines[-2] and "episodes/min" in lines[-2]
+    assert lines[-1].startswith("[local] 2 worker(s), start-up")
 
 
 def test_action_magnitude():

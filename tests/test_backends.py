@@ -9,12 +9,13 @@ import io
 import os
 import signal
 import sys
+import types
 from pathlib import Path
 
 import pytest
 from conftest import load_benchmark
 
-from wbc_avoid.backends import LocalBackend, RayBackend, make_backend
+from wbc_avoid.backends import LocalBackend, RayBackend, WorkerStartError, make_backend
 from wbc_avoid.errors import InvalidInputError
 from wbc_avoid.evaluation import GridProgress, make_controller, run_grid
 from wbc_avoid.launcher import sample_trajectories
@@ -160,6 +161,20 @@ def test_a_killed_ray_worker_is_rerun_and_its_episode_written_once(h12, ray_loca
         assert sorted(int(r["trajectory"]) for r in store.rows()) == [0, 1, 2, 3]  # exactly one record per episode
     plain = _grid(tmp_path / "plain", LocalBackend(), "hold", trajectories, HOLD, workers=1)
     assert [r["hit_time"] for r in rows] == [r["hit_time"] for r in plain]  # and the rerun episode is the same episode
+
+
+def test_a_worker_that_cannot_start_stops_the_run(h12, ray_local, tmp_path, monkeypatch):
+    """A factory the workers cannot import (as wbc_avoid missing on a node): WorkerStartError at
+    once, not three tries of every episode; nothing stored."""
+    module = types.ModuleType("only_in_this_process")
+    exec("def factory(*args):\n    raise AssertionError('never called')\n", module.__dict__)
+    module.factory.__module__ = module.__name__
+    monkeypatch.setitem(sys.modules, module.__name__, module)  # pickled by reference: the workers cannot import it
+    trajectories = sample_trajectories(h12, 2, seed=0)
+    with pytest.raises(WorkerStartError, match="could not build its EpisodeWorker"):
+        _grid(tmp_path / "o", RayBackend(), "hold", trajectories, HOLD, workers=2, factory=module.factory)
+    with ResultsStore(tmp_path / "o" / STORE_NAME) as store:
+        assert store.rows() == []
 
 
 def test_backend_choice_and_the_missing_extra(monkeypatch, tmp_path, h12):

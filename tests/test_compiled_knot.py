@@ -150,11 +150,17 @@ def test_a_singular_norm_has_no_expression():
 # ------------------------------------------------------------------ one knot
 @pytest.fixture(scope="module")
 def knots(h12):
-    """AvoidMPC knots of three sensor sets (their costs only are used)."""
+    """The cost terms of AvoidMPC knots of three sensor sets but the contact-force term (whose
+    forces come from a knot's dynamics: the horizon test covers it)."""
     out = {}
     for sensors, rng in (("cps", 0.15), ("cps_unnormalized", 0.15), ("cps+tof", 0.15)):
         mpc = AvoidMPC(h12, sensors=sensors, sensing_range=rng, smooth=sensors == "cps+tof")
-        out[sensors] = mpc.problem.running_models[10].costs
+        full = mpc.problem.running_models[10].costs
+        costs = CostSum(full.state, full.nu)
+        for t in full:
+            if t.name != "contact_wrench_cone":
+                costs.add(CostTerm(t.name, t.residual, t.norm, t.weight))
+        out[sensors] = costs
     return out
 
 
@@ -176,7 +182,7 @@ def compiled(knots):
 @pytest.mark.parametrize("near", [True, False], ids=["in_range", "out_of_range"])
 def test_compiled_knot_equals_the_cost_sum(h12, knots, compiled, sensors, near):
     costs, knot = knots[sensors], compiled[sensors]
-    assert "contact_wrench_cone" in knot.skipped
+    assert not knot.skipped
     rng = np.random.default_rng(11 + near)
     x, u, data, p_obs = _point(h12, rng, near)
     set_obstacle(list(costs), p_obs)
@@ -216,8 +222,8 @@ def test_compiled_blocks_against_finite_differences(h12, knots, compiled):
 def test_terms_the_knot_cannot_write_are_skipped(h12):
     mpc = AvoidMPC(h12, sensors="tof", sensing_range=0.25)
     knot = CompiledKnotCosts(mpc.problem.running_models[10].costs)
-    assert "tof_proximity" in knot.skipped and "contact_wrench_cone" in knot.skipped
-    assert "posture" in knot.names
+    assert "tof_proximity" in knot.skipped and "tof_com_offset" in knot.skipped
+    assert "posture" in knot.names and "contact_wrench_cone" in knot.names  # forces as inputs
 
 
 # ------------------------------------------------------------------ the horizon
@@ -246,6 +252,49 @@ def test_the_compiled_horizon_equals_the_numeric_batch(h12):
     k = 3
     assert b.running_datas[k].costs.values["cps_proximity"] > 0.0
     assert abs(b.running_datas[k].costs.values["cps_proximity"] - a.running_datas[k].costs.values["cps_proximity"]) < 1e-9
+    # edits between calls: a weight, the avoidance switched off at some knots (the variant
+    # without it), the wrench cone off at one knot; then a norm replaced (the batch steps aside)
+    for mpc in (numeric, compiled):
+        for j, m in enumerate(mpc.problem.running_models):
+            m.costs["posture"].weight *= 3.0
+            if j % 2:
+                for t in mpc.avoidance[j]:
+                    t.active = False
+        mpc.problem.running_models[4].costs["contact_wrench_cone"].active = False
+        mpc.problem.calc()
+        mpc.problem.calc_diff()
+    np.testing.assert_allclose(b.costs, a.costs, rtol=1e-9)
+    assert _rel(b.L, a.L) < 1e-9
+    assert b.running_datas[k].costs.values["cps_proximity"] == 0.0
+    for mpc in (numeric, compiled):
+        mpc.problem.running_models[2].costs["height"].norm = Norm(NormKind.QUADRATIC)
+        mpc.problem.calc()
+        mpc.problem.calc_diff()
+    np.testing.assert_allclose(b.costs, a.costs, rtol=1e-9)
+    assert _rel(b.L, a.L) < 1e-9
+
+
+def test_skipped_terms_in_the_horizon_equal_the_numeric_batch(h12):
+    """ToF ranges have no symbolic form: their terms take the numeric path inside the compiled horizon."""
+    numeric = AvoidMPC(h12, sensors="tof", sensing_range=0.25, horizon=0.1)
+    compiled = AvoidMPC(h12, sensors="tof", sensing_range=0.25, horizon=0.1, compiled_costs="vm")
+    batch = compiled.problem._batch.cost_batch
+    assert isinstance(batch, CompiledHorizonCosts) and "tof_proximity" in batch.knot.skipped
+    for mpc in (numeric, compiled):
+        xs = mpc.problem.xs
+        xs[:] = np.r_[h12.q_home, np.zeros(h12.nv)]
+        mpc.problem.us[:] = h12.q_home[7:]
+        data = kinematics_at(h12, h12.q_home)
+        site = data.oMf[int(h12.tof_frame_ids[5])]
+        p_obs = site.translation + 0.3 * site.rotation[:, 2]  # on the sensor's axis, within its range
+        for terms in mpc.avoidance:
+            set_obstacle(terms, p_obs)
+        mpc.problem.calc()
+        mpc.problem.calc_diff()
+    a, b = numeric.problem, compiled.problem
+    assert b.running_datas[2].costs.values["tof_proximity"] > 0.0
+    np.testing.assert_allclose(b.costs, a.costs, rtol=1e-9)
+    assert _rel(b.L, a.L) < 1e-9
 
 
 def test_compiled_c_equals_the_virtual_machine(h12, tmp_path, monkeypatch):

@@ -99,27 +99,46 @@ class CompiledKnotCosts:
         u = ca.SX.sym("u", self.nu)
         obstacle = ca.SX.sym("obstacle", 3)
         kin = SymbolicKinematics(model, q, v, dx, obstacle)
+        nz = 2 * nv + self.nu
+        # the blocks are derivatives in z = (dx, du) at 0: the residuals see u + du, the input
+        # features their first-order model phi + Phi z
+        du = ca.SX.sym("du", self.nu)
+        z = ca.vertcat(dx, du)
+        u_at = u + du
         self.terms, self.skipped = [], {}
         norms, residuals, params, cache = [], [], [], {}
+        inputs_f: list = []  # (term index, feature index, value symbol, transposed-Jacobian symbol)
         for term in costs:
             why = self._why_not(term, with_u)
             if why is None:
                 res = term.residual
                 try:
                     feats = {}
-                    for f in res.features:
+                    for i, f in enumerate(res.features):
                         if id(f) not in cache:
-                            cache[id(f)] = ca.vec(f.expression(kin))
+                            try:
+                                cache[id(f)] = ca.vec(f.expression(kin))
+                            except NotImplementedError:
+                                if not f.uses_u:
+                                    raise
+                                # a quantity of the dynamics (contact forces): its value and
+                                # Jacobian are inputs, the first-order model phi + Phi z
+                                value, jac_t = ca.SX.sym(f"fv_{f.name}", f.size), ca.SX.sym(f"fj_{f.name}", nz, f.size)
+                                inputs_f.append((len(self.terms), i, value, jac_t, id(f)))
+                                cache[id(f)] = value + jac_t.T @ z
                         feats[f.name] = cache[id(f)]
                     p = ca.SX.sym(f"p_{term.name}", res.params.size)
                     blocks = {k: p[s] for k, s in res._param_slices.items()}
-                    r = ca.vec(ca.SX(res._expression(feats, blocks, u if res._expr_u else None)))
+                    r = ca.vec(ca.SX(res._expression(feats, blocks, u_at if res._expr_u else None)))
                     r_sym = ca.SX.sym(f"r_{term.name}", r.numel())
                     norm = term.norm.expression(r_sym)
                 except NotImplementedError as exc:
                     why = str(exc)
             if why is not None:
                 self.skipped[term.name] = why
+                for entry in [e for e in inputs_f if e[0] == len(self.terms)]:
+                    inputs_f.remove(entry)
+                    cache.pop(entry[4], None)
                 continue
             self.terms.append(term)
             norms.append((norm, r_sym))
@@ -130,8 +149,16 @@ class CompiledKnotCosts:
         self.param_sizes = tuple(int(p.numel()) for p in params)
         w = ca.SX.sym("w", len(self.terms))
         P = ca.vertcat(*params) if params else ca.SX(0, 1)  # noqa: N806
-        z = ca.vertcat(dx, u)
-        nz = int(z.numel())
+        # the input features' values and Jacobians, stacked: per feature its value (size), then its
+        # Jacobian (size x nz, C order: the column-major nz x size of its symbol)
+        self.input_features, offset, stacked = [], 0, []
+        for j, i, value, jac_t, _ in inputs_f:
+            size = value.numel()
+            self.input_features.append((j, i, slice(offset, offset + size), slice(offset + size, offset + size + size * nz)))
+            offset += size + size * nz
+            stacked += [value, ca.vec(jac_t)]
+        F = ca.vertcat(*stacked) if stacked else ca.SX(0, 1)  # noqa: N806
+        self.n_inputs = offset
         # Gauss-Newton: the norms' exact derivatives in r, the residuals' first derivatives in z
         parts = []  # per term: value, its L_z and L_zz contributions
         for (norm, r_sym), weight, r in zip(norms, ca.vertsplit(w) if norms else [], residuals, strict=True):
@@ -141,18 +168,18 @@ class CompiledKnotCosts:
             parts.append((value, weight * (jac.T @ g), weight * (jac.T @ hess @ jac)))
         self.nz = nz
         self.compiled = bool(compile)
-        inputs = [q, v, u, P, obstacle, w]
+        inputs = [q, v, u, P, obstacle, w, F]
         # the terms that read the obstacle (the avoidance terms); a knot where none of them is on
         # runs the variant without them (values 0 there), about half the work on the H12
         self.reads_obstacle = tuple(any(isinstance(f, ObstacleFeature) for f in t.residual.features) for t in self.terms)
-        self.function, self.values_function = self._functions("compiled_knot", inputs, parts, dx, range(len(parts)))
+        self.function, self.values_function = self._functions("compiled_knot", inputs, parts, z, range(len(parts)))
         clear = [j for j, reads in enumerate(self.reads_obstacle) if not reads]
         if len(clear) < len(parts):
-            self.clear_function, self.clear_values_function = self._functions("compiled_knot_clear", inputs, parts, dx, clear)
+            self.clear_function, self.clear_values_function = self._functions("compiled_knot_clear", inputs, parts, z, clear)
         else:
             self.clear_function, self.clear_values_function = self.function, self.values_function
 
-    def _functions(self, name: str, inputs, parts, dx, which) -> tuple[ca.Function, ca.Function]:
+    def _functions(self, name: str, inputs, parts, z, which) -> tuple[ca.Function, ca.Function]:
         """(values, L_z, L_zz) and (values) of the terms ``which`` (the others' values are 0)."""
         which = set(which)
         nz = self.nz
@@ -162,8 +189,8 @@ class CompiledKnotCosts:
             lz += parts[j][1]
             lzz += parts[j][2]
         vals = ca.vertcat(*vals) if vals else ca.SX(0, 1)
-        zero = ca.SX.zeros(dx.numel())
-        outs = ca.cse([ca.densify(ca.substitute(e, dx, zero)) for e in (vals, lz, lzz)])
+        zero = ca.SX.zeros(z.numel())
+        outs = ca.cse([ca.densify(ca.substitute(e, z, zero)) for e in (vals, lz, lzz)])
         function = ca.Function(name, inputs, outs)
         values = ca.Function(name + "_values", inputs, [outs[0]])
         if self.compiled:
@@ -175,8 +202,6 @@ class CompiledKnotCosts:
         res = term.residual
         if not isinstance(res, SymbolicResidual):
             return f"{type(res).__name__} is not a SymbolicResidual"
-        if any(f.uses_u for f in res.features):
-            return "a feature uses the control (contact forces come from the dynamics)"
         if res.uses_u and not with_u:
             return "uses the control on a terminal knot"
         return None
@@ -207,12 +232,13 @@ class CompiledKnotData:
         self.q, self.v, self.u = np.zeros(knot.nq), np.zeros(knot.nv), np.zeros(knot.nu)
         self.params = np.zeros(sum(knot.param_sizes))
         self.obstacle, self.weights = np.zeros(3), np.zeros(nt)
+        self.features = np.zeros(knot.n_inputs)
         self.values = np.zeros(nt)
         self.Lz = np.zeros(nz)
         self.Lzz = np.zeros((nz, nz))
         self.Lx, self.Lu = self.Lz[:ndx], self.Lz[ndx:]
         self.Lxx, self.Lxu, self.Luu = self.Lzz[:ndx, :ndx], self.Lzz[:ndx, ndx:], self.Lzz[ndx:, ndx:]
-        args = (self.q, self.v, self.u, self.params, self.obstacle, self.weights)
+        args = (self.q, self.v, self.u, self.params, self.obstacle, self.weights, self.features)
         self._diff, self._run_diff = knot.function.buffer()
         self._calc, self._run_calc = knot.values_function.buffer()
         for i, a in enumerate(args):
@@ -245,14 +271,44 @@ def gather_inputs(knot: CompiledKnotCosts, terms, x: np.ndarray, u: np.ndarray |
         obstacle[:] = 0.0
 
 
-def evaluate(knot: CompiledKnotCosts, data: CompiledKnotData, terms, x: np.ndarray, u: np.ndarray | None, derivatives: bool = True) -> None:
+def input_features(knot: CompiledKnotCosts, terms) -> list:
+    """The features of ``terms`` (a knot's, in the order of ``knot.terms``) whose values and
+    Jacobians are inputs, with their slices: ``(feature, value slice, Jacobian slice)``."""
+    return [(terms[j].residual.features[i], sv, sj) for j, i, sv, sj in knot.input_features]
+
+
+def fill_features(features, pin_data, x: np.ndarray, out: np.ndarray, nz: int, derivatives: bool) -> None:
+    """Write the input features' values (and, with ``derivatives``, Jacobians) at x into ``out``
+    (their reading needs the knot's data on ``pin_data``, as the numeric path)."""
+    for f, sv, sj in features:
+        f.value(pin_data, x, out[sv])
+        if derivatives:
+            jac = out[sj].reshape(f.size, nz)
+            f.jacobian(pin_data, x, jac[:, : 2 * f.nv])
+            f.jacobian_u(pin_data, x, jac[:, 2 * f.nv :])
+
+
+def evaluate(
+    knot: CompiledKnotCosts,
+    data: CompiledKnotData,
+    terms,
+    x: np.ndarray,
+    u: np.ndarray | None,
+    derivatives: bool = True,
+    pin_data=None,
+) -> None:
     """Evaluate a knot's compiled terms (``terms``: its cost sum's terms in the order of
-    ``knot.terms``) at (x, u) into ``data``: the values, and with ``derivatives`` the blocks."""
+    ``knot.terms``) at (x, u) into ``data``: the values, and with ``derivatives`` the blocks.
+    ``pin_data``: the knot's Pinocchio data, for the input features (contact forces)."""
     data.q[:] = x[: knot.nq]
     data.v[:] = x[knot.nq :]
     if knot.nu:
         data.u[:] = u
     gather_inputs(knot, terms, x, u, data.params, data.obstacle, data.weights)
+    if knot.input_features:
+        if pin_data is None:
+            raise CostConfigError("these terms read the knot's contact forces: give evaluate() the knot's pin_data")
+        fill_features(input_features(knot, terms), pin_data, x, data.features, knot.nz, derivatives)
     (data._run_diff if derivatives else data._run_calc)()
 
 
@@ -295,12 +351,14 @@ class CompiledHorizonCosts:
         nq, nv, nu, nz = knot.nq, knot.nv, knot.nu, knot.nz
         self.Q, self.V, self.U = np.zeros((T, nq)), np.zeros((T, nv)), np.zeros((T, nu))
         self.P, self.O, self.Wc = np.zeros((T, sum(knot.param_sizes))), np.zeros((T, 3)), np.zeros((T, nt))
+        self.F = np.zeros((T, knot.n_inputs))
+        self._input_features = [input_features(knot, ts) for ts in self._terms]
         self.values = np.zeros((T, nt))
         self.LZ, self.LZZ = np.zeros((T, nz)), np.zeros((T, nz, nz))
         # per knot, the buffers of both variants bound to its rows (C-order rows are contiguous)
         self._runs = []
         for k in range(T):
-            args = (self.Q[k], self.V[k], self.U[k], self.P[k], self.O[k], self.Wc[k])
+            args = (self.Q[k], self.V[k], self.U[k], self.P[k], self.O[k], self.Wc[k], self.F[k])
             runs = []
             for diff, values in ((knot.function, knot.values_function), (knot.clear_function, knot.clear_values_function)):
                 bd, rd = diff.buffer()
@@ -367,10 +425,13 @@ class CompiledHorizonCosts:
         if self._stamp == _edits[0]:
             return self._ok
         self._stamp = _edits[0]
-        ok = all(c.names == self.names and self.knot.matches(c) for c in self.costs)
-        ok = ok and all(
-            all(c[t.name] is t and t.residual is r for t, r in zip(ts, rs, strict=True))
+        # the same term and residual objects as at the build (their expressions are fixed), and
+        # the norms of the signatures (a norm can be replaced or edited in place)
+        norms = [sig[3] for sig in self.knot.signature]
+        ok = all(c.names == self.names for c in self.costs) and all(
+            c[t.name] is t and t.residual is r and (t.norm.kind, t.norm.p, t.norm.q) == n
             for c, ts, rs in zip(self.costs, self._terms, self._residuals, strict=True)
+            for t, r, n in zip(ts, rs, norms, strict=True)
         )
         norms = [(t.norm.kind, t.norm.p, t.norm.q) for t in self._skipped[0]]
         ok = ok and all([(t.norm.kind, t.norm.p, t.norm.q) for t in ts] == norms for ts in self._skipped)
@@ -389,8 +450,8 @@ class CompiledHorizonCosts:
                 self._plan.append((diff, values))
         return ok
 
-    def _gather(self, xs: np.ndarray, us: np.ndarray) -> None:
-        nq, T = self.knot.nq, self.T  # noqa: N806
+    def _gather(self, xs: np.ndarray, us: np.ndarray, pin_datas: list, derivatives: bool) -> None:
+        nq, T, nz = self.knot.nq, self.T, self.knot.nz  # noqa: N806
         self.Q[:] = xs[:T, :nq]
         self.V[:] = xs[:T, nq:]
         self.U[:] = us[:T]
@@ -400,10 +461,13 @@ class CompiledHorizonCosts:
             concatenate([r.params for r in rs], out=P[k])
             if f is not None:
                 O[k] = f.p_obs
+        if self.knot.input_features:
+            for k, feats in enumerate(self._input_features):
+                fill_features(feats, pin_datas[k], xs[k], self.F[k], nz, derivatives)
 
     def calc_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:
         """The compiled terms' values at every knot and the skipped terms' residuals."""
-        self._gather(xs, us)
+        self._gather(xs, us, pin_datas, False)
         for _, values in self._plan:
             values()
         for k, (terms, rdatas) in enumerate(zip(self._skipped, self._skipped_rdatas, strict=True)):
@@ -425,7 +489,7 @@ class CompiledHorizonCosts:
 
     def calc_diff_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:
         """The compiled terms' blocks at every knot and the skipped terms' Jacobians."""
-        self._gather(xs, us)
+        self._gather(xs, us, pin_datas, True)
         for diff, _ in self._plan:
             diff()
         ndx = self.knot.ndx

@@ -37,6 +37,7 @@ from collections.abc import Sequence
 import casadi as ca
 import numpy as np
 
+from ..kinematics import NONE
 from . import CostConfigError
 from .cost_sum import CostTerm
 from .features import ContactForces
@@ -121,7 +122,13 @@ class ContactWrenchCone(SymbolicResidual):
 
     ``mu``, ``half_length``, ``half_width``, ``f_min`` and ``force_scale`` are parameters
     (:meth:`set_param`), e.g. to change mu per knot.
+
+    It reads the knot's contact forces only, no kinematics (``kinematics = "none"``): a knot whose
+    other costs need none (the compiled knot's) skips Pinocchio's kinematics for it.
     """
+
+    kinematics = NONE
+    frames = ()
 
     def __init__(
         self,

@@ -106,8 +106,9 @@ class CompiledKnotCosts:
         z = ca.vertcat(dx, du)
         u_at = u + du
         self.terms, self.skipped = [], {}
-        norms, residuals, params, cache = [], [], [], {}
-        inputs_f: list = []  # (term index, feature index, value symbol, transposed-Jacobian symbol)
+        norms, residuals, params, cache, values_of = [], [], [], {}, {}
+        inputs_f: list = []  # (term index, feature index, value symbol, transposed-Jacobian symbol, feature id)
+        in_phi_space = []  # per compiled term: it reads input features only (its products are taken in their space)
         for term in costs:
             why = self._why_not(term, with_u)
             if why is None:
@@ -126,7 +127,11 @@ class CompiledKnotCosts:
                                 value, jac_t = ca.SX.sym(f"fv_{f.name}", f.size), ca.SX.sym(f"fj_{f.name}", nz, f.size)
                                 inputs_f.append((len(self.terms), i, value, jac_t, id(f)))
                                 cache[id(f)] = value + jac_t.T @ z
+                                values_of[id(f)] = value
                         feats[f.name] = cache[id(f)]
+                    phi_space = bool(res.features) and not res._expr_u and all(id(f) in values_of for f in res.features)
+                    if phi_space:  # r of the input values alone: its Gauss-Newton products in their space
+                        feats = {f.name: values_of[id(f)] for f in res.features}
                     p = ca.SX.sym(f"p_{term.name}", res.params.size)
                     blocks = {k: p[s] for k, s in res._param_slices.items()}
                     r = ca.vec(ca.SX(res._expression(feats, blocks, u_at if res._expr_u else None)))
@@ -139,7 +144,9 @@ class CompiledKnotCosts:
                 for entry in [e for e in inputs_f if e[0] == len(self.terms)]:
                     inputs_f.remove(entry)
                     cache.pop(entry[4], None)
+                    values_of.pop(entry[4], None)
                 continue
+            in_phi_space.append(phi_space)
             self.terms.append(term)
             norms.append((norm, r_sym))
             residuals.append(r)
@@ -151,21 +158,30 @@ class CompiledKnotCosts:
         P = ca.vertcat(*params) if params else ca.SX(0, 1)  # noqa: N806
         # the input features' values and Jacobians, stacked: per feature its value (size), then its
         # Jacobian (size x nz, C order: the column-major nz x size of its symbol)
-        self.input_features, offset, stacked = [], 0, []
+        self.input_features, offset, stacked, phi_rows = [], 0, [], []
         for j, i, value, jac_t, _ in inputs_f:
             size = value.numel()
             self.input_features.append((j, i, slice(offset, offset + size), slice(offset + size, offset + size + size * nz)))
+            phi_rows.append(slice(sum(s.stop - s.start for s in phi_rows), sum(s.stop - s.start for s in phi_rows) + size))
             offset += size + size * nz
             stacked += [value, ca.vec(jac_t)]
         F = ca.vertcat(*stacked) if stacked else ca.SX(0, 1)  # noqa: N806
         self.n_inputs = offset
-        # Gauss-Newton: the norms' exact derivatives in r, the residuals' first derivatives in z
-        parts = []  # per term: value, its L_z and L_zz contributions
-        for (norm, r_sym), weight, r in zip(norms, ca.vertsplit(w) if norms else [], residuals, strict=True):
+        self.phi_rows = tuple(phi_rows)  # each input feature's rows in the stacked input values
+        phi_in = ca.vertcat(*(e[2] for e in inputs_f)) if inputs_f else ca.SX(0, 1)
+        n_phi = int(phi_in.numel())
+        self.n_phi = n_phi
+        # Gauss-Newton: the norms' exact derivatives in r, the residuals' first derivatives in z;
+        # a term of input features only gives J_phi^T g and J_phi^T H J_phi in their space (the
+        # products with their Jacobians Phi, 12 x 75 for the wrench, are numpy's, batched)
+        parts = []  # per term: value, L_z, L_zz, g_phi, H_phi contributions
+        empty_z, empty_phi = (ca.SX(nz, 1), ca.SX(nz, nz)), (ca.SX(n_phi, 1), ca.SX(n_phi, n_phi))
+        for (norm, r_sym), weight, r, phi_space in zip(norms, ca.vertsplit(w) if norms else [], residuals, in_phi_space, strict=True):
             g, hess = ca.gradient(norm, r_sym), ca.hessian(norm, r_sym)[0]
             value, g, hess = ca.substitute([norm, g, hess], [r_sym], [r])
-            jac = ca.jacobian(r, z)
-            parts.append((value, weight * (jac.T @ g), weight * (jac.T @ hess @ jac)))
+            jac = ca.jacobian(r, phi_in if phi_space else z)
+            blocks = (weight * (jac.T @ g), weight * (jac.T @ hess @ jac))
+            parts.append((value, *(empty_z + blocks if phi_space else blocks + empty_phi)))
         self.nz = nz
         self.compiled = bool(compile)
         inputs = [q, v, u, P, obstacle, w, F]
@@ -180,17 +196,20 @@ class CompiledKnotCosts:
             self.clear_function, self.clear_values_function = self.function, self.values_function
 
     def _functions(self, name: str, inputs, parts, z, which) -> tuple[ca.Function, ca.Function]:
-        """(values, L_z, L_zz) and (values) of the terms ``which`` (the others' values are 0)."""
+        """(values, L_z, L_zz, g_phi, H_phi) and (values) of the terms ``which`` (the others' values are 0)."""
         which = set(which)
         nz = self.nz
         vals = [p[0] if j in which else ca.SX(1, 1) for j, p in enumerate(parts)]
         lz, lzz = ca.SX.zeros(nz), ca.SX(nz, nz)
+        gphi, hphi = ca.SX.zeros(self.n_phi), ca.SX(self.n_phi, self.n_phi)
         for j in sorted(which):
             lz += parts[j][1]
             lzz += parts[j][2]
+            gphi += parts[j][3]
+            hphi += parts[j][4]
         vals = ca.vertcat(*vals) if vals else ca.SX(0, 1)
         zero = ca.SX.zeros(z.numel())
-        outs = ca.cse([ca.densify(ca.substitute(e, z, zero)) for e in (vals, lz, lzz)])
+        outs = ca.cse([ca.densify(ca.substitute(e, z, zero)) for e in (vals, lz, lzz, gphi, hphi)])
         function = ca.Function(name, inputs, outs)
         values = ca.Function(name + "_values", inputs, [outs[0]])
         if self.compiled:
@@ -234,6 +253,7 @@ class CompiledKnotData:
         self.obstacle, self.weights = np.zeros(3), np.zeros(nt)
         self.features = np.zeros(knot.n_inputs)
         self.values = np.zeros(nt)
+        self.gphi, self.hphi = np.zeros(knot.n_phi), np.zeros((knot.n_phi, knot.n_phi))
         self.Lz = np.zeros(nz)
         self.Lzz = np.zeros((nz, nz))
         self.Lx, self.Lu = self.Lz[:ndx], self.Lz[ndx:]
@@ -247,6 +267,8 @@ class CompiledKnotData:
         self._diff.set_res(0, memoryview(self.values))
         self._diff.set_res(1, memoryview(self.Lz))
         self._diff.set_res(2, memoryview(self.Lzz.reshape(-1)))  # symmetric: column-major = row-major
+        self._diff.set_res(3, memoryview(self.gphi))
+        self._diff.set_res(4, memoryview(self.hphi.reshape(-1)))
         self._calc.set_res(0, memoryview(self.values))
 
 
@@ -310,6 +332,22 @@ def evaluate(
             raise CostConfigError("these terms read the knot's contact forces: give evaluate() the knot's pin_data")
         fill_features(input_features(knot, terms), pin_data, x, data.features, knot.nz, derivatives)
     (data._run_diff if derivatives else data._run_calc)()
+    if derivatives and knot.n_phi:
+        add_feature_products(knot, data.features[None], data.gphi[None], data.hphi[None], data.Lz[None], data.Lzz[None])
+
+
+def add_feature_products(knot: CompiledKnotCosts, F, gphi, hphi, Lz, Lzz) -> None:  # noqa: N803
+    """Add ``Phiᵀ g_phi`` to ``Lz`` and ``Phiᵀ H_phi Phi`` to ``Lzz`` (T knots at once): the blocks of
+    the terms of input features only, from their Jacobians Phi in the stacked inputs ``F``."""
+    T, nz = F.shape[0], knot.nz  # noqa: N806
+    jacs = [F[:, sj].reshape(T, sv.stop - sv.start, nz) for (_, _, sv, sj) in knot.input_features]
+    for a, (ra, ja) in enumerate(zip(knot.phi_rows, jacs, strict=True)):
+        Lz += np.einsum("kr,krz->kz", gphi[:, ra], ja)
+        for rb, jb in zip(knot.phi_rows[a:], jacs[a:], strict=True):
+            block = ja.transpose(0, 2, 1) @ (hphi[:, ra, rb] @ jb)
+            Lzz += block
+            if rb != ra:
+                Lzz += block.transpose(0, 2, 1)
 
 
 class CompiledHorizonCosts:
@@ -355,6 +393,7 @@ class CompiledHorizonCosts:
         self._input_features = [input_features(knot, ts) for ts in self._terms]
         self.values = np.zeros((T, nt))
         self.LZ, self.LZZ = np.zeros((T, nz)), np.zeros((T, nz, nz))
+        self.GPHI, self.HPHI = np.zeros((T, knot.n_phi)), np.zeros((T, knot.n_phi, knot.n_phi))
         # per knot, the buffers of both variants bound to its rows (C-order rows are contiguous)
         self._runs = []
         for k in range(T):
@@ -369,6 +408,8 @@ class CompiledHorizonCosts:
                 bd.set_res(0, memoryview(self.values[k]))
                 bd.set_res(1, memoryview(self.LZ[k]))
                 bd.set_res(2, memoryview(self.LZZ[k].reshape(-1)))  # symmetric: column-major = row-major
+                bd.set_res(3, memoryview(self.GPHI[k]))
+                bd.set_res(4, memoryview(self.HPHI[k].reshape(-1)))
                 bc.set_res(0, memoryview(self.values[k]))
                 runs.append(((bd, rd), (bc, rc)))
             self._runs.append(runs)
@@ -511,6 +552,8 @@ class CompiledHorizonCosts:
         from .norms import derivatives_rows
 
         L = self.L  # noqa: N806
+        if self.knot.n_phi:
+            add_feature_products(self.knot, self.F, self.GPHI, self.HPHI, self.LZ, self.LZZ)
         L[:, 0, 1:] = self.LZ
         L[:, 1:, 1:] = self.LZZ
         for i, (t0, R, Z) in enumerate(zip(self._skipped[0], self._skip_r, self._skip_z, strict=True)):  # noqa: N806

@@ -320,6 +320,17 @@ def test_compiled_c_equals_the_virtual_machine(h12, tmp_path, monkeypatch):
     np.testing.assert_allclose(dc.values, dv.values, rtol=1e-12)
 
 
+def test_without_a_compiler_c_runs_in_the_virtual_machine(h12, monkeypatch):
+    import shutil
+
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    with pytest.warns(UserWarning, match="virtual machine"):
+        mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.15, horizon=0.1, compiled_costs="c")
+    batch = mpc.problem._batch.cost_batch
+    assert isinstance(batch, CompiledHorizonCosts) and not batch.knot.compiled
+
+
 def test_bad_settings_are_refused(h12):
     state = StateMultibody(h12.model)
     with pytest.raises(CostConfigError, match="compiled"):

@@ -28,6 +28,10 @@ numbers.
 
 from __future__ import annotations
 
+import os
+import shutil
+import warnings
+
 import casadi as ca
 import numpy as np
 
@@ -425,16 +429,26 @@ class CompiledHorizonCosts:
 
     @classmethod
     def create(cls, costs, cdatas, L) -> CompiledHorizonCosts | None:  # noqa: N803
-        """The batch, or None when these knots do not fit it (then another batch or the per-knot path)."""
+        """The batch, or None when these knots do not fit it (then another batch or the per-knot
+        path; a warning says why, since the sums asked for it). "c" without a C compiler runs the
+        same function in CasADi's virtual machine (same numbers), with a warning."""
         if not costs or any(type(c) is not CostSum or c.terminal for c in costs):
             return None
         if any(not np.shares_memory(cd.Lxx, L) for cd in cdatas):
             return None
+        compile = costs[0].compiled == "c"
+        if compile and not (os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")):
+            message = "compiled='c' needs a C compiler (set CC or install gcc); the compiled knot runs in CasADi's virtual machine"
+            warnings.warn(message, stacklevel=2)
+            compile = False
         try:
-            knot = CompiledKnotCosts(costs[0], compile=costs[0].compiled == "c")
-        except CostConfigError:
+            knot = CompiledKnotCosts(costs[0], compile=compile)
+        except CostConfigError as exc:
+            warnings.warn(f"the compiled knot does not fit these costs ({exc}); they take the numeric path", stacklevel=2)
             return None
         if None in knot.signature or not all(knot.matches(c) for c in costs):
+            message = "the knots' cost terms differ in structure (or a residual has no cache key); they take the numeric path"
+            warnings.warn(message, stacklevel=2)
             return None
         return cls(knot, list(costs), list(cdatas), L)
 

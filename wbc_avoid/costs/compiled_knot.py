@@ -418,6 +418,7 @@ class CompiledHorizonCosts:
                 runs.append(((bd, rd), (bc, rc)))
             self._runs.append(runs)
         self._plan: list = []  # per knot, (diff run, values run) of the variant its activity needs
+        self._param_arrays: list = []
         n_all = len(self.names)
         self.W, self._A = np.zeros((T, n_all)), np.zeros((T, n_all))
         self._Vall, self._C, self._tot = np.zeros_like(self.W), np.zeros_like(self.W), np.zeros(T)
@@ -492,6 +493,9 @@ class CompiledHorizonCosts:
         ok = ok and all([(t.norm.kind, t.norm.p, t.norm.q) for t in ts] == norms for ts in self._skipped)
         self._ok = ok
         if ok:
+            # the residuals' parameter arrays (a numeric evaluation can rebind them, which only
+            # happens while this batch does not fit, so after an edit that this check follows)
+            self._param_arrays = [[r.params for r in rs] for rs in self._residuals]
             reads = np.array(self.knot.reads_obstacle, dtype=bool)
             self._plan = []
             for k, c in enumerate(self.costs):
@@ -512,8 +516,8 @@ class CompiledHorizonCosts:
         self.U[:] = us[:T]
         P, O = self.P, self.O  # noqa: N806, E741
         concatenate = np.concatenate
-        for k, (rs, f) in enumerate(zip(self._residuals, self._obstacle_feature, strict=True)):
-            concatenate([r.params for r in rs], out=P[k])
+        for k, (arrays, f) in enumerate(zip(self._param_arrays, self._obstacle_feature, strict=True)):
+            concatenate(arrays, out=P[k])
             if f is not None:
                 O[k] = f.p_obs
         if self.knot.input_features:

@@ -95,7 +95,11 @@ def test_two_workers_match_one(h12, tmp_path):
     two = run_grid(tmp_path / "two", make_controller, "hold", ["cps"], [0.25], trajectories, workers=2, episode=SHORT, progress=progress)
     key = lambda r: int(r["trajectory"])  # noqa: E731
     assert [r["hit_time"] for r in sorted(one, key=key)] == [r["hit_time"] for r in sorted(two, key=key)]
-    assert len(progress.startup) == 2 and all(t > 0.1 for t in progress.startup.values())  # two spawned processes, each built once
+    # each pool worker that ran an episode reports its own start-up (a spawned process builds its
+    # robot once); which of the two workers take the two episodes is the pool's choice (one fast
+    # worker may take both while the other is still starting)
+    assert 1 <= len(progress.startup) <= 2 and all(t > 0.1 for t in progress.startup.values())
+    assert sum(progress.episodes.values()) == 2 and set(progress.episodes) == set(progress.startup)
     lines = progress.stream.getvalue().splitlines()
     assert "[local] 2/2 episodes" in lines[-2] and "2 this run, 0 successes" in lines[-2] and "episodes/min" in lines[-2]
     assert lines[-1].startswith("[local] 2 worker(s), start-up")

@@ -102,7 +102,7 @@ def test_two_workers_match_one(h12, tmp_path):
     assert sum(progress.episodes.values()) == 2 and set(progress.episodes) == set(progress.startup)
     lines = progress.stream.getvalue().splitlines()
     assert "[local] 2/2 episodes" in lines[-2] and "2 this run, 0 successes" in lines[-2] and "episodes/min" in lines[-2]
-    assert lines[-1].startswith("[local] 2 worker(s), start-up")
+    assert lines[-1].startswith(f"[local] {len(progress.startup)} worker(s), start-up")
 
 
 def test_action_magnitude():

@@ -43,48 +43,13 @@ import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
 
 
-def _axis_rotation(axis: int, angle):
-    c, s = ca.cos(angle), ca.sin(angle)
-    if axis == 0:
-        return ca.vertcat(ca.horzcat(1, 0, 0), ca.horzcat(0, c, -s), ca.horzcat(0, s, c))
-    if axis == 1:
-        return ca.vertcat(ca.horzcat(c, 0, s), ca.horzcat(0, 1, 0), ca.horzcat(-s, 0, c))
-    return ca.vertcat(ca.horzcat(c, -s, 0), ca.horzcat(s, c, 0), ca.horzcat(0, 0, 1))
-
-
-def _quat_matrix(x, y, z, w):
-    return ca.vertcat(
-        ca.horzcat(1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
-        ca.horzcat(2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
-        ca.horzcat(2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
-    )
-
-
 def site_positions(model: pin.Model, frames: list[int], q, dq):
-    """World positions (3 x n) of ``frames`` at ``q ⊕ dq`` (dq the tangent, free-flyer twist local)."""
-    nq0 = 7
-    R0 = _quat_matrix(q[3], q[4], q[5], q[6])  # noqa: N806
-    # first-order exact in dq around dq = 0 for the base: R0 exp([w]x), p0 + R0 v (Pinocchio's integrate to first order)
-    w, v = dq[3:6], dq[0:3]
-    theta2 = ca.dot(w, w) + 1e-300
-    skew = ca.vertcat(ca.horzcat(0, -w[2], w[1]), ca.horzcat(w[2], 0, -w[0]), ca.horzcat(-w[1], w[0], 0))
-    theta = ca.sqrt(theta2)
-    rot = ca.DM.eye(3) + ca.sin(theta) / theta * skew + (1 - ca.cos(theta)) / theta2 * (skew @ skew)
-    rotations = {1: R0 @ rot}
-    positions = {1: q[0:3] + R0 @ v}
-    for j in range(2, model.njoints):
-        parent = int(model.parents[j])
-        placement = model.jointPlacements[j]
-        axis = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}[model.joints[j].shortname()]
-        angle = q[nq0 + j - 2] + dq[6 + j - 2]
-        Rp, pp = rotations[parent], positions[parent]  # noqa: N806
-        rotations[j] = Rp @ ca.DM(placement.rotation) @ _axis_rotation(axis, angle)
-        positions[j] = pp + Rp @ ca.DM(placement.translation)
-    cols = []
-    for f in frames:
-        frame = model.frames[f]
-        cols.append(positions[frame.parentJoint] + rotations[frame.parentJoint] @ ca.DM(frame.placement.translation))
-    return ca.horzcat(*cols)
+    """World positions (3 x n) of ``frames`` at ``q ⊕ dq`` (dq the tangent, free-flyer twist local):
+    the library's symbolic kinematics (:class:`wbc_avoid.costs.symbolic_kinematics.SymbolicKinematics`)."""
+    from wbc_avoid.costs.symbolic_kinematics import SymbolicKinematics
+
+    kin = SymbolicKinematics(model, q, ca.SX.zeros(model.nv), ca.vertcat(dq, ca.SX.zeros(model.nv)), ca.SX.zeros(3))
+    return ca.horzcat(*(kin.frame_placement(f)[1] for f in frames))
 
 
 def knot_functions(model: pin.Model, frames: list[int], r_max: float = 0.15, radius: float = 0.15) -> tuple[ca.Function, ca.Function]:

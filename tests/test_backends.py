@@ -25,20 +25,11 @@ from wbc_avoid.sim import EpisodeConfig, HoldHome
 HOLD = EpisodeConfig(duration=0.6)
 MPC = EpisodeConfig(duration=0.3)  # 15 replans
 CHEAP_MPC = {"n_knots": 8, "horizon": 0.3, "max_iter": 2}  # about 1 s per episode
-WALL = {"wall_time", "real_time_factor", "recorded_at"}
-STATS_WALL = {"solve_time", "max_solve_time", "prepare_time", "replan_ms"}  # controller_stats' timings
 
 
 def _comparable(rows: list[dict[str, str]]) -> list[dict]:
-    """Rows without their wall times (nor the solver's, inside controller_stats)."""
-    import json
-
-    out = []
-    for row in rows:
-        row = {k: v for k, v in row.items() if k not in WALL}
-        row["controller_stats"] = {k: v for k, v in json.loads(row["controller_stats"]).items() if k not in STATS_WALL}
-        out.append(row)
-    return out
+    """Rows without their wall times (nor the solver's, inside controller_stats): the benchmark's own."""
+    return load_benchmark("backend_throughput").comparable(rows)
 
 
 def test_run_mpc_on_a_ray_instance_of_its_own(tmp_path):

@@ -426,7 +426,7 @@ class CompiledHorizonCosts:
         self._skip_r = [np.zeros((T, t.residual.nr)) for t in self._skipped[0]]
         self._skip_z = [np.zeros((T, t.residual.nr, nz)) for t in self._skipped[0]]
         self._stamp, self._ok = -1, False
-        self._needs = self._skipped_needs()
+        self._needs = [self._skipped_needs()] * T
 
     @classmethod
     def create(cls, costs, cdatas, L) -> CompiledHorizonCosts | None:  # noqa: N803
@@ -471,7 +471,7 @@ class CompiledHorizonCosts:
 
     def kinematic_needs(self) -> list:
         """Per knot, the Pinocchio kinematics the skipped terms read (``(level, frames)``)."""
-        return [self._needs] * self.T
+        return self._needs
 
     def prepare(self) -> bool:
         """True when every knot still holds the compiled structure; after an edit, gathers the

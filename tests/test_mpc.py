@@ -712,3 +712,52 @@ def test_smooth_targets_do_not_jump_in_closed_loop(h12):
         record = run_episode(h12, mpc, trajectory, EpisodeConfig(duration=0.3))
         largest[targets] = action_magnitude(record.targets, record.targets[0])[1:].max()
     assert largest["smooth"] < 0.4 * largest["hold"], largest
+
+
+def test_lookahead_plans_from_the_state_predicted_at_their_arrival(h12):
+    """A fixed 0.04 s latency with ``lookahead=0.04``: each plan starts (its time, its knot 0) when it
+    arrives, 20 steps after its observation, and its first state is the prediction of the state
+    observed then: closer to it than the observation the plan was made from (torso shot, CPS 0.25 m)."""
+    trajectory = torso_shot(h12, (1.5, 0.0, 1.2))
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3, lookahead=0.04)
+    plans, seen = [], {}
+    plan, control = mpc.plan, mpc.control
+
+    def kept(observation):
+        out = plan(observation)
+        plans.append((round(observation.time / 0.002), observation, out))
+        return out
+
+    def observed(observation):
+        seen[round(observation.time / 0.002)] = observation
+        return control(observation)
+
+    mpc.plan, mpc.control = kept, observed
+    record = run_episode(h12, mpc, trajectory, EpisodeConfig(duration=0.3, realtime=True, latency=0.04))
+    assert [s for s, _, _ in plans] == [0, 20, 40, 60, 80, 100, 120]
+    checked = 0
+    for step, observation, p in plans:
+        if step + 20 >= record.steps:
+            continue
+        assert p is not None and p.time == pytest.approx(observation.time + 0.04, abs=1e-12)
+        np.testing.assert_array_equal(record.targets[step + 20], np.clip(p.us[0], p.u_lb[0], p.u_ub[0]))
+        arrival = seen[step + 20]
+        x_arrival = np.r_[arrival.q, arrival.v]
+        predicted = np.linalg.norm(mpc.state.diff(p.xs[0], x_arrival))
+        unpredicted = np.linalg.norm(mpc.state.diff(np.r_[observation.q, observation.v], x_arrival))
+        assert predicted < 0.6 * unpredicted, (step, predicted, unpredicted)
+        checked += 1
+    assert checked == 6
+
+
+def test_lookahead_zero_is_no_lookahead_and_bad_values_are_refused(h12):
+    trajectory = torso_shot(h12, (1.5, 0.0, 1.2))
+    records = [
+        run_episode(h12, AvoidMPC(h12, horizon=0.3, warmup_iter=3, lookahead=la), trajectory, EpisodeConfig(duration=0.1))
+        for la in (None, 0.0)
+    ]
+    np.testing.assert_array_equal(records[0].targets, records[1].targets)
+    for value in ("soon", True, -0.01, float("nan"), float("inf"), 0.5, [0.04]):
+        with pytest.raises(InvalidInputError, match="lookahead"):
+            AvoidMPC(h12, horizon=0.3, lookahead=value)
+    assert AvoidMPC(h12, horizon=0.3, lookahead="measured")._lookahead_time() == 0.0  # no replan measured yet

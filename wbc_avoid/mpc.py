@@ -413,6 +413,14 @@ class AvoidMPC:
             numerically): "vm" in CasADi's virtual machine, "c" C-compiled (gcc, cached on disk;
             the first build takes minutes). None (default): the numeric batch. Same plans up to
             rounding.
+        lookahead: where a plan starts, for a planner whose plans act only after their compute
+            time (:func:`~wbc_avoid.sim.run_episode` with ``realtime``). None (default): at the
+            observation, as the synchronous loop applies it. A time c [s] >= 0: at the observation's
+            time + c, from the state predicted there (the observed state rolled out under the
+            applied plan's targets, which act until the new plan arrives, in steps of
+            :attr:`PREDICT_DT`; c is rounded to a whole number of them), with the obstacle
+            predicted from there on. "measured": c is the median wall time of this episode's last
+            five replans (0 before the first).
     """
 
     def __init__(
@@ -460,6 +468,7 @@ class AvoidMPC:
         targets: str = "hold",
         skin_faults: bool = False,
         compiled_costs: str | None = None,
+        lookahead: float | str | None = None,
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
@@ -475,6 +484,11 @@ class AvoidMPC:
         if compiled_costs not in (None, "vm", "c"):
             raise InvalidInputError(f"compiled_costs must be None, 'vm' or 'c', got {compiled_costs!r}")
         self.compiled_costs = compiled_costs
+        if not (lookahead is None or lookahead == "measured"):
+            if isinstance(lookahead, bool) or not (isinstance(lookahead, numbers.Real) and np.isfinite(lookahead) and 0 <= lookahead <= horizon):
+                raise InvalidInputError(f"lookahead must be None, 'measured' or a time in [0, horizon] s, got {lookahead!r}")
+            lookahead = float(lookahead)
+        self.lookahead = lookahead
         if standing_iter is not None:
             _check_iterations("standing_iter", standing_iter)
         if effort_bounds is None:
@@ -609,10 +623,16 @@ class AvoidMPC:
         self._alphas = self.solver.alphas  # the full line-search schedule
         self._last_step = 0.0
         self._next_replan = 0.0
+        self._predictor = None
+        if lookahead is not None:  # the step model of the state prediction: no costs
+            self._predictor = IntegratedActionModel.from_robot(self.robot, dt=self.PREDICT_DT, actuation="pd", pd_theta=self.pd_theta)
+            self._predictor_data = self._predictor.create_data()
 
     # ------------------------------------------------------------------ building
     config_radius = 0.15
     """Obstacle radius [m] the avoidance terms assume (the paper's 30 cm sphere)."""
+    PREDICT_DT = 0.004
+    """Step [s] of the state prediction over ``lookahead`` (two of the simulator's 2 ms steps)."""
 
     def _dodge_offsets(self, seeds) -> dict[str, np.ndarray]:
         """Seed name -> offset (nu,) of the targets from home, checked against the joint ranges."""
@@ -860,11 +880,39 @@ class AvoidMPC:
                 costs.set_weight(name, weight)
                 costs.set_active(name, active)
 
+    def _lookahead_time(self) -> float:
+        """The ``lookahead`` [s] of the next plan, a whole number of :attr:`PREDICT_DT` steps."""
+        if self.lookahead is None:
+            return 0.0
+        if self.lookahead == "measured":
+            recent = self.stats_.plan_times[-5:]
+            c = float(np.median(recent)) if recent else 0.0
+        else:
+            c = self.lookahead
+        return self.PREDICT_DT * round(c / self.PREDICT_DT)
+
+    def _predict(self, t: float, x: np.ndarray, duration: float) -> np.ndarray:
+        """The state ``duration`` [s] after ``x`` observed at ``t`` [s], under the applied plan's
+        targets (home before any plan), in :attr:`PREDICT_DT` steps of the knot model; ``x`` itself
+        where the prediction is not finite."""
+        model, data = self._predictor, self._predictor_data
+        xk = x
+        for i in range(int(round(duration / self.PREDICT_DT))):
+            tk = t + i * self.PREDICT_DT
+            u = self.u_home if self._applied is None else self._plan_targets(self._applied, tk, xk, count=False)
+            model.calc_dynamics(data, xk, u)
+            xk = data.xnext.copy()
+        return xk if np.all(np.isfinite(xk)) else x
+
     def _replan(self, observation: Observation, x: np.ndarray) -> bool:
         """Solve from the observation (warm start, bounds, obstacle, gating); True when a plan was stored."""
+        ahead = self._lookahead_time()
+        t_plan = observation.time + ahead
+        if ahead > 0.0:
+            x = self._predict(observation.time, x, ahead)
         self.problem.set_x0(x)  # invalidates the problem's evaluations: the warm start below writes xs/us in place
         if self._plan is not None:
-            elapsed = observation.time - self._plan.time
+            elapsed = t_plan - self._plan.time
             if self.warm_start == "shift":
                 # the stored trajectory is the last solution: shift it by the elapsed knots
                 self.problem.shift(min(int(round(elapsed / self.dt)), self.T))
@@ -872,7 +920,7 @@ class AvoidMPC:
                 self.problem.xs[:], self.problem.us[:] = self._warm_start(elapsed)
         if self.bounded:
             self._effort_bounds()
-        obstacle = self.obstacle_model.predict(observation, self.knot_times)
+        obstacle = self.obstacle_model.predict(observation, ahead + self.knot_times)
         for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
             set_obstacle(terms, p_obs)
         on = self._select_avoidance(obstacle)
@@ -907,7 +955,7 @@ class AvoidMPC:
         self.stats_.replans += 1
         self.stats_.iterations += solution.iterations
         self.stats_.costs.append(solution.cost)
-        self._store(solution, observation.time)
+        self._store(solution, t_plan)
         return True
 
     def _failed(self, exc: SolverError, x: np.ndarray) -> None:
@@ -1012,12 +1060,13 @@ class AvoidMPC:
             return self.u_home.copy()
         return u
 
-    def _plan_targets(self, plan: Plan, t: float, x: np.ndarray) -> np.ndarray:
+    def _plan_targets(self, plan: Plan, t: float, x: np.ndarray, count: bool = True) -> np.ndarray:
         """The targets [rad] of ``plan`` at time ``t`` [s] and state ``x``: its feed-forward (held
-        over each knot, or with ``targets="smooth"`` linear between knot midpoints), its feedback,
-        within its bounds at that knot (saturations counted)."""
+        over each knot, or with ``targets="smooth"`` linear between knot midpoints; its first
+        knot's before the plan's start), its feedback, within its bounds at that knot
+        (saturations counted where ``count``)."""
         tau = t - plan.time
-        k = min(int(np.searchsorted(self.knot_times, tau + 1e-9, side="right")) - 1, self.T - 1)
+        k = min(max(int(np.searchsorted(self.knot_times, tau + 1e-9, side="right")) - 1, 0), self.T - 1)
         if self.targets == "smooth":
             j = int(np.searchsorted(self._knot_mids, tau + 1e-12, side="right")) - 1
             if j < 0:
@@ -1034,7 +1083,8 @@ class AvoidMPC:
         if self.bounded and np.all(np.isfinite(u)):
             # The plan's bounds (joint ranges, effort limits); saturations are counted, not hidden.
             clipped = np.clip(u, plan.u_lb[k], plan.u_ub[k])
-            self.stats_.saturated += int(np.count_nonzero(clipped != u))
+            if count:
+                self.stats_.saturated += int(np.count_nonzero(clipped != u))
             u = clipped
         return u
 

@@ -485,7 +485,8 @@ class AvoidMPC:
             raise InvalidInputError(f"compiled_costs must be None, 'vm' or 'c', got {compiled_costs!r}")
         self.compiled_costs = compiled_costs
         if not (lookahead is None or lookahead == "measured"):
-            if isinstance(lookahead, bool) or not (isinstance(lookahead, numbers.Real) and np.isfinite(lookahead) and 0 <= lookahead <= horizon):
+            is_time = isinstance(lookahead, numbers.Real) and not isinstance(lookahead, bool)
+            if not (is_time and np.isfinite(lookahead) and 0 <= lookahead <= horizon):
                 raise InvalidInputError(f"lookahead must be None, 'measured' or a time in [0, horizon] s, got {lookahead!r}")
             lookahead = float(lookahead)
         self.lookahead = lookahead

@@ -266,6 +266,16 @@ def test_the_compiled_horizon_equals_the_numeric_batch(h12):
     np.testing.assert_allclose(b.costs, a.costs, rtol=1e-9)
     assert _rel(b.L, a.L) < 1e-9
     assert b.running_datas[k].costs.values["cps_proximity"] == 0.0
+    # a value edit of one knot's sum only (that knot's weights and variant are gathered again)
+    for mpc in (numeric, compiled):
+        mpc.problem.running_models[5].costs["posture"].weight = 0.0
+        for t in mpc.avoidance[3]:
+            t.active = True
+        mpc.problem.calc()
+        mpc.problem.calc_diff()
+    np.testing.assert_allclose(b.costs, a.costs, rtol=1e-9)
+    assert _rel(b.L, a.L) < 1e-9
+    assert b.running_datas[3].costs.values["cps_proximity"] > 0.0
     for mpc in (numeric, compiled):
         mpc.problem.running_models[2].costs["height"].norm = Norm(NormKind.QUADRATIC)
         mpc.problem.calc()

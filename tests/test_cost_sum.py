@@ -598,16 +598,33 @@ def test_kinematic_needs_follow_a_frame_change(h12, state) -> None:
 
 def test_only_changes_count_as_edits() -> None:
     """Setting a term's weight or activity to its current value is no edit (the batches keep their
-    plan: the MPC sets every knot's avoidance activity at every replan); a change is one."""
-    from wbc_avoid.costs import cost_sum
-
+    plan: the MPC sets every knot's avoidance activity at every replan); a change is one, of the
+    values of every sum that holds the term and of no other. Adding, removing, renaming and
+    replacing a residual or norm are structural edits, as is a change of a held residual's frame."""
+    state = StateVector(6)
     term = CostTerm("t", ControlResidual(2, ndx=6), Norm(NormKind.QUADRATIC), 2.0)
-    before = cost_sum._edits[0]
+    a, b, other = CostSum(state, 2), CostSum(state, 2), CostSum(state, 2)
+    a.add(term)
+    b.add(term)
+    start = a.revision
+    assert start == (1, 0) and b.revision == (1, 0) and other.revision == (0, 0)
     term.weight = 2.0
     term.active = True
-    assert cost_sum._edits[0] == before
+    assert a.revision == start
     term.weight = 3.0
-    assert cost_sum._edits[0] == before + 1
+    assert a.revision == b.revision == (1, 1)
     term.active = False
-    assert cost_sum._edits[0] == before + 2
+    assert a.revision == b.revision == (1, 2) and other.revision == (0, 0)
     assert term.weight == 3.0 and term.active is False
+    term.norm = Norm(NormKind.QUADRATIC)
+    assert a.revision == (2, 2)
+    old = term.residual
+    term.residual = ControlResidual(2, ndx=6)
+    assert a.revision == b.revision == (3, 2)
+    b.remove("t")
+    assert b.revision == (4, 2)
+    term.weight = 4.0
+    assert a.revision == (3, 3) and b.revision == (4, 2)  # b no longer holds it
+    old_revision = a.revision
+    assert "_revisions" not in old.__dict__ or not old.__dict__["_revisions"]  # the replaced residual is unlinked
+    assert a.revision == old_revision

@@ -89,6 +89,23 @@ def test_edits_between_calls(h12):
     _assert_same(_evaluate(p, xs, us, False), _evaluate(p, xs, us, True))
 
 
+def test_a_term_switched_back_on_at_the_same_point_is_evaluated_again(h12):
+    """Off then on between two batched calls at the same (xs, us), the per-knot path not run in
+    between: the term's rows, zeroed while off, hold its values again (its feature group's cache
+    from before is not reused)."""
+    mpc = _planned(h12, "cps")
+    p = mpc.problem
+    xs, us = _perturbed(p, 3)
+    reference = _evaluate(p, xs, us, False)
+    name = mpc._avoid_names[0][0]
+    k = next(k for k, values in enumerate(reference[2]) if values[name] > 0.0)
+    _evaluate(p, xs, us, True)
+    mpc._costs[k].set_active(name, False)
+    _evaluate(p, xs, us, True)
+    mpc._costs[k].set_active(name, True)
+    _assert_same(reference, _evaluate(p, xs, us, True))
+
+
 def test_terms_switched_off_cost_exactly_zero(h12):
     """Terms switched off at every knot after being evaluated cost exactly 0 and read a value of 0,
     also the contact wrench cone, whose rectify norm is not 0 at r = 0; the rest is the per-knot sum."""

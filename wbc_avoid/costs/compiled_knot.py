@@ -36,7 +36,7 @@ import casadi as ca
 import numpy as np
 
 from . import CostConfigError
-from .cost_sum import CostSum
+from .cost_sum import CostSum, revisions
 from .skin_features import ObstacleFeature
 from .symbolic import SymbolicResidual, compile_function
 from .symbolic_kinematics import SymbolicKinematics
@@ -417,7 +417,6 @@ class CompiledHorizonCosts:
                 bc.set_res(0, memoryview(self.values[k]))
                 runs.append(((bd, rd), (bc, rc)))
             self._runs.append(runs)
-        self._plan: list = []  # per knot, (diff run, values run) of the variant its activity needs
         self._param_arrays: list = []
         n_all = len(self.names)
         self.W, self._A = np.zeros((T, n_all)), np.zeros((T, n_all))
@@ -425,7 +424,9 @@ class CompiledHorizonCosts:
         # the skipped terms' residuals and Jacobians [Rx Ru], stacked over the knots
         self._skip_r = [np.zeros((T, t.residual.nr)) for t in self._skipped[0]]
         self._skip_z = [np.zeros((T, t.residual.nr, nz)) for t in self._skipped[0]]
-        self._stamp, self._ok = -1, False
+        self._stamp, self._ok = None, False
+        self._reads_obstacle = np.array(knot.reads_obstacle, dtype=bool)
+        self._plan: list = [None] * T  # per knot, (diff run, values run) of the variant its activity needs
         self._needs = [self._skipped_needs()] * T
 
     @classmethod
@@ -474,31 +475,28 @@ class CompiledHorizonCosts:
         return self._needs
 
     def prepare(self) -> bool:
-        """True when every knot still holds the compiled structure; after an edit, gathers the
-        weights and activity and picks each knot's variant."""
-        from .cost_sum import _edits
-
-        if self._stamp == _edits[0]:
+        """True when every knot still holds the compiled structure. After a structural edit of a
+        knot's sum (:attr:`CostSum.revision <wbc_avoid.costs.cost_sum.CostSum.revision>`) the
+        structure is checked again; after any edit of a knot's sum, its weights and activity are
+        gathered and its variant picked again."""
+        stamp = revisions(self.costs)
+        if stamp == self._stamp:
             return self._ok
-        self._stamp = _edits[0]
-        # the same term and residual objects as at the build (their expressions are fixed), and
-        # the norms of the signatures (a norm can be replaced or edited in place)
-        norms = [sig[3] for sig in self.knot.signature]
-        ok = all(c.names == self.names for c in self.costs) and all(
-            c[t.name] is t and t.residual is r and (t.norm.kind, t.norm.p, t.norm.q) == n
-            for c, ts, rs in zip(self.costs, self._terms, self._residuals, strict=True)
-            for t, r, n in zip(ts, rs, norms, strict=True)
-        )
-        norms = [(t.norm.kind, t.norm.p, t.norm.q) for t in self._skipped[0]]
-        ok = ok and all([(t.norm.kind, t.norm.p, t.norm.q) for t in ts] == norms for ts in self._skipped)
-        self._ok = ok
-        if ok:
-            # the residuals' parameter arrays (a numeric evaluation can rebind them, which only
-            # happens while this batch does not fit, so after an edit that this check follows)
-            self._param_arrays = [[r.params for r in rs] for rs in self._residuals]
-            reads = np.array(self.knot.reads_obstacle, dtype=bool)
-            self._plan = []
-            for k, c in enumerate(self.costs):
+        old = self._stamp
+        if old is None or any(a[0] != b[0] for a, b in zip(old, stamp, strict=True)):
+            self._ok = self._structure_holds()
+            if self._ok:
+                # the residuals' parameter arrays (a numeric evaluation can rebind them, which only
+                # happens while this batch does not fit, so after an edit that this check follows)
+                self._param_arrays = [[r.params for r in rs] for rs in self._residuals]
+            changed = range(self.T)
+        else:
+            changed = [k for k, (a, b) in enumerate(zip(old, stamp, strict=True)) if a != b]
+        self._stamp = stamp
+        if self._ok:
+            reads = self._reads_obstacle
+            for k in changed:
+                c = self.costs[k]
                 for j, t in enumerate(c):
                     self.W[k, j] = t.weight if t.active else 0.0
                     self._A[k, j] = 1.0 if t.active else 0.0
@@ -506,8 +504,20 @@ class CompiledHorizonCosts:
                 on = self._A[k, self._compiled_cols] > 0.0
                 variant = 0 if (on & reads).any() else 1
                 (_, diff), (_, values) = self._runs[k][variant]
-                self._plan.append((diff, values))
-        return ok
+                self._plan[k] = (diff, values)
+        return self._ok
+
+    def _structure_holds(self) -> bool:
+        """Every knot has the same term and residual objects as at the build (their expressions
+        are fixed), and the norms of the signatures (a norm can be replaced or edited in place)."""
+        norms = [sig[3] for sig in self.knot.signature]
+        ok = all(c.names == self.names for c in self.costs) and all(
+            c[t.name] is t and t.residual is r and (t.norm.kind, t.norm.p, t.norm.q) == n
+            for c, ts, rs in zip(self.costs, self._terms, self._residuals, strict=True)
+            for t, r, n in zip(ts, rs, norms, strict=True)
+        )
+        norms = [(t.norm.kind, t.norm.p, t.norm.q) for t in self._skipped[0]]
+        return ok and all([(t.norm.kind, t.norm.p, t.norm.q) for t in ts] == norms for ts in self._skipped)
 
     def _gather(self, xs: np.ndarray, us: np.ndarray, pin_datas: list, derivatives: bool) -> None:
         nq, T, nz = self.knot.nq, self.T, self.knot.nz  # noqa: N806

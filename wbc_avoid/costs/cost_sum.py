@@ -42,17 +42,29 @@ from .residuals import (
     StateResidual,
     kinematic_frames,
     kinematic_level,
+    link_revisions,
+    unlink_revisions,
 )
 
 __all__ = ["CostSum", "CostSumData", "CostTerm", "CostTermData"]
 
-_edits = [0]
-"""Count of structural edits of any :class:`CostTerm` / :class:`CostSum` (name, residual, norm,
-weight, active, add, remove): a :class:`CostSumBatch` re-checks its plan only when it moved."""
+class Revision:
+    """Edit counts of one :class:`CostSum`, which the batches over its knots compare with the
+    counts they planned from. ``structure``: a term added, removed or renamed, its residual or
+    norm replaced, or a residual's frame changed (see :func:`~wbc_avoid.costs.residuals.link_revisions`);
+    ``values``: a term's weight or activity changed. Setting a value it already has is no edit."""
+
+    __slots__ = ("structure", "values")
+
+    def __init__(self) -> None:
+        self.structure = 0
+        self.values = 0
 
 
-def _edited() -> None:
-    _edits[0] += 1
+def revisions(costs) -> tuple:
+    """The :attr:`CostSum.revision` of each sum (None for a cost object without one): what a
+    batch over these knots compares with the revisions it planned from."""
+    return tuple(c.revision if type(c) is CostSum else None for c in costs)
 
 
 class CostTerm:
@@ -66,9 +78,10 @@ class CostTerm:
         active: whether the term counts.
     """
 
-    __slots__ = ("_name", "_residual", "_norm", "_weight", "_active")
+    __slots__ = ("_name", "_residual", "_norm", "_weight", "_active", "_sums")
 
     def __init__(self, name: str, residual: Residual, norm: Norm, weight: float, active: bool = True) -> None:
+        self._sums: tuple[Revision, ...] = ()  # the revisions of the sums holding this term
         if not isinstance(name, str) or not name:
             raise CostConfigError(f"cost term name must be a non-empty string, got {name!r}")
         if not isinstance(residual, Residual):
@@ -90,7 +103,8 @@ class CostTerm:
     @name.setter
     def name(self, value: str) -> None:
         self._name = value
-        _edited()
+        for r in self._sums:
+            r.structure += 1
 
     @property
     def residual(self) -> Residual:
@@ -99,8 +113,13 @@ class CostTerm:
 
     @residual.setter
     def residual(self, value: Residual) -> None:
+        old = getattr(self, "_residual", None)
+        if old is not None:
+            unlink_revisions(old, self._sums)
         self._residual = value
-        _edited()
+        link_revisions(value, self._sums)
+        for r in self._sums:
+            r.structure += 1
 
     @property
     def norm(self) -> Norm:
@@ -110,7 +129,8 @@ class CostTerm:
     @norm.setter
     def norm(self, value: Norm) -> None:
         self._norm = value
-        _edited()
+        for r in self._sums:
+            r.structure += 1
 
     @property
     def weight(self) -> float:
@@ -127,7 +147,8 @@ class CostTerm:
             raise CostConfigError(f"cost term {self.name!r}: weight must be finite and >= 0, got {value}")
         if getattr(self, "_weight", None) != value:  # an unchanged value is no edit (batches keep their plan)
             self._weight = value
-            _edited()
+            for r in self._sums:
+                r.values += 1
 
     @property
     def active(self) -> bool:
@@ -139,7 +160,8 @@ class CostTerm:
         value = bool(value)
         if getattr(self, "_active", None) is not value:
             self._active = value
-            _edited()
+            for r in self._sums:
+                r.values += 1
 
     def __repr__(self) -> str:
         return f"CostTerm({self.name!r}, {self.residual!r}, {self.norm!r}, weight={self._weight}, active={self._active})"
@@ -412,6 +434,12 @@ class CostSum:
         self.terminal = bool(terminal)
         self.compiled = compiled
         self._terms: dict[str, CostTerm] = {}
+        self._revision = Revision()
+
+    @property
+    def revision(self) -> tuple[int, int]:
+        """The sum's edit counts ``(structure, values)`` (:class:`Revision`)."""
+        return self._revision.structure, self._revision.values
 
     # ------------------------------------------------------------ containers
     @property
@@ -448,7 +476,7 @@ class CostSum:
         that much before ``calc``. Cached until a term or sum is edited (a residual's declarations
         are read when its term is added or edited)."""
         cached = self.__dict__.get("_needs_cache")
-        if cached is not None and cached[0] == _edits[0]:
+        if cached is not None and cached[0] == self._revision.structure:
             return cached[1]
         residuals = [t._residual for t in self._terms.values()]
         levels = [kinematic_level(r) for r in residuals]
@@ -462,7 +490,7 @@ class CostSum:
                 break
             frames.update(f)
         needs = (highest_level(levels), None if frames is None else tuple(sorted(frames)))
-        self._needs_cache = (_edits[0], needs)
+        self._needs_cache = (self._revision.structure, needs)
         return needs
 
     def kinematic_level(self) -> str:
@@ -490,14 +518,22 @@ class CostSum:
         if self.terminal and res.uses_u:
             raise CostConfigError(f"cost term {term.name!r}: its residual uses u, which a terminal cost does not have")
         self._terms[term.name] = term
-        _edited()
+        rev = self._revision
+        term._sums = (*term._sums, rev)
+        link_revisions(res, (rev,))
+        rev.structure += 1
         return term
 
     def remove(self, name: str) -> CostTerm:
         """Remove a term by name and return it. Existing data stays usable."""
         self._get(name)
         term = self._terms.pop(name)
-        _edited()
+        rev = self._revision
+        sums = list(term._sums)
+        sums.remove(rev)
+        term._sums = tuple(sums)
+        unlink_revisions(term.residual, (rev,))
+        rev.structure += 1
         return term
 
     def set_active(self, name: str, active: bool = True) -> None:
@@ -826,7 +862,7 @@ class CostSumBatch:
         self._Cv = np.zeros((T, nt))  # weighted
         self._tot = np.zeros(T)
         self._norms: tuple = ()
-        self._stamp, self._ok = -1, False
+        self._stamp, self._ok = None, False
         self._rv = np.zeros((T, nv))
         self._ru = np.zeros((T, nu))
         self._iv = np.arange(1 + nv, 1 + ndx)
@@ -871,17 +907,18 @@ class CostSumBatch:
     def prepare(self) -> bool:
         """True when every knot still has the planned terms, all active and quadratic (weights gathered).
 
-        The full check runs only after an edit of some term or sum (see :func:`_edited`); else
+        The full check runs only after an edit of some sum (:attr:`CostSum.revision`); else
         only the kinds of the (distinct) norms are checked, which can change in place.
         """
-        if self._stamp == _edits[0]:
+        stamp = revisions(self.costs)
+        if self._stamp == stamp:
             if self._ok:
                 for norm in self._norms:
                     if norm.kind is not _QUADRATIC:
                         return False
             return self._ok
         self._ok = ok = self._check()
-        self._stamp = _edits[0]
+        self._stamp = stamp
         return ok
 
     def _check(self) -> bool:
@@ -951,10 +988,11 @@ class CostSumBatch:
         """Term j's CoM (``pin_data.com[0]``) or frame positions (``pin_data.oMf[frame].translation``)
         of every knot as arrays viewing the Pinocchio datas' storage (the bindings return references
         there; they stay valid as long as the datas, which the cache holds), cached per list of datas
-        and edit count (a frame id change is an edit); None when the bindings return copies."""
+        and the sums' revisions (a frame id change is an edit); None when the bindings return copies."""
         cache = self.__dict__.setdefault("_pos_views", {})
         hit = cache.get(j)
-        if hit is not None and hit[0] is pin_datas and hit[1] == _edits[0]:
+        stamp = revisions(self.costs)
+        if hit is not None and hit[0] is pin_datas and hit[1] == stamp:
             return hit[2]
         if kind is _F_COM:
             get = [lambda k: pin_datas[k].com[0]] * len(res_j)
@@ -967,7 +1005,7 @@ class CostSumBatch:
             if v.shape != (3,) or v.dtype != np.float64 or not np.shares_memory(v, again):
                 views = None
                 break
-        cache[j] = (pin_datas, _edits[0], views)
+        cache[j] = (pin_datas, stamp, views)
         return views
 
     def calc_diff_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:

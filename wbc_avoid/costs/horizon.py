@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cost_sum import CostSum, CostSumData, _bindable, _edits, _knot_costs, _terms_as_planned
+from .cost_sum import CostSum, CostSumData, _bindable, _knot_costs, _terms_as_planned, revisions
 from .norms import derivatives_rows, values_rows
 
 __all__ = ["HorizonCostBatch"]
@@ -186,7 +186,7 @@ class HorizonCostBatch:
         self._was_active = np.ones((T, nt), dtype=bool)
         self._actions: list = []
         self._distinct_norms: tuple = ()
-        self._stamp, self._ok = -1, False
+        self._stamp, self._ok = None, False
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -229,9 +229,10 @@ class HorizonCostBatch:
     def prepare(self) -> bool:
         """True when every knot still has the planned terms and norms (weights and activity gathered).
 
-        The full check runs only after an edit of some term or sum; else only the (distinct)
-        norms are compared with the plan, since a norm can be changed in place."""
-        if self._stamp == _edits[0]:
+        The full check runs only after an edit of some sum (:attr:`CostSum.revision`); else only
+        the (distinct) norms are compared with the plan, since a norm can be changed in place."""
+        stamp = revisions(self.costs)
+        if self._stamp == stamp:
             if self._ok:
                 params = self._norm_params
                 for norm, j in self._distinct_norms:
@@ -239,7 +240,7 @@ class HorizonCostBatch:
                         return False
             return self._ok
         self._ok = self._check()
-        self._stamp = _edits[0]
+        self._stamp = stamp
         return self._ok
 
     def _check(self) -> bool:
@@ -289,6 +290,12 @@ class HorizonCostBatch:
                 self.XR[k, rows] = 0.0
             if self._blocks[j] != 0:
                 self.UR[k, rows.start - self._u0 : rows.stop - self._u0] = 0.0
+        # terms switched on again: their feature groups' cached values at an unchanged x were
+        # computed before their rows above were zeroed, so they are computed again
+        for k, j in zip(*np.nonzero(now & ~self._was_active), strict=True):
+            group = getattr(self._residuals[k][j], "group", None)
+            if group is not None:
+                group.invalidate()
         self._was_active = now
         # per knot: the fused groups with an active member, the other active terms
         self._actions = []

@@ -131,6 +131,20 @@ def kinematic_frames(res: Residual) -> tuple[int, ...] | None:
     return None if frames is None else tuple(int(f) for f in frames)
 
 
+def link_revisions(residual: Residual, revisions) -> None:
+    """Record that the sums with these :class:`~wbc_avoid.costs.cost_sum.Revision` hold ``residual``
+    (an edit of its frame moves their ``structure`` count)."""
+    if revisions:
+        residual.__dict__.setdefault("_revisions", []).extend(revisions)
+
+
+def unlink_revisions(residual: Residual, revisions) -> None:
+    """Undo one :func:`link_revisions` of each of these revisions."""
+    held = residual.__dict__.get("_revisions", [])
+    for r in revisions:
+        held.remove(r)
+
+
 def _frame_id_property() -> property:
     """``frame_id`` of a frame residual: validated, and an edit (the cost sums' cached kinematic
     needs, which list the frames, are refreshed)."""
@@ -140,9 +154,8 @@ def _frame_id_property() -> property:
 
     def set(self, value: int | str) -> None:
         self._frame_id = _frame(self.model, value, type(self).__name__)
-        from .cost_sum import _edited  # cost_sum imports this module
-
-        _edited()
+        for r in self.__dict__.get("_revisions", ()):  # the sums holding it re-read their kinematic needs
+            r.structure += 1
 
     return property(get, set, doc="Id of the frame (a name is looked up).")
 

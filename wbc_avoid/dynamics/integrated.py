@@ -668,16 +668,19 @@ class _KnotBatch:
         return plan
 
     def _needs(self) -> list:
-        """Every knot's ``costs.kinematic_needs()``, cached until a cost term or sum is edited (the
-        cost sums cache theirs the same way)."""
-        from ..costs.cost_sum import _edits
-
+        """Every knot's ``costs.kinematic_needs()``, cached until one of the knots' cost objects or
+        their revisions (:attr:`CostSum.revision <wbc_avoid.costs.cost_sum.CostSum.revision>`)
+        change; not cached where a cost object has no revision."""
         own = getattr(self.cost_batch, "kinematic_needs", None)
         if own is not None:  # a batch that reads less than the sums declare (the compiled knot)
             return own()
+        costs = [m.costs for m in self.models]
+        key = [(c, getattr(c, "revision", None)) for c in costs]
         cached = self.__dict__.get("_needs_cache")
-        if cached is None or cached[0] != _edits[0]:
-            cached = self._needs_cache = (_edits[0], [m.costs.kinematic_needs() for m in self.models])
+        if cached is None or any(None in k for k in key) or len(key) != len(cached[0]) or any(
+            a is not c or ra != rb for (a, ra), (c, rb) in zip(cached[0], key, strict=True)
+        ):
+            cached = self._needs_cache = (key, [c.kinematic_needs() for c in costs])
         return cached[1]
 
     def _residuals(self, cb, method: str, xs: np.ndarray, us: np.ndarray) -> None:

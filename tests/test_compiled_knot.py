@@ -284,6 +284,24 @@ def test_the_compiled_horizon_equals_the_numeric_batch(h12):
     assert _rel(b.L, a.L) < 1e-9
 
 
+def test_stacked_contact_forces_equal_the_knots_own(h12):
+    """The contact forces and their derivatives the knots' batch passes stacked fill the compiled
+    inputs as each knot's data does (the path without them)."""
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.15, horizon=0.15, compiled_costs="vm")
+    p = mpc.problem
+    rng = np.random.default_rng(4)
+    p.us[:] = h12.q_home[7:] + rng.normal(scale=0.05, size=p.us.shape)
+    p.rollout(p.us, out=p.xs)
+    p.calc()
+    p.calc_diff()
+    batch = p._batch.cost_batch
+    stacked = batch.F.copy()
+    assert np.abs(stacked).max() > 0.0 and batch.knot.input_features
+    batch.F[:] = 0.0
+    batch.calc_diff_residuals(p.xs, p.us, p._batch._pin_datas)
+    np.testing.assert_array_equal(batch.F, stacked)
+
+
 def test_skipped_terms_in_the_horizon_equal_the_numeric_batch(h12):
     """ToF ranges have no symbolic form: their terms take the numeric path inside the compiled horizon."""
     numeric = AvoidMPC(h12, sensors="tof", sensing_range=0.25, horizon=0.1)

@@ -373,6 +373,9 @@ class CompiledHorizonCosts:
     """
 
     lxu_zero = False
+    takes_contact_forces = True
+    """The knots' batch may pass the stacked contact forces and their derivatives to
+    :meth:`calc_residuals` and :meth:`calc_diff_residuals` (one copy instead of a read per knot)."""
 
     def __init__(self, knot: CompiledKnotCosts, costs: list[CostSum], cdatas: list, L: np.ndarray) -> None:  # noqa: N803
         self.knot, self.costs, self.cdatas, self.L = knot, costs, cdatas, L
@@ -424,6 +427,7 @@ class CompiledHorizonCosts:
         # the skipped terms' residuals and Jacobians [Rx Ru], stacked over the knots
         self._skip_r = [np.zeros((T, t.residual.nr)) for t in self._skipped[0]]
         self._skip_z = [np.zeros((T, t.residual.nr, nz)) for t in self._skipped[0]]
+        self._no_obstacle = np.zeros(3)
         self._stamp, self._ok = None, False
         self._reads_obstacle = np.array(knot.reads_obstacle, dtype=bool)
         self._plan: list = [None] * T  # per knot, (diff run, values run) of the variant its activity needs
@@ -519,24 +523,55 @@ class CompiledHorizonCosts:
         norms = [(t.norm.kind, t.norm.p, t.norm.q) for t in self._skipped[0]]
         return ok and all([(t.norm.kind, t.norm.p, t.norm.q) for t in ts] == norms for ts in self._skipped)
 
-    def _gather(self, xs: np.ndarray, us: np.ndarray, pin_datas: list, derivatives: bool) -> None:
+    def _gather(self, xs: np.ndarray, us: np.ndarray, pin_datas: list, derivatives: bool, forces, dforces) -> None:
         nq, T, nz = self.knot.nq, self.T, self.knot.nz  # noqa: N806
         self.Q[:] = xs[:T, :nq]
         self.V[:] = xs[:T, nq:]
         self.U[:] = us[:T]
-        P, O = self.P, self.O  # noqa: N806, E741
-        concatenate = np.concatenate
-        for k, (arrays, f) in enumerate(zip(self._param_arrays, self._obstacle_feature, strict=True)):
-            concatenate(arrays, out=P[k])
-            if f is not None:
-                O[k] = f.p_obs
-        if self.knot.input_features:
+        # every knot's parameters and obstacle centre (read at each call: edited in place) in one copy each
+        np.concatenate([a for arrays in self._param_arrays for a in arrays] or [np.zeros(0)], out=self.P.reshape(-1))
+        np.concatenate([self._no_obstacle if f is None else f.p_obs for f in self._obstacle_feature], out=self.O.reshape(-1))
+        if not self.knot.input_features:
+            return
+        rows = self._force_rows(pin_datas) if forces is not None and (dforces is not None or not derivatives) else None
+        if rows is None:
             for k, feats in enumerate(self._input_features):
                 fill_features(feats, pin_datas[k], xs[k], self.F[k], nz, derivatives)
+            return
+        for (_, _, sv, sj), r in zip(self.knot.input_features, rows, strict=True):
+            self.F[:, sv] = forces[:T, r]
+            if derivatives:
+                self.F[:, sj].reshape(T, sv.stop - sv.start, nz)[:] = dforces[:T, r]
 
-    def calc_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:
-        """The compiled terms' values at every knot and the skipped terms' residuals."""
-        self._gather(xs, us, pin_datas, False)
+    def _force_rows(self, pin_datas: list) -> list | None:
+        """Per input feature, its rows in the knots' stacked contact forces, where every input
+        feature is a :class:`~wbc_avoid.costs.features.ContactForces` and every knot has the same
+        contacts; None otherwise (then the features read each knot's data)."""
+        from .features import KNOT_ATTR, ContactForces
+
+        frames = [getattr(pd, KNOT_ATTR, None) for pd in pin_datas[: self.T]]
+        if any(k is None or not k.has_forces for k in frames):
+            return None
+        key = frames[0].contact_frames
+        if any(k.contact_frames != key for k in frames):
+            return None
+        cached = self.__dict__.get("_rows_cache")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        rows = []
+        for f, _, _ in self._input_features[0]:
+            if type(f) is not ContactForces:
+                rows = None
+                break
+            rows.append(f._knot(pin_datas[0])[1])
+        self._rows_cache = (key, rows)
+        return rows
+
+    def calc_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list, forces: np.ndarray | None = None) -> None:
+        """The compiled terms' values at every knot and the skipped terms' residuals. ``forces``:
+        the knots' contact forces stacked (T, nc) [N, N m] (:attr:`takes_contact_forces`), else
+        read from each knot's data."""
+        self._gather(xs, us, pin_datas, False, forces, None)
         for _, values in self._plan:
             values()
         for k, (terms, rdatas) in enumerate(zip(self._skipped, self._skipped_rdatas, strict=True)):
@@ -556,9 +591,12 @@ class CompiledHorizonCosts:
         V *= self._A
         return _knot_costs(V, self.W, self._C, self._tot, self.cdatas, self.names, self._tdatas)
 
-    def calc_diff_residuals(self, xs: np.ndarray, us: np.ndarray, pin_datas: list) -> None:
-        """The compiled terms' blocks at every knot and the skipped terms' Jacobians."""
-        self._gather(xs, us, pin_datas, True)
+    def calc_diff_residuals(
+        self, xs: np.ndarray, us: np.ndarray, pin_datas: list, forces: np.ndarray | None = None, dforces: np.ndarray | None = None
+    ) -> None:
+        """The compiled terms' blocks at every knot and the skipped terms' Jacobians. ``forces``
+        as :meth:`calc_residuals`, ``dforces`` their derivatives (T, nc, ndx + nu) in (dx, du)."""
+        self._gather(xs, us, pin_datas, True, forces, dforces)
         for diff, _ in self._plan:
             diff()
         ndx = self.knot.ndx

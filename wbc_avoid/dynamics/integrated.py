@@ -537,6 +537,7 @@ class _KnotBatch:
         self.T, self.nq, self.nv, self.nu, self.nc, self.nb = T, m0.state.nq, nv, nu, nc, m0._nbase
         self.GA = np.zeros((T, nv, ndx + nu))  # [da_dq, da_dv, da_du] of every knot
         self.GF = np.zeros((T, nc, ndx + nu))  # the same for the contact forces
+        self.LAM = np.zeros((T, nc))  # the contact forces, stacked for a cost batch that takes them
         for k, d in enumerate(datas):
             self.GA[k, :, :ndx], self.GA[k, :, ndx:] = d.da_dx, d.da_du
             self.GF[k, :, :ndx], self.GF[k, :, ndx:] = d.dforces_dx, d.dforces_du
@@ -688,7 +689,15 @@ class _KnotBatch:
         ``calc_diff_residuals`` when it has them, else each residual's own, knot by knot."""
         run = getattr(cb, method + "_residuals", None)
         if run is not None:
-            run(xs, us, self._pin_datas)
+            if not (self.nc and getattr(cb, "takes_contact_forces", False)):
+                run(xs, us, self._pin_datas)
+                return
+            # the contact forces stacked, and (PD actuation: the chain rule filled GF) their derivatives
+            np.concatenate([d.forces for d in self.datas], out=self.LAM.reshape(-1))
+            if method == "calc":
+                run(xs, us, self._pin_datas, forces=self.LAM)
+            else:
+                run(xs, us, self._pin_datas, forces=self.LAM, dforces=self.GF if self._pd else None)
             return
         for k, (kterms, pdata) in enumerate(zip(cb.knot_terms, self._pin_datas, strict=True)):
             x, u = xs[k], us[k]

@@ -303,6 +303,8 @@ class IntegratedActionModel(ActionModel):
         # Structure used by the derivatives (fixed at construction; the model stays stateless).
         self._zero_dtau_dx = type(actuation) is TorqueActuation  # dtau/dq = dtau/dv = 0
         self._unit_dtau_du = type(actuation) is TorqueActuation  # dtau/du = I
+        # PDActuation: tau_j = Kp (u - q_j) - (Kp implicit_dt + Kd) v_j, its damping fixed here
+        self._pd_damping = actuation._effective_damping(self.implicit_dt) if type(actuation) is PDActuation else None
         self._nbase = _identity_tail(state.model)
         self._ff_model = free_flyer_model() if self._nbase == 6 else None
 
@@ -361,6 +363,13 @@ class IntegratedActionModel(ActionModel):
         if self._unit_dtau_du:  # TorqueActuation: tau = [0, u] (its base rows stay zero)
             tau = data.actuation.tau
             tau[6:] = u
+        elif self._pd_damping is not None:  # PDActuation.calc with its damping at this dt, inlined
+            tau = data.actuation.tau
+            tj = tau[6:]
+            tau[:6] = 0.0
+            np.subtract(u, q[7:], out=tj)
+            tj *= self.actuation.kp
+            tj -= self._pd_damping * v[6:]
         else:
             tau = self.actuation.calc(data.actuation, q, v, u, self.implicit_dt)
         a = self.dynamics.calc(data.dynamics, q, v, tau)
@@ -545,6 +554,13 @@ class _KnotBatch:
             d.dforces_dx, d.dforces_du = self.GF[k, :, :ndx], self.GF[k, :, ndx:]
         self._pd = any(type(m.actuation) is not TorqueActuation for m in models)
         self._act = np.zeros((3, T, 1, nu))
+        # PD actuation: the derivatives of tau_j are the knots' constant gains, set once here
+        self._act_fixed = all(type(m.actuation) is PDActuation for m in models)
+        if self._act_fixed:
+            for k, m in enumerate(models):
+                self._act[0, k, 0] = -m.actuation.kp
+                self._act[1, k, 0] = -m._pd_damping
+                self._act[2, k, 0] = m.actuation.kp
         self._tmp = np.zeros((T, max(nv, nc), nu))
         nb = self.nb
         self._JQ = np.zeros((T, nb, nb))
@@ -755,10 +771,11 @@ class _KnotBatch:
                     gf[:, :nv] = dd.dlam_dq
                     gf[:, nv:ndx] = dd.dlam_dv
                     gf[:, ndx:] = dd.dlam_dtau[:, 6:]
-                m.actuation.calc_diff(ad, q, v, u, m.implicit_dt)
-                act[0, k, 0] = ad.dtau_dqj
-                act[1, k, 0] = ad.dtau_dvj
-                act[2, k, 0] = ad.dtau_du
+                if not self._act_fixed:
+                    m.actuation.calc_diff(ad, q, v, u, m.implicit_dt)
+                    act[0, k, 0] = ad.dtau_dqj
+                    act[1, k, 0] = ad.dtau_dvj
+                    act[2, k, 0] = ad.dtau_du
             else:
                 # No chain rule: the velocity rows [0 I 0] + dt da/d(x, u) and the joints'
                 # configuration rows dt dv+/d(x, u) of F straight from Pinocchio's buffers (hot);

@@ -186,6 +186,16 @@ def test_effort_term(h12):
         AvoidMPC(h12, horizon=0.045, n_knots=None, effort_weight=-1.0)
 
 
+def test_fine_then_coarse_knots():
+    d = knot_durations(1.0, 0.015, 41, fine_knots=34)
+    np.testing.assert_allclose(d[:34], 0.015)
+    np.testing.assert_allclose(d[34:], (1.0 - 34 * 0.015) / 7)
+    assert d.sum() == pytest.approx(1.0, abs=1e-12)
+    for bad in (0, 41, 50, 2.5, True, "3"):
+        with pytest.raises(InvalidInputError, match="fine_knots"):
+            knot_durations(1.0, 0.015, 41, fine_knots=bad)
+
+
 def test_knot_durations():
     d = knot_durations(1.0, 0.015, 16)
     assert d.shape == (16,) and d.sum() == pytest.approx(1.0, abs=1e-12)

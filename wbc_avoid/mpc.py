@@ -163,7 +163,7 @@ def _finite(solution: Solution) -> Solution:
     return solution
 
 
-def knot_durations(horizon: float, dt: float, n_knots: int | None = None) -> np.ndarray:
+def knot_durations(horizon: float, dt: float, n_knots: int | None = None, fine_knots: int | None = None) -> np.ndarray:
     """Durations [s] of the knots of a horizon.
 
     ``n_knots`` None: ``floor(horizon / dt)`` knots of ``dt`` (the paper's uniform grid: 66 knots
@@ -182,6 +182,12 @@ def knot_durations(horizon: float, dt: float, n_knots: int | None = None) -> np.
         raise InvalidInputError(f"n_knots must be a positive integer, got {n_knots!r}")
     if n * dt > horizon * (1.0 + 1e-9):
         raise InvalidInputError(f"{n} knots of at least dt = {dt} s exceed the horizon of {horizon} s")
+    if fine_knots is not None:
+        m = fine_knots
+        if isinstance(m, bool) or not isinstance(m, numbers.Integral) or not 1 <= m < n:
+            raise InvalidInputError(f"fine_knots must be an integer in [1, n_knots) = [1, {n}), got {fine_knots!r}")
+        coarse = (horizon - m * dt) / (n - m)
+        return np.r_[np.full(int(m), float(dt)), np.full(n - int(m), coarse)]
     if abs(n * dt - horizon) <= 1e-9 * horizon or n == 1:
         return np.full(n, horizon / n)
     k = np.arange(n)
@@ -260,6 +266,8 @@ class AvoidMPC:
             geometrically to fill the horizon (:func:`knot_durations`); 24 knots cut the work
             per replan ~2.7x and stand 3 s, but dodge worse (issue-5 notes), so it is not the
             default.
+        fine_knots: with ``n_knots``, the first ``fine_knots`` knots last ``dt`` and the others
+            share the rest of the horizon equally (:func:`knot_durations`); None: geometric.
         replan_rate: [Hz]; between replans u_ff + K dx is applied.
         max_iter: solver iterations per replan (2: with 1 the plans near the obstacle stay
             under-converged; see ``contact_weight``).
@@ -431,6 +439,7 @@ class AvoidMPC:
         horizon: float = 1.0,
         dt: float = 0.015,
         n_knots: int | None = None,
+        fine_knots: int | None = None,
         replan_rate: float = 50.0,
         max_iter: int = 2,
         standing_iter: int | None = None,
@@ -499,7 +508,9 @@ class AvoidMPC:
         self.robot = robot
         self.sensors, self.sensing_range = sensors, float(sensing_range)
         self.dt, self.horizon = float(dt), float(horizon)
-        self.knot_dts = knot_durations(self.horizon, self.dt, n_knots)
+        if fine_knots is not None and n_knots is None:
+            raise InvalidInputError(f"fine_knots={fine_knots!r} needs n_knots (the fine knots and the coarse ones in all)")
+        self.knot_dts = knot_durations(self.horizon, self.dt, n_knots, fine_knots)
         self.T = len(self.knot_dts)
         if avoidance_margin is not None and not (np.isfinite(avoidance_margin) and avoidance_margin >= 0):
             raise InvalidInputError(f"avoidance_margin must be >= 0 m or None, got {avoidance_margin}")

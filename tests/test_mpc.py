@@ -9,7 +9,7 @@ import pytest
 from wbc_avoid import InvalidInputError
 from wbc_avoid.evaluation import action_magnitude
 from wbc_avoid.launcher import Trajectory, aimed_trajectory
-from wbc_avoid.mpc import AvoidMPC, BallisticObstacle, Plan, knot_durations, skin_reach
+from wbc_avoid.mpc import AvoidMPC, Plan, knot_durations, skin_reach
 from wbc_avoid.sim import EpisodeConfig, Observation, run_episode
 
 
@@ -62,12 +62,6 @@ def test_deterministic(h12, mpc):
     assert (a.success, a.hit, a.fell, a.steps) == (b.success, b.hit, b.fell, b.steps)
     assert a.min_clearance == pytest.approx(b.min_clearance, abs=1e-9)
     np.testing.assert_allclose(a.targets, b.targets, atol=1e-9)
-
-
-def test_ballistic_prediction():
-    obs = Observation(0.0, np.zeros(28), np.zeros(27), np.array([1.0, 2.0, 3.0]), np.array([1.0, 0.0, 2.0]))
-    p = BallisticObstacle().predict(obs, np.array([0.0, 0.5]))
-    np.testing.assert_allclose(p[1], [1.5, 2.0, 3.0 + 1.0 - 0.5 * 9.81 * 0.25])
 
 
 def test_bad_input(h12):

@@ -8,7 +8,7 @@ import pytest
 
 from wbc_avoid import InvalidInputError
 from wbc_avoid.launcher import Trajectory, aimed_trajectory
-from wbc_avoid.sim import EpisodeConfig, HoldHome, Observation, run_episode
+from wbc_avoid.sim import EpisodeConfig, HoldHome, run_episode
 
 
 def aimed_at(robot, site: str, start: np.ndarray, speed: float = 5.0, miss: np.ndarray | None = None) -> Trajectory:
@@ -184,23 +184,3 @@ def test_episode_config_refuses_bad_timing():
     ):
         with pytest.raises(InvalidInputError, match=match):
             EpisodeConfig(**kwargs)
-
-
-def test_observation_refuses_bad_fields():
-    q = np.r_[np.zeros(3), 0.0, 0.0, 0.0, 1.0]
-    good = {"time": 0.0, "q": q, "v": np.zeros(6), "obstacle_position": np.ones(3), "obstacle_velocity": np.zeros(3)}
-    Observation(**good)
-    for name, value, message in (
-        ("time", float("nan"), "time must be a finite number"),
-        ("time", float("inf"), "time must be a finite number"),
-        ("time", True, "time must be a finite number"),
-        ("time", "0.1", "time must be a finite number"),
-        ("q", np.zeros((2, 7)), "q must be a 1-D array"),
-        ("v", np.array(["a"] * 6), "v must be a 1-D array"),
-        ("obstacle_position", np.zeros(2), r"obstacle_position must be shape \(3,\)"),
-        ("obstacle_position", np.array([True, False, True]), r"obstacle_position must be shape \(3,\)"),
-        ("obstacle_velocity", np.array([0.0, np.nan, 0.0]), r"obstacle_velocity\[1\] must be finite, got .*nan"),
-        ("q", np.r_[np.zeros(6), np.inf], r"q\[6\] must be finite"),
-    ):
-        with pytest.raises(InvalidInputError, match=rf"Observation\.{message}"):
-            Observation(**(good | {name: value}))

@@ -25,7 +25,6 @@ import numbers
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import casadi as ca
 import numpy as np
@@ -40,26 +39,12 @@ from .costs.standing import standing_terms
 from .costs.symbolic import SymbolicResidual
 from .dynamics import IntegratedActionModel
 from .errors import InvalidInputError, SolverError
-from .launcher import ballistic
+from .observation import BallisticObstacle, Observation, ObstacleModel
 from .perturbation import SkinFaults
 from .robot import Robot
-from .sim import Observation
 from .solvers import ShootingProblem, Solution, SolverBoxFDDP, SolverFDDP
 
 __all__ = ["AvoidMPC", "BallisticObstacle", "MPCStats", "ObstacleModel", "Plan"]
-
-
-class ObstacleModel(Protocol):
-    """Predicts the obstacle centre [m] at given times [s] after the observation."""
-
-    def predict(self, observation: Observation, times: np.ndarray) -> np.ndarray: ...
-
-
-class BallisticObstacle:
-    """Free flight under gravity from the observed position and velocity (no bounce)."""
-
-    def predict(self, observation: Observation, times: np.ndarray) -> np.ndarray:
-        return ballistic(observation.obstacle_position, observation.obstacle_velocity, np.asarray(times, dtype=float)[:, None])[0]
 
 
 @dataclass(frozen=True)

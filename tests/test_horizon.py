@@ -32,7 +32,7 @@ def _perturbed(p, seed: int = 0):
 
 def _evaluate(p, xs, us, batched: bool):
     p.use_batch = batched
-    p._invalidate()
+    p.invalidate()
     cost = p.calc(xs, us)
     values = [dict(d.costs.values) for d in p.running_datas]
     p.calc_diff()

@@ -254,7 +254,7 @@ def test_avoidance_selection_is_exact(h12):
     for c, names in zip(mpc._costs, mpc._avoid_names, strict=True):
         for name in names:
             c.set_active(name, True)
-    p._invalidate()
+    p.invalidate()
     p.calc()
     p.calc_diff()
     np.testing.assert_allclose(p.costs, costs, rtol=0, atol=1e-12)

@@ -336,8 +336,8 @@ class IntegratedActionModel(ActionModel):
     def create_data(self) -> IntegratedActionData:
         return IntegratedActionData(self)
 
-    @staticmethod
-    def _create_batch(models, datas, F, L) -> _KnotBatch | None:  # noqa: N803
+    @classmethod
+    def create_batch(cls, models, datas, F, L) -> _KnotBatch | None:  # noqa: N803
         """Problem-level batch of the derivatives of these running knots (see :class:`_KnotBatch`), or None."""
         return _KnotBatch.create(models, datas, F, L)
 

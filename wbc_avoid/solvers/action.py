@@ -16,8 +16,28 @@ only (``xnext`` is x).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import Protocol
 
 import numpy as np
+
+
+class KnotBatch(Protocol):
+    """What a :class:`~wbc_avoid.solvers.problem.ShootingProblem` asks of a batch of its running
+    knots (:meth:`ActionModel.create_batch`): the costs after the knots' dynamics and the
+    derivatives of all knots at once, into the problem's stacked arrays."""
+
+    def calc_costs(self, xs: np.ndarray, us: np.ndarray) -> list[float] | None:
+        """The knots' costs at (xs[k], us[k]) after their dynamics there; None: not done (the problem
+        then evaluates knot by knot)."""
+
+    def calc_diff(self, xs: np.ndarray, us: np.ndarray) -> bool:
+        """Every knot's derivatives at (xs[k], us[k]) into the stacked arrays; False: not done."""
+
+    def mark_dirty(self) -> None:
+        """Another writer (the per-knot path) filled the stacked arrays."""
+
+    def dynamics_plan(self) -> list | None:
+        """Per knot, what a rollout may inline of the knot's dynamics (see the implementation), or None."""
 
 
 class ActionData:
@@ -52,6 +72,12 @@ class ActionModel(ABC):
 
     def create_data(self) -> ActionData:
         return ActionData(self.state.nx, self.state.ndx, self.nu)
+
+    @classmethod
+    def create_batch(cls, models, datas, F: np.ndarray, L: np.ndarray) -> KnotBatch | None:  # noqa: N803
+        """A :class:`KnotBatch` of these running knots (all of this class) writing into the
+        problem's stacked derivatives ``F`` and ``L``, or None (the default: knot by knot)."""
+        return None
 
     @abstractmethod
     def calc(self, data: ActionData, x: np.ndarray, u: np.ndarray | None = None) -> None:

@@ -308,7 +308,7 @@ class SolverFDDP:
     # ------------------------------------------------------------------ initialisation
     def _init_trajectory(self, init_xs: np.ndarray | None, init_us: np.ndarray | None) -> None:
         """FDDP: take (xs, us) as given (any may be infeasible); None keeps the stored one."""
-        self.problem._set_trajectory(init_xs, init_us)
+        self.problem.set_trajectory(init_xs, init_us)
 
     # ------------------------------------------------------------------ backward pass
     def backward_pass(self, reg: float) -> int | None:
@@ -431,7 +431,7 @@ class SolverFDDP:
         xs, us, fs = p.xs, p.us, p.fs
         xt, ut, KK, za = self.xs_try, self.us_try, self.KK, self._za
         contract = alpha != 1.0 and self._has_gaps
-        vec = p._vector_state
+        vec = p.vector_state
         box = self._box
         lb, ub = p.u_lb, p.u_ub
         multibody = type(st) is StateMultibody  # diff/integrate write into given buffers
@@ -530,12 +530,13 @@ class SolverFDDP:
         cost = 0.0
         views = self._rollout_views()
         # With a problem batch the rollout runs only the dynamics; the costs of all knots follow at once.
-        batched = p._batch is not None and p.use_batch
+        batch = p.batch
+        batched = batch is not None
         knots = zip(p.running_models, p.running_datas, views, strict=True)
         if batched and not contract and not (box and bounded.any()):
             # the common case without branches: u = ū + K [α, x ⊖ x̄], the step, x_try[t+1] = xnext
             dot = np.dot  # matrix-vector product with out: faster than matmul here
-            plan = p._batch.dynamics_plan() if hasattr(p._batch, "dynamics_plan") else None
+            plan = batch.dynamics_plan()
             if plan is not None:
                 # torque actuation with contacts: calc_dynamics inlined (the same operations)
                 cdyn, multiply = pin.constraintDynamics, np.multiply
@@ -582,7 +583,7 @@ class SolverFDDP:
             else:
                 xn[:] = xnext
         if batched:
-            cost = p._calc_running_costs(xt, ut)
+            cost = p.running_costs(xt, ut)
         p.terminal_model.calc(p.terminal_data, xt[T], None)
         cost += p.terminal_data.cost
         if not (np.isfinite(cost) and np.all(np.isfinite(xt)) and np.all(np.isfinite(ut))):
@@ -616,7 +617,7 @@ class SolverFDDP:
             raise InvalidInputError("empty horizon")
         self._bounded[:] = np.isfinite(p.u_lb).any(axis=1) | np.isfinite(p.u_ub).any(axis=1)
         self._init_trajectory(init_xs, init_us)
-        cost = p.cost if p._calc_valid else p.calc()
+        cost = p.cost if p.evaluated else p.calc()
         if not np.isfinite(cost) or not np.all(np.isfinite(p.xnexts)):
             bad = [k for k in range(p.T + 1) if not np.isfinite(p.costs[k]) or (k < p.T and not np.all(np.isfinite(p.xnexts[k])))]
             raise SolverError(f"non-finite cost or next state at the initial guess (knots {bad[:5]})")
@@ -676,9 +677,7 @@ class SolverFDDP:
             t_fwd += time.perf_counter() - t2
             it += 1
             if accepted:
-                p.xs[:] = self.xs_try
-                p.us[:] = self.us_try
-                cost = p._gather()
+                cost = p.accept(self.xs_try, self.us_try)
                 need_diff, gains_current = True, False
                 if alpha > self.th_stepdec:
                     reg = self._decrease(reg)
@@ -687,7 +686,7 @@ class SolverFDDP:
             else:
                 if n_bad == len(self.alphas):
                     raise SolverError("every line-search trial produced non-finite values (NaN/Inf in the rollout)")
-                p._calc_valid = False  # the datas hold a rejected trial; the derivatives are still valid
+                p.datas_overwritten()  # a rejected trial; the derivatives are still valid
                 reg = self._increase(reg)
             stop_cb = self._log(it, cost, p.gap_norm, alpha if accepted else 0.0, reg_used, stop, dv_exp, dv, t_start, t_it)
             if stop_cb:
@@ -741,10 +740,10 @@ class SolverDDP(SolverFDDP):
 
     def _init_trajectory(self, init_xs: np.ndarray | None, init_us: np.ndarray | None) -> None:
         p = self.problem
-        p._set_trajectory(None, init_us)
-        p.rollout(p.us, out=p.xs)  # the running datas now hold calc at (xs, us)
-        p.terminal_model.calc(p.terminal_data, p.xs[p.T], None)
-        p._gather()
+        p.set_trajectory(None, init_us)
+        xs = p.rollout(p.us)  # the running datas now hold calc at (xs, us)
+        p.terminal_model.calc(p.terminal_data, xs[p.T], None)
+        p.accept(xs, p.us)
 
 
 class SolverBoxFDDP(SolverFDDP):
@@ -762,9 +761,9 @@ class SolverBoxFDDP(SolverFDDP):
 
     def _init_trajectory(self, init_xs: np.ndarray | None, init_us: np.ndarray | None) -> None:
         p = self.problem
-        p._set_trajectory(init_xs, init_us)
+        p.set_trajectory(init_xs, init_us)
         np.clip(p.us, p.u_lb, p.u_ub, out=p.us)
-        p._invalidate()
+        p.invalidate()
 
     def _box_step(self, t: int, Q: np.ndarray, Quu_r: np.ndarray, Gt: np.ndarray, x0: np.ndarray) -> None:  # noqa: N803
         """Knot t's step and gains ``Gt`` within its control box, given the unconstrained ones in ``Gt``

@@ -121,9 +121,9 @@ class ShootingProblem:
         # forces the per-knot path.
         self._batch = None
         self.use_batch = True
-        create = getattr(type(running_models[0]), "_create_batch", None)
-        if create is not None and not any(self._copy_fields):
-            self._batch = create(running_models, self.running_datas, self.F, self.L)
+        m0 = running_models[0]
+        if isinstance(m0, ActionModel) and all(type(m) is type(m0) for m in running_models) and not any(self._copy_fields):
+            self._batch = type(m0).create_batch(running_models, self.running_datas, self.F, self.L)
 
     # ------------------------------------------------------------------ x0 / MPC
     @property
@@ -160,7 +160,40 @@ class ShootingProblem:
         self._calc_valid = self._diff_valid = False
 
     # ------------------------------------------------------------------ evaluation
-    def _set_trajectory(self, xs: np.ndarray | None, us: np.ndarray | None) -> None:
+    @property
+    def batch(self):
+        """The :class:`~wbc_avoid.solvers.action.KnotBatch` of the running knots in use (None: knot
+        by knot, also while ``use_batch`` is False)."""
+        return self._batch if self.use_batch else None
+
+    @property
+    def vector_state(self) -> bool:
+        """Every knot's state is a :class:`~wbc_avoid.state.StateVector` (x ⊕ dx = x + dx)."""
+        return self._vector_state
+
+    @property
+    def evaluated(self) -> bool:
+        """The knots' datas hold ``calc`` at the current (xs, us) (``cost``, ``fs`` current)."""
+        return self._calc_valid
+
+    def invalidate(self) -> None:
+        """Forget the evaluations at (xs, us) (after writing ``xs``/``us`` or a cost in place)."""
+        self._calc_valid = self._diff_valid = False
+
+    def datas_overwritten(self) -> None:
+        """The knots' datas were overwritten at another point (a rejected trial): the next cost
+        needs a ``calc``; the stacked derivatives at (xs, us) stay valid."""
+        self._calc_valid = False
+
+    def accept(self, xs: np.ndarray, us: np.ndarray) -> float:
+        """Make (xs, us), at which every knot's data holds its ``calc`` (a rollout's), the current
+        trajectory; returns its cost (costs, next states and gaps gathered)."""
+        self.xs[:] = xs
+        self.us[:] = us
+        return self._gather()
+
+    def set_trajectory(self, xs: np.ndarray | None, us: np.ndarray | None) -> None:
+        """Copy ``xs`` (T+1, nx) and ``us`` (T, nu) in as the current trajectory (None keeps it)."""
         if xs is not None and xs is not self.xs:
             xs = np.asarray(xs, dtype=float)
             if xs.shape != self.xs.shape:
@@ -179,19 +212,19 @@ class ShootingProblem:
 
         Also fills ``costs``, ``xnexts`` and the gaps ``fs``.
         """
-        self._set_trajectory(xs, us)
+        self.set_trajectory(xs, us)
         xs, us = self.xs, self.us
         if self._batch is not None and self.use_batch:
             for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True)):
                 m.calc_dynamics(d, xs[k], us[k])
-            self._calc_running_costs(xs, us)
+            self.running_costs(xs, us)
         else:
             for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True)):
                 m.calc(d, xs[k], us[k])
         self.terminal_model.calc(self.terminal_data, xs[self.T], None)
         return self._gather()
 
-    def _calc_running_costs(self, xs: np.ndarray, us: np.ndarray) -> float:
+    def running_costs(self, xs: np.ndarray, us: np.ndarray) -> float:
         """Costs of the running knots at (xs[k], us[k]) after their ``calc_dynamics`` there (the
         problem has a batch): batched, else knot by knot. Returns their sum, in knot order."""
         costs = self._batch.calc_costs(xs, us)
@@ -235,9 +268,9 @@ class ShootingProblem:
     def calc_diff(self, xs: np.ndarray | None = None, us: np.ndarray | None = None) -> None:
         """Derivatives of every knot at (xs, us) into the stacked buffers (calls ``calc`` if needed)."""
         if xs is not None and xs is not self.xs and not np.array_equal(xs, self.xs):
-            self._set_trajectory(xs, None)
+            self.set_trajectory(xs, None)
         if us is not None and us is not self.us and not np.array_equal(us, self.us):
-            self._set_trajectory(None, us)
+            self.set_trajectory(None, us)
         if not self._calc_valid:
             self.calc()
         xs, us = self.xs, self.us
@@ -284,5 +317,4 @@ class ShootingProblem:
         """max |fs| (infinity norm of all the gaps) at the last ``calc``."""
         return float(np.abs(self.fs).max())
 
-    def _invalidate(self) -> None:
-        self._calc_valid = self._diff_valid = False
+

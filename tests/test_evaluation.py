@@ -153,7 +153,7 @@ def test_mpc_options(h12, tmp_path, capsys):
     the options and the timing are part of a run's identity (a folder keeps each under its own keys)."""
     mpc = make_controller(h12, "mpc", "cps", 0.25, {"n_knots": 8, "horizon": 0.3})
     assert mpc.T == 8 and mpc.warm_start == "interpolate"
-    with pytest.raises(InvalidInputError, match="bad AvoidMPC option"):
+    with pytest.raises(InvalidInputError, match=r"unknown option 'n_knot' \(did you mean 'n_knots'"):
         make_controller(h12, "mpc", "cps", 0.25, {"n_knot": 8})
     with pytest.raises(InvalidInputError, match="set by the grid cell"):
         make_controller(h12, "mpc", "cps", 0.25, {"sensing_range": 0.5})

@@ -9,7 +9,7 @@ import pytest
 from wbc_avoid import InvalidInputError
 from wbc_avoid.evaluation import action_magnitude
 from wbc_avoid.launcher import Trajectory, aimed_trajectory
-from wbc_avoid.mpc import AvoidMPC, Plan, knot_durations, skin_reach
+from wbc_avoid.mpc import AvoidMPC, Plan, skin_reach
 from wbc_avoid.sim import EpisodeConfig, Observation, run_episode
 
 
@@ -65,34 +65,17 @@ def test_deterministic(h12, mpc):
 
 
 def test_bad_input(h12):
+    """The sensor set and range are AvoidMPC's own arguments; the settings' checks are MPCConfig's
+    (tests/test_config.py), and reach AvoidMPC's keywords."""
     with pytest.raises(InvalidInputError, match="sonar"):
         AvoidMPC(h12, sensors="sonar")
-    with pytest.raises(InvalidInputError, match="sensing_range"):
-        AvoidMPC(h12, sensing_range=-0.25)
-    with pytest.raises(InvalidInputError, match="horizon"):
+    for bad in (0.0, -0.25, float("nan"), float("inf"), True, "0.2"):
+        with pytest.raises(InvalidInputError, match="sensing_range"):
+            AvoidMPC(h12, horizon=0.045, sensing_range=bad)
+    with pytest.raises(InvalidInputError, match="MPCConfig.transcription.horizon"):
         AvoidMPC(h12, horizon=0.0)
-    with pytest.raises(InvalidInputError, match="feedback_gain"):
-        AvoidMPC(h12, horizon=0.045, n_knots=None, feedback_gain=2.0)
-    with pytest.raises(InvalidInputError, match="contact_weight"):
-        AvoidMPC(h12, horizon=0.045, n_knots=None, contact_weight=-1.0)
-    with pytest.raises(InvalidInputError, match="exceed the horizon"):
-        AvoidMPC(h12, horizon=0.1, n_knots=16)
-    with pytest.raises(InvalidInputError, match="warm_start"):
-        AvoidMPC(h12, horizon=0.045, n_knots=None, warm_start="guess")
-    with pytest.raises(InvalidInputError, match="equal duration"):
-        AvoidMPC(h12, horizon=0.3, n_knots=8, warm_start="shift")
-    with pytest.raises(InvalidInputError, match="avoidance_margin"):
-        AvoidMPC(h12, horizon=0.045, n_knots=None, avoidance_margin=-1.0)
-    with pytest.raises(InvalidInputError, match="pd_theta"):
-        AvoidMPC(h12, horizon=0.045, n_knots=None, pd_theta=0.25)
-    for name in ("standing_iter", "max_iter", "warmup_iter"):
-        for bad in (0, 1.5, True, -1, "two"):
-            with pytest.raises(InvalidInputError, match=name):
-                AvoidMPC(h12, horizon=0.045, n_knots=None, **{name: bad})
-    for name in ("sensing_range", "horizon", "dt", "replan_rate"):
-        for bad in (0.0, -1.0, float("nan"), float("inf"), True, "0.2"):
-            with pytest.raises(InvalidInputError, match=name):
-                AvoidMPC(h12, **{"horizon": 0.045, name: bad})
+    with pytest.raises(InvalidInputError, match="MPCConfig: unknown option 'n_knot'"):
+        AvoidMPC(h12, horizon=0.045, n_knot=3)
 
 
 def test_observations_are_checked_against_the_robot(h12):
@@ -176,32 +159,6 @@ def test_effort_term(h12):
     fd_u = np.stack([(r_at(x, u + eps * e) - r_at(x, u - eps * e)) / (2 * eps) for e in np.eye(21)], 1)
     np.testing.assert_allclose(data.Rx, fd_x, atol=1e-6)
     np.testing.assert_allclose(data.Ru, fd_u, atol=1e-6)
-    with pytest.raises(InvalidInputError, match="effort_weight"):
-        AvoidMPC(h12, horizon=0.045, n_knots=None, effort_weight=-1.0)
-
-
-def test_fine_then_coarse_knots():
-    d = knot_durations(1.0, 0.015, 41, fine_knots=34)
-    np.testing.assert_allclose(d[:34], 0.015)
-    np.testing.assert_allclose(d[34:], (1.0 - 34 * 0.015) / 7)
-    assert d.sum() == pytest.approx(1.0, abs=1e-12)
-    for bad in (0, 41, 50, 2.5, True, "3"):
-        with pytest.raises(InvalidInputError, match="fine_knots"):
-            knot_durations(1.0, 0.015, 41, fine_knots=bad)
-
-
-def test_knot_durations():
-    d = knot_durations(1.0, 0.015, 16)
-    assert d.shape == (16,) and d.sum() == pytest.approx(1.0, abs=1e-12)
-    assert d[0] == pytest.approx(0.015, rel=1e-9)
-    ratios = d[1:] / d[:-1]
-    np.testing.assert_allclose(ratios, ratios[0], rtol=1e-9)  # geometric
-    assert ratios[0] > 1.0
-    np.testing.assert_allclose(knot_durations(1.0, 0.015), np.full(66, 0.015))  # the paper's 66 knots
-    np.testing.assert_allclose(knot_durations(0.3, 0.1, 3), [0.1, 0.1, 0.1])
-    for bad in (0, -2, 2.5):
-        with pytest.raises(InvalidInputError, match="n_knots"):
-            knot_durations(1.0, 0.015, bad)
 
 
 def test_skin_reach_bounds_random_configurations(h12):
@@ -307,9 +264,6 @@ def test_effort_limit_term(h12):
     np.testing.assert_allclose(data.Rx, state_fd(h12, lambda xx: r_at(xx, u), x), atol=1e-6)
     fd_u = np.stack([(r_at(x, u + 1e-6 * e) - r_at(x, u - 1e-6 * e)) / 2e-6 for e in np.eye(h12.nu)], 1)
     np.testing.assert_allclose(data.Ru, fd_u, atol=1e-6)
-    for bad in ({"effort_limit_weight": -1.0}, {"effort_limit_margin": 1.0}):
-        with pytest.raises(InvalidInputError, match=next(iter(bad))):
-            AvoidMPC(h12, horizon=0.045, **bad)
 
 
 def test_capture_point_option_selects_knots(h12):
@@ -326,13 +280,10 @@ def test_capture_point_option_selects_knots(h12):
     assert end.knot_times[-1] < 0.1
     assert ["capture_point" in m.costs for m in end.running] == [False] * 6
     assert "capture_point" in end.terminal.costs
-    for bad in ({"capture_weight": -1.0}, {"capture_after": 2.0}):
-        with pytest.raises(InvalidInputError, match=next(iter(bad))):
-            AvoidMPC(h12, horizon=0.045, **bad)
 
 
 def test_weight_overrides(h12):
-    """weight_overrides sets any knot term's weight (running and terminal); unknown names and bad weights raise."""
+    """weight_overrides sets any knot term's weight (running and terminal); names of no term raise."""
     mpc = AvoidMPC(
         h12, sensors="cps_unnormalized", sensing_range=0.2, horizon=0.045, weight_overrides={"cps_proximity": 2.0, "height": 0.0}
     )
@@ -341,8 +292,6 @@ def test_weight_overrides(h12):
         assert costs.terms["cps_com_offset"].weight == 100.0  # untouched: Table V
     with pytest.raises(InvalidInputError, match="unknown cost terms"):
         AvoidMPC(h12, horizon=0.045, weight_overrides={"tof_proximity": 1.0})  # not in the cps set
-    with pytest.raises(InvalidInputError, match="finite weight"):
-        AvoidMPC(h12, horizon=0.045, weight_overrides={"height": -1.0})
 
 
 @pytest.mark.parametrize("mode", ["contain", "clip"])
@@ -365,8 +314,6 @@ def test_effort_bounds_hold_the_warm_start(h12, mode):
         assert sum(outside) == 0
     else:
         assert sum(outside) > 0  # the dodge leaves the bounds of the next warm start: what 'contain' avoids
-    with pytest.raises(InvalidInputError, match="effort_bounds"):
-        AvoidMPC(h12, effort_bounds="widen")
 
 
 def test_effort_bounds_none_keeps_the_joint_ranges(h12):
@@ -430,9 +377,6 @@ def test_clearance_oracle_term(h12):
     assert values.max() > 0.1  # and passes through it within the horizon
     default = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.045)
     assert "clearance" not in default.running[0].costs
-    for bad in ({"clearance_weight": -1.0}, {"clearance_margin": float("nan")}):
-        with pytest.raises(InvalidInputError, match=next(iter(bad))):
-            AvoidMPC(h12, horizon=0.045, **bad)
 
 
 def test_dodge_seeds_keep_the_lowest_cost_start(h12):
@@ -546,24 +490,17 @@ def test_standing_tol_keeps_max_iter_until_the_last_replan_converged(h12):
         assert mpc._last_stop > 0.0  # FDDP's criterion after two iterations from home is not exactly 0
         counts[tol] = calls
     assert counts == {0.0: [3, 2, 2, 2], 1e12: [3, 1, 1, 1]}  # reset's standing plan, then three replans
-    with pytest.raises(InvalidInputError, match="standing_tol"):
-        AvoidMPC(h12, horizon=0.045, standing_tol=-1.0)
 
 
 def test_dodge_seed_bad_input(h12):
+    """Seeds are checked against the robot (their form is MPCConfig's: tests/test_config.py)."""
     for bad, match in (
-        ("crouch", "list of seeds"),
         (["jump"], "unknown dodge seed"),
         ([{"left_knee": 0.5}], "unknown actuated joint"),
-        ([{"left_knee_joint": float("nan")}], "finite angle"),
         ([{"left_knee_joint": 5.0}], "joint range of \\['left_knee_joint'\\]"),
-        (["crouch", "crouch"], "listed twice"),
     ):
         with pytest.raises(InvalidInputError, match=match):
             AvoidMPC(h12, horizon=0.045, dodge_seeds=bad)
-    for bad in (0, 1.5, True):
-        with pytest.raises(InvalidInputError, match="dodge_iter"):
-            AvoidMPC(h12, horizon=0.045, dodge_iter=bad)
     assert AvoidMPC(h12, horizon=0.045, dodge_seeds=[{"torso_joint": 0.3}]).dodge_seeds["seed 0"][12] == 0.3
 
 
@@ -622,8 +559,6 @@ def test_standing_weights_switch_with_the_standing_replans(h12):
     for bad, match in (
         ({"cps_proximity": 1.0}, "not standing-time cost terms"),
         ({"jump": 1.0}, "not standing-time cost terms"),
-        ({"height": -1.0}, "finite weight"),
-        ({"height": True}, "finite weight"),
     ):
         with pytest.raises(InvalidInputError, match=match):
             AvoidMPC(h12, horizon=0.045, standing_weights=bad)
@@ -647,8 +582,6 @@ def test_standing_after_pass_counts_a_receding_obstacle_as_standing(h12):
         counts[after] = calls
     # reset's standing plan, then four replans (the first sees the obstacle: warmup_iter)
     assert counts == {"reach": [3, 3, 2, 2, 2], "pass": [3, 3, 2, 1, 1]}
-    with pytest.raises(InvalidInputError, match="standing_after"):
-        AvoidMPC(h12, horizon=0.045, standing_after="later")
 
 
 def test_standing_weights_default_per_sensor_set(h12):
@@ -703,8 +636,6 @@ def test_smooth_targets_interpolate_between_knot_midpoints_and_blend_in_a_new_pl
     hold = AvoidMPC(h12, horizon=0.15)
     hold.apply(first)
     np.testing.assert_array_equal(hold._control(1.25 * dt, x), first.us[1])
-    with pytest.raises(InvalidInputError, match="targets"):
-        AvoidMPC(h12, horizon=0.045, targets="spline")
 
 
 def test_smooth_targets_do_not_jump_in_closed_loop(h12):
@@ -754,14 +685,11 @@ def test_lookahead_plans_from_the_state_predicted_at_their_arrival(h12):
     assert checked == 6
 
 
-def test_lookahead_zero_is_no_lookahead_and_bad_values_are_refused(h12):
+def test_lookahead_zero_is_no_lookahead(h12):
     trajectory = torso_shot(h12, (1.5, 0.0, 1.2))
     records = [
         run_episode(h12, AvoidMPC(h12, horizon=0.3, warmup_iter=3, lookahead=la), trajectory, EpisodeConfig(duration=0.1))
         for la in (None, 0.0)
     ]
     np.testing.assert_array_equal(records[0].targets, records[1].targets)
-    for value in ("soon", True, -0.01, float("nan"), float("inf"), 0.5, [0.04]):
-        with pytest.raises(InvalidInputError, match="lookahead"):
-            AvoidMPC(h12, horizon=0.3, lookahead=value)
     assert AvoidMPC(h12, horizon=0.3, lookahead="measured")._lookahead_time() == 0.0  # no replan measured yet

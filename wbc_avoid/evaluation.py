@@ -371,7 +371,8 @@ def episode_setup(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
 def make_controller(robot: Robot, controller: str, config: str, sensing_range: float, options: dict | None = None) -> Controller:
     """Controller of a grid cell: ``hold`` (PD loop at home) or ``mpc`` (AvoidMPC with the sensor set and range).
 
-    ``options`` are extra keyword arguments of :class:`~wbc_avoid.mpc.AvoidMPC` (``mpc`` only).
+    ``options`` are flat settings of :class:`~wbc_avoid.mpc.AvoidMPC` (``mpc`` only; the fields of
+    :class:`~wbc_avoid.config.MPCConfig`, InvalidInputError for others).
     """
     from .sim import HoldHome
 
@@ -387,8 +388,5 @@ def make_controller(robot: Robot, controller: str, config: str, sensing_range: f
         for reserved in ("sensors", "sensing_range"):
             if reserved in options:
                 raise InvalidInputError(f"option {reserved!r} is set by the grid cell (--config / --range), not by an option")
-        try:
-            return AvoidMPC(robot, sensors=config, sensing_range=sensing_range, **options)
-        except TypeError as exc:  # an unknown keyword
-            raise InvalidInputError(f"bad AvoidMPC option: {exc}") from exc
+        return AvoidMPC(robot, sensors=config, sensing_range=sensing_range, **options)  # unknown options raise InvalidInputError
     raise AssertionError("unreachable: validate_cell checked the controller")

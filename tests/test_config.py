@@ -19,7 +19,7 @@ GROUPS = {"transcription": Transcription, "solver": SolverSettings, "replan": Re
 
 # AvoidMPC's settings and their defaults, as plain numbers (the normalised sensor sets)
 DEFAULTS = {
-    "horizon": 1.0, "dt": 0.015, "n_knots": None, "fine_knots": None, "pd_theta": 1.0,
+    "horizon": 1.0, "dt": 0.015, "n_knots": None, "pd_theta": 1.0,
     "max_iter": 2, "warmup_iter": 10, "standing_iter": None, "standing_tol": None, "dodge_iter": 30, "dodge_seeds": [],
     "time_budget": None, "reg_init": 0.0, "adaptive_line_search": False, "bounded": True, "effort_bounds": "none",
     "replan_rate": 50.0, "feedback_gain": 0.0, "warm_start": None, "targets": "hold", "lookahead": None, "standing_after": "pass",
@@ -57,8 +57,6 @@ def test_max_iter_must_be_an_integer_of_at_least_one(bad):
         ({"n_knots": 2.5}, "transcription.n_knots"),
         ({"n_knots": 0}, "transcription.n_knots"),
         ({"horizon": 0.1, "n_knots": 16}, "transcription.n_knots"),  # 16 knots of 15 ms exceed 0.1 s
-        ({"fine_knots": 3}, "transcription.fine_knots"),  # needs n_knots
-        ({"n_knots": 8, "fine_knots": 8}, "transcription.fine_knots"),
         ({"pd_theta": 0.25}, "transcription.pd_theta"),
         *[({name: bad}, f"solver.{name}") for name in COUNTS for bad in (0, 1.5, True, -1, "two")],
         ({"standing_tol": -1.0}, "solver.standing_tol"),
@@ -233,16 +231,6 @@ def test_avoidmpc_from_a_config_or_from_flat_options_alike(h12):
         AvoidMPC(h12, horizon=0.045, max_iter="two")
     with pytest.raises(InvalidInputError, match="config must be an MPCConfig"):
         AvoidMPC(h12, config={"max_iter": 1})
-
-
-def test_fine_then_coarse_knots():
-    d = knot_durations(1.0, 0.015, 41, fine_knots=34)
-    np.testing.assert_allclose(d[:34], 0.015)
-    np.testing.assert_allclose(d[34:], (1.0 - 34 * 0.015) / 7)
-    assert d.sum() == pytest.approx(1.0, abs=1e-12)
-    for bad in (0, 41, 50, 2.5, True, "3"):
-        with pytest.raises(InvalidInputError, match="fine_knots"):
-            knot_durations(1.0, 0.015, 41, fine_knots=bad)
 
 
 def test_knot_durations():

@@ -262,7 +262,7 @@ class _Group:
         """Checks across fields of the group (after each field's own)."""
 
 
-def knot_durations(horizon: float, dt: float, n_knots: int | None = None, fine_knots: int | None = None) -> np.ndarray:
+def knot_durations(horizon: float, dt: float, n_knots: int | None = None) -> np.ndarray:
     """Durations [s] of the knots of a horizon.
 
     ``n_knots`` None: ``floor(horizon / dt)`` knots of ``dt`` (the paper's uniform grid: 66 knots
@@ -270,7 +270,6 @@ def knot_durations(horizon: float, dt: float, n_knots: int | None = None, fine_k
     Otherwise ``n_knots`` knots whose durations start at ``dt`` and grow geometrically,
     ``dt g^k``, with g >= 1 chosen so that they sum to ``horizon``: fine where the plan is
     applied and where a dodge happens, coarse at the far end.
-    With ``fine_knots`` M as well, M knots of ``dt`` and ``n_knots - M`` equal ones for the rest.
     """
     if n_knots is None:
         T = int(np.floor(horizon / dt + 1e-9))  # noqa: N806
@@ -282,12 +281,6 @@ def knot_durations(horizon: float, dt: float, n_knots: int | None = None, fine_k
         raise InvalidInputError(f"n_knots must be a positive integer, got {n_knots!r}")
     if n * dt > horizon * (1.0 + 1e-9):
         raise InvalidInputError(f"{n} knots of at least dt = {dt} s exceed the horizon of {horizon} s")
-    if fine_knots is not None:
-        m = fine_knots
-        if isinstance(m, bool) or not isinstance(m, numbers.Integral) or not 1 <= m < n:
-            raise InvalidInputError(f"fine_knots must be an integer in [1, n_knots) = [1, {n}), got {fine_knots!r}")
-        coarse = (horizon - m * dt) / (n - m)
-        return np.r_[np.full(int(m), float(dt)), np.full(n - int(m), coarse)]
     if abs(n * dt - horizon) <= 1e-9 * horizon or n == 1:
         return np.full(n, horizon / n)
     k = np.arange(n)
@@ -316,8 +309,6 @@ class Transcription(_Group):
             1 s). An integer: that many knots whose durations start at ``dt`` and grow
             geometrically to fill the horizon (:func:`knot_durations`); 24 knots cut the work per
             replan ~2.7x and stand 3 s, but dodge worse (issue-5 notes), so it is not the default.
-        fine_knots: with ``n_knots``, the first ``fine_knots`` knots last ``dt`` and the others
-            share the rest of the horizon equally (:func:`knot_durations`); None: geometric.
         pd_theta: where along a knot its implicit PD is evaluated, in [1/2, 1]
             (:class:`~wbc_avoid.dynamics.IntegratedActionModel`): 1 the end of the knot
             (backward Euler, under-predicts the servo response of light joints by 20-30 % at
@@ -330,33 +321,27 @@ class Transcription(_Group):
         "horizon": Range(0.0, lo_open=True, unit="s"),
         "dt": Range(0.0, lo_open=True, unit="s"),
         "n_knots": Range(1),
-        "fine_knots": Range(1),
         "pd_theta": Range(0.5, 1.0),
     }
 
     horizon: float = 1.0
     dt: float = 0.015
     n_knots: int | None = None
-    fine_knots: int | None = None
     pd_theta: float = 1.0
 
     def _check_together(self) -> None:
-        h, dt, n, m = self.horizon, self.dt, self.n_knots, self.fine_knots
+        h, dt, n = self.horizon, self.dt, self.n_knots
         if n is None:
             if np.floor(h / dt + 1e-9) < 1:
                 raise InvalidInputError(f"{self.PATH}.horizon ({h:g} s) is shorter than one knot of dt = {dt:g} s")
-            if m is not None:
-                raise InvalidInputError(f"{self.PATH}.fine_knots={m!r} needs n_knots (the fine knots and the coarse ones in all)")
             return
         if n * dt > h * (1.0 + 1e-9):
             raise InvalidInputError(f"{self.PATH}.n_knots: {n} knots of at least dt = {dt:g} s exceed the horizon of {h:g} s")
-        if m is not None and m >= n:
-            raise InvalidInputError(f"{self.PATH}.fine_knots must be less than n_knots ({n}), got {m!r}")
 
     @property
     def knot_dts(self) -> np.ndarray:
         """Durations [s] of the knots (:func:`knot_durations`)."""
-        return knot_durations(self.horizon, self.dt, self.n_knots, self.fine_knots)
+        return knot_durations(self.horizon, self.dt, self.n_knots)
 
     @property
     def uniform(self) -> bool:

@@ -70,7 +70,7 @@ def scene(robot, rng):
 
 
 def effort_residual(robot, model, ndx, nu, compile=False):
-    """The MPC's effort term (wbc_avoid.mpc._effort_residual) with a compile switch."""
+    """The MPC's effort term (wbc_avoid.task.effort_residual) with a compile switch."""
     act = model.actuation
     features = [JointPositions("qj", robot.model), JointVelocities("vj", robot.model)]
 

@@ -1,0 +1,73 @@
+"""The knots' cost terms of wbc_avoid.task: the effort terms' values and Jacobians against central
+finite differences, on running knots only."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from wbc_avoid import AvoidMPC
+
+
+def test_effort_term(h12):
+    """The optional actuator-effort term: PD torque over the effort limit, exact Jacobians."""
+    from conftest import kinematics_at, random_state
+
+    from wbc_avoid.state import StateMultibody
+    from wbc_avoid.task import effort_residual
+
+    mpc = AvoidMPC(h12, horizon=0.045, n_knots=None, effort_weight=10.0, contact_weight=0.0)
+    assert "effort" in mpc.running[0].costs and "effort" not in mpc.terminal.costs
+    model = mpc.running[0]
+    res = effort_residual(h12, model, 2 * h12.nv, h12.nu)
+    rng = np.random.default_rng(4)
+    q, v = random_state(h12, rng)
+    x, u = np.r_[q, v], q[7:] + 0.1 * rng.normal(size=h12.nu)
+    data = res.create_data()
+    res.calc(data, x, u, kinematics_at(h12, q, v))
+    res.calc_diff(data, x, u, kinematics_at(h12, q, v))
+    act = model.actuation
+    np.testing.assert_allclose(data.r, (act.kp * (u - q[7:]) - act.kd * v[6:]) / h12.effort_limit)
+    state = StateMultibody(h12.model)
+    eps = 1e-6
+
+    def r_at(xx, uu):
+        d2 = res.create_data()
+        res.calc(d2, xx, uu, kinematics_at(h12, xx[: h12.nq], xx[h12.nq :]))
+        return d2.r.copy()
+
+    fd_x = np.stack([(r_at(state.integrate(x, eps * e), u) - r_at(state.integrate(x, -eps * e), u)) / (2 * eps) for e in np.eye(54)], 1)
+    fd_u = np.stack([(r_at(x, u + eps * e) - r_at(x, u - eps * e)) / (2 * eps) for e in np.eye(21)], 1)
+    np.testing.assert_allclose(data.Rx, fd_x, atol=1e-6)
+    np.testing.assert_allclose(data.Ru, fd_u, atol=1e-6)
+
+
+def test_effort_limit_term(h12):
+    """The optional effort-limit term: ±tau/tau_max - (1 - margin), exact Jacobians, on running knots only."""
+    from conftest import kinematics_at, random_state, state_fd
+
+    from wbc_avoid.task import effort_limit_residual
+
+    mpc = AvoidMPC(h12, horizon=0.045, effort_limit_weight=50.0, effort_limit_margin=0.2, contact_weight=0.0)
+    assert "effort_limit" in mpc.running[0].costs and "effort_limit" not in mpc.terminal.costs
+    assert mpc.running[0].costs.terms["effort_limit"].weight == 50.0
+    model = mpc.running[0]
+    res = effort_limit_residual(h12, model, 2 * h12.nv, h12.nu, 0.2)
+    rng = np.random.default_rng(8)
+    q, v = random_state(h12, rng)
+    x, u = np.r_[q, v], q[7:] + 0.3 * rng.normal(size=h12.nu)
+
+    def r_at(xx, uu):
+        d = res.create_data()
+        res.calc(d, xx, uu, kinematics_at(h12, xx[: h12.nq], xx[h12.nq :]))
+        return d.r.copy()
+
+    data = res.create_data()
+    res.calc(data, x, u, kinematics_at(h12, q, v))
+    res.calc_diff(data, x, u, kinematics_at(h12, q, v))
+    act = model.actuation
+    tau = (act.kp * (u - q[7:]) - act.kd * v[6:]) / h12.effort_limit
+    np.testing.assert_allclose(data.r, np.r_[tau - 0.8, -tau - 0.8], atol=1e-12)
+    assert np.any(data.r > 0) and np.any(data.r < 0)  # the state is beyond some limits, inside others
+    np.testing.assert_allclose(data.Rx, state_fd(h12, lambda xx: r_at(xx, u), x), atol=1e-6)
+    fd_u = np.stack([(r_at(x, u + 1e-6 * e) - r_at(x, u - 1e-6 * e)) / 2e-6 for e in np.eye(h12.nu)], 1)
+    np.testing.assert_allclose(data.Ru, fd_u, atol=1e-6)

@@ -1,0 +1,103 @@
+"""The knots of :class:`~wbc_avoid.mpc.AvoidMPC`: each a knot model (two 6D foot contacts, the
+PD position actuators treated implicitly, semi-implicit Euler over its duration [s]) with the
+cost terms a :class:`~wbc_avoid.config.MPCConfig` asks for: the standing terms of Table V, the
+actuator-effort terms, the contact wrench cone and the avoidance terms of the sensor set.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .config import MPCConfig
+from .costs import CostSum, CostTerm, Norm, NormKind
+from .costs.avoidance import AvoidanceConfig, avoidance_terms
+from .costs.contact_costs import contact_terms
+from .costs.features import JointPositions, JointVelocities
+from .costs.safety import ClearanceResidual
+from .costs.standing import standing_terms
+from .costs.symbolic import SymbolicResidual
+from .dynamics import IntegratedActionModel
+from .robot import Robot
+
+__all__ = ["effort_limit_residual", "effort_residual", "knot_model"]
+
+
+def _pd_torque_residual(robot: Robot, model: IntegratedActionModel, ndx: int, nu: int, name: str, rows, extra=None) -> SymbolicResidual:
+    """A residual ``rows(tau_n, p)`` of the normalised PD torque tau_n = (Kp (u - q_j) - Kd v_j) / tau_max."""
+    act = model.actuation
+    features = [JointPositions("qj", robot.model), JointVelocities("vj", robot.model)]
+
+    def expression(phi, p, u):
+        return rows((p["kp"] * (u - phi["qj"]) - p["kd"] * phi["vj"]) / p["tau_max"], p)
+
+    params = {"kp": act.kp, "kd": act.kd, "tau_max": robot.effort_limit, **(extra or {})}
+    return SymbolicResidual(name, features, expression, params, ndx, nu, uses_u=True, cache_key=(name, robot.name))
+
+
+def effort_residual(robot: Robot, model: IntegratedActionModel, ndx: int, nu: int) -> SymbolicResidual:
+    """PD torque over the effort limit, (Kp (u - q_j) - Kd v_j) / tau_max, per actuated joint."""
+    return _pd_torque_residual(robot, model, ndx, nu, "effort", lambda tau, p: tau)
+
+
+def effort_limit_residual(robot: Robot, model: IntegratedActionModel, ndx: int, nu: int, margin: float) -> SymbolicResidual:
+    """PD torque beyond (1 - margin) of the effort limit, both signs (2 nu; negative inside): ``±tau / tau_max - (1 - margin)``.
+
+    MuJoCo clips the actuator force at the effort limit; the knot model does not. With the rectify
+    norm this term is ~0 inside the limits and grows linearly beyond, so plans stay within what the
+    actuators deliver at the planned states (the ankles saturate first when the plan leans far).
+    """
+    limit = {"limit": np.full(nu, 1.0 - margin)}
+    return _pd_torque_residual(robot, model, ndx, nu, "effort_limit", lambda tau, p: ca.vertcat(tau - p["limit"], -tau - p["limit"]), limit)
+
+
+def knot_model(
+    robot: Robot, config: MPCConfig, avoidance: AvoidanceConfig, *, terminal: bool, dt: float, start: float, obstacle_radius: float
+) -> tuple[IntegratedActionModel, list[CostTerm]]:
+    """A knot of ``dt`` [s] starting ``start`` [s] into the horizon (the terminal knot with
+    ``terminal``) with its costs, and the knot's avoidance terms (the ones that read the
+    obstacle, whose centre is predicted per knot; ``obstacle_radius`` [m] the sphere they assume).
+    Running weights count ``dt / config.transcription.dt`` times (a Riemann sum over the horizon)."""
+    model = IntegratedActionModel.from_robot(robot, dt=dt, actuation="pd", pd_theta=config.transcription.pd_theta)
+    ndx, nu = model.state.ndx, model.nu
+    c = config.costs
+    costs = CostSum(model.state, nu, terminal=terminal, compiled=None if terminal else c.compiled_costs)
+    # the terminal knot is the horizon's end, at or after every capture_after in [0, horizon]
+    # (its start, T dt, falls short of the horizon when dt does not divide it: 0.99 s for 1 s)
+    capture = c.capture_weight if terminal or start >= c.capture_after - 1e-9 else 0.0
+    # a capture term only the standing replans weigh is built with a placeholder weight, then off
+    standing_capture = capture == 0.0 and "capture_point" in c.standing_weights and (terminal or start >= c.capture_after - 1e-9)
+    extra = {"capture_weight": 1.0 if standing_capture else capture, "capture_margin": c.capture_margin}
+    for term in standing_terms(robot, ndx, nu, weights=c.weights, **extra):
+        if terminal and term.residual.uses_u:
+            continue
+        costs.add(term)
+    if c.effort_weight > 0 and not terminal:
+        costs.add(CostTerm("effort", effort_residual(robot, model, ndx, nu), Norm(NormKind.QUADRATIC), c.effort_weight))
+    if c.effort_limit_weight > 0 and not terminal:
+        residual = effort_limit_residual(robot, model, ndx, nu, c.effort_limit_margin)
+        costs.add(CostTerm("effort_limit", residual, Norm(NormKind.RECTIFY, p=0.01), c.effort_limit_weight))
+    if c.contact_weight > 0 and not terminal:
+        for term in contact_terms(robot, ndx, nu, weight=c.contact_weight, p=c.contact_smoothing):
+            costs.add(term)
+    avoid = avoidance_terms(robot, avoidance, ndx, nu, obstacle_radius=obstacle_radius)
+    if c.clearance_weight > 0:
+        residual = ClearanceResidual(robot, nu, d_safe=c.clearance_margin, obstacle_radius=obstacle_radius)
+        avoid.append(CostTerm("clearance", residual, Norm(NormKind.RECTIFY, p=0.01), c.clearance_weight))
+    for term in avoid:
+        costs.add(term)
+    for name, value in c.weight_overrides.items():
+        if name in costs:
+            costs.set_weight(name, value)
+    if standing_capture:
+        costs.set_weight("capture_point", 0.0)
+        costs.set_active("capture_point", False)
+    if not terminal:
+        # Running costs are a Riemann sum over the horizon: a knot of duration dt_k counts
+        # dt_k / dt times a knot of dt (1 on the paper's uniform grid), so coarse far knots
+        # keep their share of the future.
+        scale = dt / config.transcription.dt
+        for name, term in costs.terms.items():
+            costs.set_weight(name, term.weight * scale)
+    model.costs = costs
+    return model, avoid

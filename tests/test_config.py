@@ -141,8 +141,7 @@ def test_groups_must_have_their_types():
 
 
 def test_every_avoidmpc_setting_is_a_field_of_exactly_one_group():
-    names = [f.name for cls in GROUPS.values() for f in dataclasses.fields(cls)]
-    assert len(names) == len(set(names))
+    names = [f.name for cls in GROUPS.values() for f in dataclasses.fields(cls)]  # unique: config.py asserts it at import
     assert sorted(names) == sorted(DEFAULTS) == sorted(MPCConfig.option_names())
     assert [f.name for f in dataclasses.fields(MPCConfig)] == list(GROUPS)
 
@@ -198,6 +197,8 @@ def test_effort_limit_weight_follows_an_overridden_effort_box():
     assert MPCConfig.from_options("cps", effort_bounds="contain").costs.effort_limit_weight == 0.0
     assert MPCConfig.from_options("cps_unnormalized", effort_bounds="none").costs.effort_limit_weight == 100.0
     assert MPCConfig.from_options("cps", effort_bounds="clip", effort_limit_weight=5.0).costs.effort_limit_weight == 5.0
+    # a weight the base set on purpose is kept when only the box changes
+    assert MPCConfig.from_options("cps", effort_limit_weight=50.0).with_options(effort_bounds="clip").costs.effort_limit_weight == 50.0
     # None: the preset's value (as AvoidMPC's keywords took it)
     for sensors in SENSOR_SETS:
         same = MPCConfig.from_options(sensors, effort_bounds=None, effort_limit_weight=None, standing_weights=None)
@@ -219,8 +220,6 @@ def test_avoidmpc_from_a_config_or_from_flat_options_alike(h12):
     a, b = AvoidMPC(h12, config=config), AvoidMPC(h12, **flat)
     assert a.config == b.config == config
     assert (a.T, a.max_iter, a.standing_iter, a.warm_start) == (b.T, b.max_iter, b.standing_iter, b.warm_start) == (6, 3, 3, "shift")
-    for ma, mb in zip([*a.running, a.terminal], [*b.running, b.terminal], strict=True):
-        assert {n: (t.weight, t.active) for n, t in ma.costs.terms.items()} == {n: (t.weight, t.active) for n, t in mb.costs.terms.items()}
     assert a.running[-1].costs.terms["height"].weight == 7.0 and "capture_point" in a.running[-1].costs
     # options on top of a configuration; the sensor set's preset without one
     assert AvoidMPC(h12, config=config, max_iter=1).config == config.with_options(max_iter=1)

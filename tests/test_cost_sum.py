@@ -625,6 +625,4 @@ def test_only_changes_count_as_edits() -> None:
     assert b.revision == (4, 2)
     term.weight = 4.0
     assert a.revision == (3, 3) and b.revision == (4, 2)  # b no longer holds it
-    old_revision = a.revision
-    assert "_revisions" not in old.__dict__ or not old.__dict__["_revisions"]  # the replaced residual is unlinked
-    assert a.revision == old_revision
+    assert not old.__dict__.get("_revisions")  # the replaced residual is unlinked from both sums

@@ -69,6 +69,8 @@ def test_bad_input(h12):
     (tests/test_config.py), and reach AvoidMPC's keywords."""
     with pytest.raises(InvalidInputError, match="sonar"):
         AvoidMPC(h12, sensors="sonar")
+    with pytest.raises(InvalidInputError, match="obstacle_model"):
+        AvoidMPC(h12, horizon=0.045, obstacle_model="ballistic")
     for bad in (0.0, -0.25, float("nan"), float("inf"), True, "0.2"):
         with pytest.raises(InvalidInputError, match="sensing_range"):
             AvoidMPC(h12, horizon=0.045, sensing_range=bad)
@@ -618,6 +620,37 @@ def test_lookahead_plans_from_the_state_predicted_at_their_arrival(h12):
         assert predicted < 0.6 * unpredicted, (step, predicted, unpredicted)
         checked += 1
     assert checked == 6
+
+
+def test_a_plan_acting_before_its_start_gives_its_first_knot(h12):
+    """A plan made with a lookahead acts, in a synchronous loop, from before its start: knot 0's
+    targets there (not the last knot's)."""
+    mpc = AvoidMPC(h12, horizon=0.15)
+    T, x = mpc.T, np.r_[h12.q_home, np.zeros(h12.nv)]
+    wide = np.full((T, h12.nu), 10.0)
+    us = np.random.default_rng(6).normal(size=(T, h12.nu))
+    plan = Plan(0.1, np.tile(x, (T + 1, 1)), us, np.zeros((T, h12.nu, 2 * h12.nv)), -wide, wide)
+    np.testing.assert_array_equal(mpc._plan_targets(plan, 0.06, x), us[0])
+
+
+def test_the_prediction_follows_the_smooth_blend(h12):
+    """With ``targets="smooth"`` the state prediction over the lookahead uses the blended targets
+    the controller gives (from the replaced plan to the new one), not the new plan's alone."""
+    mpc = AvoidMPC(h12, horizon=0.15, targets="smooth", lookahead=0.02)
+    T, x = mpc.T, np.r_[h12.q_home, np.zeros(h12.nv)]
+    wide = np.full((T, h12.nu), 10.0)
+
+    def plan(t0, offset):
+        return Plan(t0, np.tile(x, (T + 1, 1)), np.tile(h12.u_home + offset, (T, 1)), np.zeros((T, h12.nu, 2 * h12.nv)), -wide, wide)
+
+    mpc.apply(plan(0.0, 0.0))
+    mpc._control(0.0, x)
+    mpc.apply(plan(0.05, 0.3))
+    mpc._control(0.05, x)  # the new plan's first tick: the blend starts
+    blended = mpc._predict(0.05, x, 0.02)
+    mpc._previous = None  # the new plan alone
+    alone = mpc._predict(0.05, x, 0.02)
+    assert np.linalg.norm(mpc.state.diff(alone, blended)) > 1e-3
 
 
 def test_lookahead_zero_is_no_lookahead(h12):

@@ -694,8 +694,9 @@ class MPCConfig:
         their groups.
 
         None for ``effort_bounds``, ``effort_limit_weight`` or ``standing_weights`` keeps this
-        configuration's value. ``effort_bounds`` given without ``effort_limit_weight`` sets it too:
-        :data:`EFFORT_LIMIT_WEIGHT` for "none", else 0. An unknown name raises InvalidInputError
+        configuration's value. ``effort_bounds`` given without ``effort_limit_weight`` sets it too
+        (:data:`EFFORT_LIMIT_WEIGHT` for "none", else 0) where this configuration's weight is the
+        one its own ``effort_bounds`` implies; a weight set otherwise is kept. An unknown name raises InvalidInputError
         listing the known ones, the closest first.
         """
         for name in options:
@@ -703,7 +704,9 @@ class MPCConfig:
                 raise _unknown_name("MPCConfig", name, _GROUP_OF, "option")
         options = {k: v for k, v in options.items() if not (k in _FOLLOWS_PRESET and v is None)}
         if "effort_bounds" in options and "effort_limit_weight" not in options:
-            options["effort_limit_weight"] = EFFORT_LIMIT_WEIGHT if options["effort_bounds"] == "none" else 0.0
+            implied = EFFORT_LIMIT_WEIGHT if self.solver.effort_bounds == "none" else 0.0
+            if self.costs.effort_limit_weight == implied:  # a weight set on purpose is kept
+                options["effort_limit_weight"] = EFFORT_LIMIT_WEIGHT if options["effort_bounds"] == "none" else 0.0
         by_group: dict[str, dict[str, Any]] = {}
         for name, value in options.items():
             by_group.setdefault(_GROUP_OF[name], {})[name] = value

@@ -37,7 +37,7 @@ from .observation import BallisticObstacle, Observation, ObstacleModel
 from .perturbation import SkinFaults
 from .robot import Robot
 from .solvers import ShootingProblem, Solution, SolverBoxFDDP, SolverFDDP
-from .task import knot_model
+from .task import knot_model, running_weight_scale
 
 __all__ = ["AvoidMPC", "BallisticObstacle", "MPCStats", "ObstacleModel", "Plan"]
 
@@ -191,6 +191,8 @@ class AvoidMPC:
         self.avoidance_margin = costs.avoidance_margin
         self.standing_weights = costs.standing_weights
         self._last_stop = np.inf
+        if obstacle_model is not None and not callable(getattr(obstacle_model, "predict", None)):
+            raise InvalidInputError(f"obstacle_model must be an ObstacleModel (with predict(observation, times)), got {obstacle_model!r}")
         self.obstacle_model = obstacle_model or BallisticObstacle()
         self.avoidance_config = AvoidanceConfig(
             sensors=sensors,
@@ -224,7 +226,7 @@ class AvoidMPC:
             raise InvalidInputError(f"standing_weights: {unknown} are not standing-time cost terms; terms: {sorted(known - avoid_names)}")
         self._costs = [m.costs for m in self.running] + [self.terminal.costs]
         # per knot, (weight, active) of each term standing_weights names: at the other replans, and at the standing ones
-        scales = [h / self.dt for h in self.knot_dts] + [1.0]
+        scales = [running_weight_scale(self.config, h) for h in self.knot_dts] + [1.0]
         self._weight_modes = [
             {
                 name: ((c[name].weight, c[name].active), (value * scale, value > 0.0))
@@ -475,15 +477,14 @@ class AvoidMPC:
         return self.PREDICT_DT * round(c / self.PREDICT_DT)
 
     def _predict(self, t: float, x: np.ndarray, duration: float) -> np.ndarray:
-        """The state ``duration`` [s] after ``x`` observed at ``t`` [s], under the applied plan's
-        targets (home before any plan), in :attr:`PREDICT_DT` steps of the knot model; ``x`` itself
-        where the prediction is not finite."""
+        """The state ``duration`` [s] after ``x`` observed at ``t`` [s], under the targets
+        :meth:`control` will give (:meth:`_targets`: home before any plan), in :attr:`PREDICT_DT`
+        steps of the knot model; ``x`` itself where the prediction is not finite."""
         model, data = self._predictor, self._predictor_data
+        first_tick = t if self._applied_at is None else self._applied_at  # an applied plan acts from t at the latest
         xk = x
         for i in range(int(round(duration / self.PREDICT_DT))):
-            tk = t + i * self.PREDICT_DT
-            u = self.u_home if self._applied is None else self._plan_targets(self._applied, tk, xk, count=False)
-            model.calc_dynamics(data, xk, u)
+            model.calc_dynamics(data, xk, self._targets(t + i * self.PREDICT_DT, xk, first_tick, count=False))
             xk = data.xnext.copy()
         return xk if np.all(np.isfinite(xk)) else x
 
@@ -628,19 +629,26 @@ class AvoidMPC:
         self.problem.u_ub[:] = hi
 
     def _control(self, t: float, x: np.ndarray) -> np.ndarray:
-        plan = self._applied
-        if plan is None:
-            return self.u_home.copy()
-        u = self._plan_targets(plan, t, x)
-        if self.targets == "smooth" and self._previous is not None:
-            if self._applied_at is None:
-                self._applied_at = t  # the first tick the plan acts at
-            blend = (t - self._applied_at) / self.knot_dts[0]
-            if blend < 1.0:
-                u = (1.0 - blend) * self._plan_targets(self._previous, t, x) + blend * u
+        if self._applied is not None and self._applied_at is None:
+            self._applied_at = t  # the first tick the plan acts at
+        u = self._targets(t, x, self._applied_at)
         if not np.all(np.isfinite(u)):
             self.stats_.failures += 1
             return self.u_home.copy()
+        return u
+
+    def _targets(self, t: float, x: np.ndarray, first_tick: float | None, count: bool = True) -> np.ndarray:
+        """The applied plan's targets [rad] at time ``t`` [s] and state ``x`` (home before any plan),
+        with ``targets="smooth"`` blended in from the plan it replaced over the first knot's
+        duration from ``first_tick`` [s], the first tick it acts at (saturations counted where ``count``)."""
+        plan = self._applied
+        if plan is None:
+            return self.u_home.copy()
+        u = self._plan_targets(plan, t, x, count)
+        if self.targets == "smooth" and self._previous is not None:
+            blend = (t - first_tick) / self.knot_dts[0]
+            if blend < 1.0:
+                u = (1.0 - blend) * self._plan_targets(self._previous, t, x, count) + blend * u
         return u
 
     def _plan_targets(self, plan: Plan, t: float, x: np.ndarray, count: bool = True) -> np.ndarray:

@@ -20,7 +20,7 @@ from .costs.symbolic import SymbolicResidual
 from .dynamics import IntegratedActionModel
 from .robot import Robot
 
-__all__ = ["effort_limit_residual", "effort_residual", "knot_model"]
+__all__ = ["effort_limit_residual", "effort_residual", "knot_model", "running_weight_scale"]
 
 
 def _pd_torque_residual(robot: Robot, model: IntegratedActionModel, ndx: int, nu: int, name: str, rows, extra=None) -> SymbolicResidual:
@@ -49,6 +49,12 @@ def effort_limit_residual(robot: Robot, model: IntegratedActionModel, ndx: int, 
     """
     limit = {"limit": np.full(nu, 1.0 - margin)}
     return _pd_torque_residual(robot, model, ndx, nu, "effort_limit", lambda tau, p: ca.vertcat(tau - p["limit"], -tau - p["limit"]), limit)
+
+
+def running_weight_scale(config: MPCConfig, dt: float) -> float:
+    """How many knots of ``config.transcription.dt`` a running knot of ``dt`` [s] counts for (its
+    weights' factor: the running costs are a Riemann sum over the horizon)."""
+    return dt / config.transcription.dt
 
 
 def knot_model(
@@ -96,7 +102,7 @@ def knot_model(
         # Running costs are a Riemann sum over the horizon: a knot of duration dt_k counts
         # dt_k / dt times a knot of dt (1 on the paper's uniform grid), so coarse far knots
         # keep their share of the future.
-        scale = dt / config.transcription.dt
+        scale = running_weight_scale(config, dt)
         for name, term in costs.terms.items():
             costs.set_weight(name, term.weight * scale)
     model.costs = costs

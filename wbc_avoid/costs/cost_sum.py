@@ -988,10 +988,11 @@ class CostSumBatch:
         """Term j's CoM (``pin_data.com[0]``) or frame positions (``pin_data.oMf[frame].translation``)
         of every knot as arrays viewing the Pinocchio datas' storage (the bindings return references
         there; they stay valid as long as the datas, which the cache holds), cached per list of datas
-        and the sums' revisions (a frame id change is an edit); None when the bindings return copies."""
+        and the sums' revisions at the last :meth:`prepare` (a frame id change is an edit); None when
+        the bindings return copies."""
         cache = self.__dict__.setdefault("_pos_views", {})
         hit = cache.get(j)
-        stamp = revisions(self.costs)
+        stamp = self._stamp  # the sums' revisions at the last prepare, which precedes every calc
         if hit is not None and hit[0] is pin_datas and hit[1] == stamp:
             return hit[2]
         if kind is _F_COM:

@@ -281,7 +281,8 @@ class HorizonCostBatch:
         np.take(W, np.maximum(self._row_term, 0), axis=1, out=self._Wr)
         self._Wr[:, self._row_term < 0] = 0.0
         # rows of terms switched off since the last check: zero their residuals and Jacobians
-        # (stale entries would be multiplied by a zero weight, and 0 * inf is not 0)
+        # (stale entries would be multiplied by a zero weight, and 0 * inf is not 0); their feature
+        # groups' caches no longer match those rows, so a term switched on again recomputes them
         now = A > 0.0
         for k, j in zip(*np.nonzero(self._was_active & ~now), strict=True):
             self.R[k, self._cols[j]] = 0.0
@@ -290,9 +291,6 @@ class HorizonCostBatch:
                 self.XR[k, rows] = 0.0
             if self._blocks[j] != 0:
                 self.UR[k, rows.start - self._u0 : rows.stop - self._u0] = 0.0
-        # terms switched on again: their feature groups' cached values at an unchanged x were
-        # computed before their rows above were zeroed, so they are computed again
-        for k, j in zip(*np.nonzero(now & ~self._was_active), strict=True):
             group = getattr(self._residuals[k][j], "group", None)
             if group is not None:
                 group.invalidate()

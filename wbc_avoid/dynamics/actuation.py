@@ -155,11 +155,15 @@ class PDActuation(_JointActuation):
 
     def calc(self, data: ActuationData, q: np.ndarray, v: np.ndarray, u: np.ndarray, dt: float = 0.0) -> np.ndarray:
         """tau_j = Kp (u - q_j - dt v_j) - Kd v_j (dt = 0: the continuous PD torque)."""
+        return self.torque(data, q, v, u, self._effective_damping(dt))
+
+    def torque(self, data: ActuationData, q: np.ndarray, v: np.ndarray, u: np.ndarray, damping: np.ndarray) -> np.ndarray:
+        """:meth:`calc` with its damping ``Kp dt + Kd`` [N m s/rad] given (a knot of fixed dt computes it once)."""
         tj = data.tau[6:]
         data.tau[:6] = 0.0
         np.subtract(u, q[7:], out=tj)
         tj *= self.kp
-        tj -= self._effective_damping(dt) * v[6:]
+        tj -= damping * v[6:]
         return data.tau
 
     def calc_diff(self, data: ActuationData, q: np.ndarray, v: np.ndarray, u: np.ndarray, dt: float = 0.0) -> None:

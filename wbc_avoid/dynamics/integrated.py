@@ -363,13 +363,8 @@ class IntegratedActionModel(ActionModel):
         if self._unit_dtau_du:  # TorqueActuation: tau = [0, u] (its base rows stay zero)
             tau = data.actuation.tau
             tau[6:] = u
-        elif self._pd_damping is not None:  # PDActuation.calc with its damping at this dt, inlined
-            tau = data.actuation.tau
-            tj = tau[6:]
-            tau[:6] = 0.0
-            np.subtract(u, q[7:], out=tj)
-            tj *= self.actuation.kp
-            tj -= self._pd_damping * v[6:]
+        elif self._pd_damping is not None:  # PDActuation.calc with its damping at this dt computed once
+            tau = self.actuation.torque(data.actuation, q, v, u, self._pd_damping)
         else:
             tau = self.actuation.calc(data.actuation, q, v, u, self.implicit_dt)
         a = self.dynamics.calc(data.dynamics, q, v, tau)
@@ -554,13 +549,13 @@ class _KnotBatch:
             d.dforces_dx, d.dforces_du = self.GF[k, :, :ndx], self.GF[k, :, ndx:]
         self._pd = any(type(m.actuation) is not TorqueActuation for m in models)
         self._act = np.zeros((3, T, 1, nu))
-        # PD actuation: the derivatives of tau_j are the knots' constant gains, set once here
+        # PD actuation: the derivatives of tau_j do not depend on (x, u) (the gains): evaluated once here
         self._act_fixed = all(type(m.actuation) is PDActuation for m in models)
         if self._act_fixed:
-            for k, m in enumerate(models):
-                self._act[0, k, 0] = -m.actuation.kp
-                self._act[1, k, 0] = -m._pd_damping
-                self._act[2, k, 0] = m.actuation.kp
+            for k, (m, d) in enumerate(zip(models, datas, strict=True)):
+                ad, x0 = d.actuation, np.zeros(m.state.nx)
+                m.actuation.calc_diff(ad, x0[: self.nq], x0[self.nq :], np.zeros(nu), m.implicit_dt)
+                self._act[0, k, 0], self._act[1, k, 0], self._act[2, k, 0] = ad.dtau_dqj, ad.dtau_dvj, ad.dtau_du
         self._tmp = np.zeros((T, max(nv, nc), nu))
         nb = self.nb
         self._JQ = np.zeros((T, nb, nb))
@@ -685,19 +680,19 @@ class _KnotBatch:
         return plan
 
     def _needs(self) -> list:
-        """Every knot's ``costs.kinematic_needs()``, cached until one of the knots' cost objects or
-        their revisions (:attr:`CostSum.revision <wbc_avoid.costs.cost_sum.CostSum.revision>`)
-        change; not cached where a cost object has no revision."""
+        """Every knot's ``costs.kinematic_needs()``, cached until their revisions
+        (:attr:`CostSum.revision <wbc_avoid.costs.cost_sum.CostSum.revision>`) move; not cached
+        where a cost object has none."""
         own = getattr(self.cost_batch, "kinematic_needs", None)
         if own is not None:  # a batch that reads less than the sums declare (the compiled knot)
             return own()
-        costs = [m.costs for m in self.models]
-        key = [(c, getattr(c, "revision", None)) for c in costs]
+        from ..costs.cost_sum import revisions
+
+        costs = self._costs  # the knots' own (the callers checked _costs_current)
+        stamp = revisions(costs)
         cached = self.__dict__.get("_needs_cache")
-        if cached is None or any(None in k for k in key) or len(key) != len(cached[0]) or any(
-            a is not c or ra != rb for (a, ra), (c, rb) in zip(cached[0], key, strict=True)
-        ):
-            cached = self._needs_cache = (key, [c.kinematic_needs() for c in costs])
+        if cached is None or cached[0] != stamp or None in stamp:
+            cached = self._needs_cache = (stamp, [c.kinematic_needs() for c in costs])
         return cached[1]
 
     def _residuals(self, cb, method: str, xs: np.ndarray, us: np.ndarray) -> None:

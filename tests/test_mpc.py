@@ -661,3 +661,14 @@ def test_lookahead_zero_is_no_lookahead(h12):
     ]
     np.testing.assert_array_equal(records[0].targets, records[1].targets)
     assert AvoidMPC(h12, horizon=0.3, lookahead="measured")._lookahead_time() == 0.0  # no replan measured yet
+
+
+def test_tail_value_keeps_a_short_horizon_standing(h12):
+    """With no obstacle, 0.5 s of 20 ms knots falls (at 2.07 s, measured): nothing in the horizon
+    prices the drift that takes the CoM over the soles' edge after it. The standing tail's value at
+    the terminal knot (``tail_value``, 1 s) keeps the same horizon standing."""
+    options = {"horizon": 0.5, "dt": 0.02}
+    short = run_episode(h12, AvoidMPC(h12, **options), None, EpisodeConfig(duration=2.5))
+    assert short.fell
+    tailed = run_episode(h12, AvoidMPC(h12, tail_value=1.0, **options), None, EpisodeConfig(duration=2.5))
+    assert tailed.success and not tailed.fell, tailed

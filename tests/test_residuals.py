@@ -14,6 +14,7 @@ from wbc_avoid.costs import (
     CostConfigError,
     FramePlacementResidual,
     FrameTranslationResidual,
+    LinearStateResidual,
     Residual,
     StateResidual,
 )
@@ -99,6 +100,7 @@ def make_residuals(h12, state: StateMultibody, x: np.ndarray, seed: int) -> dict
         "state": StateResidual(state, x_ref, nu),
         "control": ControlResidual(nu, h12.u_home, ndx=state.ndx),
         "com": CoMPositionResidual(model, rng.normal(size=3), nu),
+        "linear_state": LinearStateResidual(state, x_ref, rng.normal(size=(7, state.ndx)), rng.normal(size=7), nu),
     }
     for name in FRAMES:
         fid = h12.frame_id(name)
@@ -175,6 +177,11 @@ class FlippedCoM(CoMPositionResidual):
         rdata.Rx[:, : self.model.nv] = -pin_data.Jcom
 
 
+class UnmappedLinearState(LinearStateResidual):
+    def calc_diff(self, rdata, x, u, pin_data) -> None:  # S applied to the tangent of x_ref, not of x
+        rdata.Rx[:] = self.S @ self.difference.state.Jdiff(self.x_ref, x)[0]
+
+
 def test_mutants_fail_the_check(h12, state) -> None:
     """Each classic mistake is caught by the same finite-difference check."""
     x, u = sample(h12, 0)
@@ -188,6 +195,7 @@ def test_mutants_fail_the_check(h12, state) -> None:
         NoJlogPlacement(model, fid, random_placement(np.random.default_rng(0), data.oMf[fid]), nu),
         FlippedState(state, x_ref, nu),
         FlippedCoM(model, np.zeros(3), nu),
+        UnmappedLinearState(state, x_ref, np.random.default_rng(1).normal(size=(5, state.ndx)), np.zeros(5), nu),
     ]
     for res in mutants:
         err_x, _ = jacobian_errors(res, state, x, u)
@@ -285,3 +293,34 @@ def test_kinematic_declarations(h12, state) -> None:
     assert kinematic_level(sub) == "none"
     sub.kinematics = "bogus"
     assert kinematic_level(sub) == "velocity"
+
+
+def test_linear_state_from_value_is_the_quadratic_model(h12, state) -> None:
+    """0.5 |r|^2 of LinearStateResidual.from_value equals 0.5 dx' Vxx dx + Vx' dx up to a constant,
+    dx = x ⊖ x_ref, at seeded random states, for a Vxx of full rank and one with a null space
+    (the gradient then in Vxx's range); bad inputs are refused."""
+    rng = np.random.default_rng(11)
+    n, nu = state.ndx, h12.nu
+    x_ref, _ = sample(h12, 21)
+    A = rng.normal(size=(n, n))  # noqa: N806
+    B = rng.normal(size=(n - 4, n))  # noqa: N806
+    for Vxx in (A.T @ A + 0.1 * np.eye(n), B.T @ B):  # noqa: N806
+        Vx = Vxx @ rng.normal(size=n)  # noqa: N806
+        res = LinearStateResidual.from_value(state, x_ref, Vxx, Vx, nu)
+        assert res.nr == np.linalg.matrix_rank(Vxx)
+        gaps = []
+        for seed in range(3):
+            x, _ = sample(h12, 30 + seed)
+            rd = res.create_data()
+            res.calc(rd, x, None, None)
+            dx = state.diff(x_ref, x)
+            gaps.append(0.5 * rd.r @ rd.r - (0.5 * dx @ Vxx @ dx + Vx @ dx))
+        assert np.ptp(gaps) < 1e-8 * max(1.0, abs(gaps[0]))
+    with pytest.raises(CostConfigError, match="negative eigenvalue"):
+        LinearStateResidual.from_value(state, x_ref, -np.eye(n), np.zeros(n), nu)
+    with pytest.raises(CostConfigError, match="symmetric"):
+        LinearStateResidual.from_value(state, x_ref, A, np.zeros(n), nu)
+    with pytest.raises(CostConfigError, match=r"S must be \(nr, 54\)"):
+        LinearStateResidual(state, x_ref, np.eye(3), np.zeros(3), nu)
+    with pytest.raises(CostConfigError, match="finite"):
+        LinearStateResidual(state, x_ref, np.full((2, n), np.nan), np.zeros(2), nu)

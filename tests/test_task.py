@@ -71,3 +71,40 @@ def test_effort_limit_term(h12):
     np.testing.assert_allclose(data.Rx, state_fd(h12, lambda xx: r_at(xx, u), x), atol=1e-6)
     fd_u = np.stack([(r_at(x, u + 1e-6 * e) - r_at(x, u - 1e-6 * e)) / 2e-6 for e in np.eye(h12.nu)], 1)
     np.testing.assert_allclose(data.Ru, fd_u, atol=1e-6)
+
+
+def test_tail_value_is_the_riccati_value_of_the_standing_tail(h12):
+    """The terminal ``tail_value`` term's Hessian equals the value Hessian at home of its standing
+    problem (two knots here), from a dense Riccati recursion written out in the test on the
+    problem's own derivatives; and it is symmetric positive semi-definite and weighs home as 0."""
+    from wbc_avoid.costs.avoidance import set_obstacle
+    from wbc_avoid.solvers import ShootingProblem, SolverFDDP
+    from wbc_avoid.task import TAIL_ITERATIONS, knot_model
+
+    mpc = AvoidMPC(h12, horizon=0.045, tail_value=0.03)
+    term = mpc.terminal.costs.terms["tail_value"]
+    S = term.residual.S  # noqa: N806
+    assert "tail_value" not in mpc.running[-1].costs
+    flat = mpc.config.with_options(tail_value=0.0)
+    dt = flat.transcription.dt
+    model, avoid = knot_model(h12, flat, mpc.avoidance_config, terminal=False, dt=dt, start=0.045, obstacle_radius=mpc.config_radius)
+    radius, later = mpc.config_radius, 0.045 + 2 * dt
+    end, end_avoid = knot_model(h12, flat, mpc.avoidance_config, terminal=True, dt=dt, start=later, obstacle_radius=radius)
+    x_home = np.r_[h12.q_home, np.zeros(h12.nv)]
+    set_obstacle(avoid + end_avoid, x_home[:3] + [0.0, 0.0, 1e3])
+    problem = ShootingProblem(x_home, [model, model], end)
+    SolverFDDP(problem).solve(np.tile(x_home, (3, 1)), np.tile(h12.u_home, (2, 1)), max_iter=TAIL_ITERATIONS)
+    problem.calc_diff()
+    V = problem.LxxT.copy()  # noqa: N806
+    for t in (1, 0):
+        Fx, Fu = problem.Fx[t], problem.Fu[t]  # noqa: N806
+        Qxx = problem.Lxx[t] + Fx.T @ V @ Fx  # noqa: N806
+        Qxu = problem.Lxu[t] + Fx.T @ V @ Fu  # noqa: N806
+        Quu = problem.Luu[t] + Fu.T @ V @ Fu  # noqa: N806
+        V = Qxx - Qxu @ np.linalg.solve(Quu, Qxu.T)  # noqa: N806
+    V = 0.5 * (V + V.T)  # noqa: N806
+    np.testing.assert_allclose(S.T @ S, V, rtol=1e-7, atol=1e-7 * np.abs(V).max())
+    assert np.linalg.eigvalsh(S.T @ S).min() > -1e-9 * np.abs(V).max()
+    data = term.residual.create_data()
+    term.residual.calc(data, x_home, None, None)
+    assert np.abs(data.r).max() == 0.0

@@ -569,6 +569,12 @@ class CostSettings(_Group):
             an oracle for diagnosis (how well the solver dodges when the cost sees every
             collision), not a sensor configuration. 0 leaves it out.
         clearance_margin: distance [m] below which the ``clearance`` term costs.
+        tail_value: duration [s] of standing past the horizon whose cost the terminal knot adds,
+            as a ``tail_value`` term: the quadratic model, at home (home targets, no obstacle),
+            of the cost-to-go of ``tail_value`` more seconds of the running knots (those at the
+            horizon's end) and the terminal knot, from a Riccati sweep of that standing problem
+            (:func:`~wbc_avoid.task.tail_value_term`; an LQR terminal value). Not in the paper;
+            0 leaves it out. It lets a shorter horizon keep the balance the long one buys.
         weight_overrides: cost term name -> weight (before the dt scaling of running knots), for
             any term of the knots (standing, avoidance, effort, contact, ...); ``AvoidMPC``
             refuses names of no term.
@@ -601,6 +607,7 @@ class CostSettings(_Group):
         "capture_after": Range(0.0, unit="s"),
         "clearance_weight": Range(0.0),
         "clearance_margin": Range(0.0, unit="m"),
+        "tail_value": Range(0.0, unit="s"),
         "weight_overrides": Range(0.0),
         "standing_weights": Range(0.0),
     }
@@ -621,6 +628,7 @@ class CostSettings(_Group):
     capture_after: float = 0.0
     clearance_weight: float = 0.0
     clearance_margin: float = 0.05
+    tail_value: float = 0.0
     weight_overrides: Mapping[str, float] = field(default_factory=FrozenMap)
     standing_weights: Mapping[str, float] = field(default_factory=FrozenMap)
     compiled_costs: Literal["vm", "c"] | None = None

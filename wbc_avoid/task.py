@@ -10,8 +10,8 @@ import casadi as ca
 import numpy as np
 
 from .config import MPCConfig
-from .costs import CostSum, CostTerm, Norm, NormKind
-from .costs.avoidance import AvoidanceConfig, avoidance_terms
+from .costs import CostSum, CostTerm, LinearStateResidual, Norm, NormKind
+from .costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle
 from .costs.contact_costs import contact_terms
 from .costs.features import JointPositions, JointVelocities
 from .costs.safety import ClearanceResidual
@@ -19,8 +19,12 @@ from .costs.standing import standing_terms
 from .costs.symbolic import SymbolicResidual
 from .dynamics import IntegratedActionModel
 from .robot import Robot
+from .solvers import ShootingProblem, SolverFDDP
 
-__all__ = ["effort_limit_residual", "effort_residual", "knot_model", "running_weight_scale"]
+__all__ = ["TAIL_ITERATIONS", "effort_limit_residual", "effort_residual", "knot_model", "running_weight_scale", "tail_value_term"]
+
+TAIL_ITERATIONS = 10
+"""FDDP iterations of the standing problem whose value :func:`tail_value_term` takes."""
 
 
 def _pd_torque_residual(robot: Robot, model: IntegratedActionModel, ndx: int, nu: int, name: str, rows, extra=None) -> SymbolicResidual:
@@ -98,6 +102,8 @@ def knot_model(
     if standing_capture:
         costs.set_weight("capture_point", 0.0)
         costs.set_active("capture_point", False)
+    if terminal and c.tail_value > 0:
+        costs.add(tail_value_term(robot, config, avoidance, obstacle_radius))
     if not terminal:
         # Running costs are a Riemann sum over the horizon: a knot of duration dt_k counts
         # dt_k / dt times a knot of dt (1 on the paper's uniform grid), so coarse far knots
@@ -107,3 +113,39 @@ def knot_model(
             costs.set_weight(name, term.weight * scale)
     model.costs = costs
     return model, avoid
+
+
+def tail_value_term(robot: Robot, config: MPCConfig, avoidance: AvoidanceConfig, obstacle_radius: float) -> CostTerm:
+    """The ``tail_value`` term of the terminal knot (``config.costs.tail_value`` > 0 seconds).
+
+    The standing problem from home, x_home = (q_home, 0), is ``tail_value`` seconds of running
+    knots of ``config.transcription.dt`` (the costs of the horizon's end: its ``capture_after``
+    rule, the avoidance terms with the obstacle out of reach) and the terminal knot. It is solved
+    from home targets by :data:`TAIL_ITERATIONS` FDDP iterations; a Riccati sweep at the solution
+    gives the value's Hessian Vxx and gradient Vx at x_home (the same backward pass the replans
+    use). The term is ``0.5 dxᵀ Vxx dx`` (:meth:`LinearStateResidual.from_value`, quadratic
+    norm, weight 1), dx = x ⊖ x_home: an LQR terminal cost about home, truncated at
+    ``tail_value`` seconds (the gradient Vx is left out, see the code).
+    """
+    dt, duration = config.transcription.dt, config.costs.tail_value
+    n = max(1, round(duration / dt))
+    flat = config.with_options(tail_value=0.0)
+    start = config.transcription.horizon
+    model, avoid = knot_model(robot, flat, avoidance, terminal=False, dt=dt, start=start, obstacle_radius=obstacle_radius)
+    end, end_avoid = knot_model(robot, flat, avoidance, terminal=True, dt=dt, start=start + n * dt, obstacle_radius=obstacle_radius)
+    x_home = np.r_[robot.q_home, np.zeros(robot.nv)]
+    far = x_home[:3] + np.array([0.0, 0.0, 1e3])  # 1 km above: out of every sensor's range
+    set_obstacle(avoid + end_avoid, far)
+    problem = ShootingProblem(x_home, [model] * n, end)
+    solver = SolverFDDP(problem, reg_init=config.solver.reg_init)
+    solver.solve(np.tile(x_home, (n + 1, 1)), np.tile(robot.u_home, (n, 1)), max_iter=TAIL_ITERATIONS)
+    problem.calc_diff()
+    if solver.backward_pass(0.0) is not None:
+        raise RuntimeError("tail_value_term: the standing problem's Riccati sweep met a Hessian that is not positive definite")
+    V = solver.V[0]  # noqa: N806  [[c, Vxᵀ], [Vx, Vxx]]
+    # The quadratic part only: the gradient at home is not zero (the standing solution from home
+    # moves a little), and along Vxx's weak directions (eigenvalues down to 1e-3) it puts the
+    # model's minimum far from home (knees bent 0.5 rad, velocities of norm 15): measured, a
+    # 0.5 s horizon with it drifted sideways and fell 17 of the first 30 seed-0 launches.
+    residual = LinearStateResidual.from_value(model.state, x_home, V[1:, 1:], np.zeros(model.state.ndx), model.nu)
+    return CostTerm("tail_value", residual, Norm(NormKind.QUADRATIC), 1.0)

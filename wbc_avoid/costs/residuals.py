@@ -43,6 +43,8 @@ __all__ = [
     "FramePlacementData",
     "FramePlacementResidual",
     "FrameTranslationResidual",
+    "LinearStateData",
+    "LinearStateResidual",
     "Residual",
     "ResidualData",
     "StateResidual",
@@ -240,6 +242,90 @@ class StateResidual(Residual):
             rdata.Rx[: st.nv, : st.nv] = pin.dDifference(st.model, self._q_ref, x[: st.nq], pin.ARG1)
         else:
             rdata.Rx[:] = self.state.Jdiff(self._x_ref, x)[1]
+
+
+class LinearStateData(ResidualData):
+    """:class:`ResidualData` plus the data of the inner state difference."""
+
+    __slots__ = ("difference",)
+
+    def __init__(self, nr: int, ndx: int, nu: int, difference: ResidualData) -> None:
+        super().__init__(nr, ndx, nu)
+        self.difference = difference
+
+
+class LinearStateResidual(Residual):
+    """r = S (x ⊖ x_ref) + s (nr = rows of S), Rx = S d(x ⊖ x_ref)/dx.
+
+    With the quadratic norm (0.5 rᵀr) it is the quadratic model of a value function around
+    x_ref, 0.5 dxᵀ SᵀS dx + sᵀS dx + const: :meth:`from_value` builds it from a Hessian Vxx
+    and gradient Vx (tangent coordinates of x_ref, the units of :class:`StateResidual`'s
+    difference), as a terminal cost standing for the cost-to-go past the horizon.
+    """
+
+    kinematics = NONE
+    frames = ()
+
+    def __init__(self, state, x_ref: np.ndarray, S: np.ndarray, s: np.ndarray, nu: int) -> None:  # noqa: N803
+        S = np.array(S, dtype=float)  # noqa: N806
+        if S.ndim != 2 or S.shape[1] != state.ndx or S.shape[0] < 1:
+            raise CostConfigError(f"LinearStateResidual: S must be (nr, {state.ndx}), got shape {S.shape}")
+        s = np.array(s, dtype=float).reshape(-1)
+        if s.shape != (S.shape[0],):
+            raise CostConfigError(f"LinearStateResidual: s must have {S.shape[0]} entries, got {s.shape[0]}")
+        if not (np.all(np.isfinite(S)) and np.all(np.isfinite(s))):
+            raise CostConfigError("LinearStateResidual: S and s must be finite")
+        super().__init__(S.shape[0], state.ndx, nu)
+        self.difference = StateResidual(state, x_ref, nu)
+        self.S, self.s = S, s
+
+    @classmethod
+    def from_value(cls, state, x_ref: np.ndarray, Vxx: np.ndarray, Vx: np.ndarray, nu: int) -> LinearStateResidual:  # noqa: N803
+        """The residual whose quadratic norm is 0.5 dxᵀ Vxx dx + Vxᵀ dx + const, dx = x ⊖ x_ref.
+
+        Vxx must be symmetric positive semi-definite (eigenvalues below -1e-9 of the largest are
+        refused, smaller negative ones are rounding and count as 0). Along Vxx's null space the
+        gradient cannot be represented and is dropped.
+        """
+        Vxx = np.asarray(Vxx, dtype=float)  # noqa: N806
+        Vx = np.asarray(Vx, dtype=float).reshape(-1)  # noqa: N806
+        n = state.ndx
+        if Vxx.shape != (n, n) or Vx.shape != (n,):
+            raise CostConfigError(f"LinearStateResidual.from_value: Vxx must be ({n}, {n}) and Vx ({n},), got {Vxx.shape} and {Vx.shape}")
+        if not (np.all(np.isfinite(Vxx)) and np.all(np.isfinite(Vx))):
+            raise CostConfigError("LinearStateResidual.from_value: Vxx and Vx must be finite")
+        if not np.allclose(Vxx, Vxx.T, rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(Vxx).max()))):
+            raise CostConfigError("LinearStateResidual.from_value: Vxx must be symmetric")
+        lam, U = np.linalg.eigh(0.5 * (Vxx + Vxx.T))  # noqa: N806
+        top = max(float(lam.max()), 0.0)
+        if lam.min() < -1e-9 * top:
+            raise CostConfigError(f"LinearStateResidual.from_value: Vxx has a negative eigenvalue {lam.min():.3g} (largest {top:.3g})")
+        keep = lam > 1e-12 * top if top > 0 else np.zeros(n, dtype=bool)
+        if not np.any(keep):
+            raise CostConfigError("LinearStateResidual.from_value: Vxx is zero")
+        root = np.sqrt(lam[keep])
+        S = root[:, None] * U[:, keep].T  # noqa: N806  SᵀS = Vxx
+        s = (U[:, keep].T @ Vx) / root  # Sᵀs = Vx on Vxx's range
+        return cls(state, x_ref, S, s, nu)
+
+    @property
+    def x_ref(self) -> np.ndarray:
+        """Reference state (nx)."""
+        return self.difference.x_ref
+
+    def create_data(self) -> LinearStateData:
+        return LinearStateData(self.nr, self.ndx, self.nu, self.difference.create_data())
+
+    def calc(self, rdata, x, u, pin_data) -> None:
+        d = rdata.difference
+        self.difference.calc(d, x, u, pin_data)
+        np.matmul(self.S, d.r, out=rdata.r)
+        rdata.r += self.s
+
+    def calc_diff(self, rdata, x, u, pin_data) -> None:
+        d = rdata.difference
+        self.difference.calc_diff(d, x, u, pin_data)
+        np.matmul(self.S, d.Rx, out=rdata.Rx)
 
 
 # --------------------------------------------------------------------- control

@@ -203,20 +203,26 @@ def test_compiled_knot_equals_the_cost_sum(h12, knots, compiled, sensors, near):
         assert _rel(getattr(kd, block), getattr(cd, block)) < 1e-9, block
 
 
-def test_compiled_blocks_against_finite_differences(h12, knots, compiled):
+@pytest.mark.parametrize("near", [True, False], ids=["in_range", "out_of_range"])
+def test_compiled_blocks_against_finite_differences(h12, knots, compiled, near):
+    """Lx (on the state's tangent space) and Lu of the compiled knot against central differences of
+    its own cost value, with the obstacle within and out of the skin's reach."""
     costs, knot = knots["cps"], compiled["cps"]
-    rng = np.random.default_rng(5)
-    x, u, _, p_obs = _point(h12, rng, True)
+    rng = np.random.default_rng(5 + near)
+    x, u, _, p_obs = _point(h12, rng, near)
     set_obstacle(list(costs), p_obs)
     kd = CompiledKnotData(knot)
 
-    def total(xx):
-        evaluate(knot, kd, knot.terms, xx, u, derivatives=False)
+    def total(xx, uu=u):
+        evaluate(knot, kd, knot.terms, xx, uu, derivatives=False)
         return np.array([kd.values @ kd.weights])
 
     evaluate(knot, kd, knot.terms, x, u)
-    lx = kd.Lx.copy()
-    assert _rel(lx, state_fd(h12, total, x).ravel()) < 1e-5
+    lx, lu = kd.Lx.copy(), kd.Lu.copy()
+    eps = 1e-6
+    lu_fd = np.array([(total(x, u + eps * e) - total(x, u - eps * e))[0] / (2 * eps) for e in np.eye(h12.nu)])
+    assert _rel(lx, state_fd(h12, total, x).ravel()) < 1e-7
+    assert _rel(lu, lu_fd) < 1e-7
 
 
 def test_terms_the_knot_cannot_write_are_skipped(h12):

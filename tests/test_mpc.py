@@ -672,11 +672,3 @@ def test_tail_value_keeps_a_short_horizon_standing(h12):
     assert short.fell
     tailed = run_episode(h12, AvoidMPC(h12, tail_value=1.0, **options), None, EpisodeConfig(duration=2.5))
     assert tailed.success and not tailed.fell, tailed
-
-
-def test_line_search_steps_set_the_solver_schedule(h12):
-    mpc = AvoidMPC(h12, horizon=0.045, line_search_steps=3)
-    assert mpc.solver.alphas == (1.0, 0.5, 0.25)
-    assert AvoidMPC(h12, horizon=0.045).solver.alphas == tuple(2.0 ** -np.arange(10))
-    with pytest.raises(InvalidInputError, match="line_search_steps"):
-        AvoidMPC(h12, horizon=0.045, line_search_steps=0)

@@ -395,10 +395,6 @@ class SolverSettings(_Group):
             in the paper; () leaves the first plan as it was.
         time_budget: wall-clock time per replan [s] (None: no budget).
         reg_init: initial Levenberg–Marquardt regularisation of the solver at each replan.
-        line_search_steps: step lengths each iteration's line search tries, 1, 1/2, ...,
-            2^-(n-1) (10: the solver's default schedule). An iteration whose trials are all
-            rejected takes no step and raises the regularisation; its rollouts are the slowest
-            replans' time (up to 20 trials in one replan of two iterations, seed-0 trajectory 2).
         adaptive_line_search: start each replan's line search at twice the step accepted by the
             previous replan (capped at 1) instead of at 1: consecutive replans solve nearly the
             same problem, so the trials above that step are mostly rejected work.
@@ -430,7 +426,6 @@ class SolverSettings(_Group):
         "dodge_seeds": Range(unit="rad"),
         "time_budget": Range(0.0, lo_open=True, unit="s"),
         "reg_init": Range(0.0),
-        "line_search_steps": Range(1),
     }
 
     max_iter: int = 2
@@ -441,7 +436,6 @@ class SolverSettings(_Group):
     dodge_seeds: tuple[str | Mapping[str, float], ...] = ()
     time_budget: float | None = None
     reg_init: float = 0.0
-    line_search_steps: int = 10
     adaptive_line_search: bool = False
     bounded: bool = True
     effort_bounds: Literal["none", "contain", "clip"] = "none"

@@ -212,8 +212,7 @@ class AvoidMPC:
         self.avoidance = [terms for _, terms in knots]  # per knot, for the obstacle prediction
         x0 = np.r_[robot.q_home, np.zeros(robot.nv)]
         self.problem = ShootingProblem(x0, self.running, self.terminal)
-        alphas = 2.0 ** -np.arange(solver.line_search_steps)
-        self.solver = (SolverBoxFDDP if self.bounded else SolverFDDP)(self.problem, reg_init=solver.reg_init, alphas=alphas)
+        self.solver = (SolverBoxFDDP if self.bounded else SolverFDDP)(self.problem, reg_init=solver.reg_init)
         self.state = self.terminal.state
         self.knot_times = np.r_[0.0, np.cumsum(self.knot_dts)]
         self._avoid_names = [[t.name for t in terms] for terms in self.avoidance]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -224,3 +226,19 @@ def test_fused_group_follows_parameters_and_obstacle_at_the_same_point(h12):
     set_obstacle(terms, pd.oMf[site].translation + np.array([0.2, 0.0, 0.0]))
     prox.calc(dp, x, u, pd)
     assert np.abs(dp.r).max() > 0.0
+
+
+@pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
+def test_compiled_cache_key_covers_the_build(tmp_path, monkeypatch):
+    """A cached library is reused for the same function and build, and not for other flags."""
+    from wbc_avoid.costs import symbolic
+
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("tiny", [x], [ca.sin(x[0]) * x[1]])
+    first = symbolic.compile_function(f, tmp_path)
+    symbolic.compile_function(f, tmp_path)
+    assert len(list(tmp_path.glob("tiny_*.so"))) == 1
+    assert float(first(ca.DM([0.5, 2.0]))) == pytest.approx(np.sin(0.5) * 2.0, rel=1e-15)
+    monkeypatch.setattr(symbolic, "COMPILE_FLAGS", ("-O0", "-fPIC", "-shared"))
+    symbolic.compile_function(f, tmp_path)
+    assert len(list(tmp_path.glob("tiny_*.so"))) == 2

@@ -72,15 +72,24 @@ def cache_dir() -> Path:
     return Path(os.environ.get("WBC_AVOID_CACHE", Path.home() / ".cache" / "wbc_avoid" / "casadi"))
 
 
+COMPILE_FLAGS = ("-O1", "-fPIC", "-shared")
+"""The C compiler's flags for :func:`compile_function` (part of its cache key). -O1: as fast as -O2
+on the compiled knot (0.043 against 0.045 ms per evaluation) and compiled in 109 s instead of 190 s
+(-O0: 29 s, but 4x slower to run)."""
+
+
 def compile_function(function: ca.Function, folder: Path | None = None) -> ca.Function:
-    """C-compiled copy of a CasADi function, cached on disk by a hash of its definition."""
+    """C-compiled copy of a CasADi function, cached on disk by a hash of its definition, the CasADi
+    version, the compiler and :data:`COMPILE_FLAGS`."""
     folder = Path(folder or cache_dir())
     folder.mkdir(parents=True, exist_ok=True)
-    key = hashlib.sha256(function.serialize().encode()).hexdigest()[:20]
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    # the library depends on the definition, the code generator and the build
+    recipe = "\n".join([function.serialize(), ca.__version__, str(compiler), *COMPILE_FLAGS])
+    key = hashlib.sha256(recipe.encode()).hexdigest()[:20]
     name = function.name()
     library = folder / f"{name}_{key}.so"
     if not library.is_file():
-        compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
         if compiler is None:
             raise CostConfigError("compile=True needs a C compiler (set CC or install gcc)")
         with tempfile.TemporaryDirectory() as tmp:
@@ -89,9 +98,7 @@ def compile_function(function: ca.Function, folder: Path | None = None) -> ca.Fu
             generator.add(function)
             generator.generate(tmp + os.sep)
             built = Path(tmp) / library.name
-            # -O1: as fast as -O2 on the compiled knot (0.043 against 0.045 ms per evaluation) and
-            # compiled in 109 s instead of 190 s (-O0: 29 s, but 4x slower to run)
-            cmd = [compiler, "-O1", "-fPIC", "-shared", str(Path(tmp) / source), "-o", str(built)]
+            cmd = [compiler, *COMPILE_FLAGS, str(Path(tmp) / source), "-o", str(built)]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
                 raise CostConfigError(f"compiling {name} failed: {proc.stderr[-2000:]}")

@@ -37,6 +37,7 @@ import numpy as np
 
 from . import CostConfigError
 from .cost_sum import CostSum, revisions
+from .residuals import kinematic_needs
 from .skin_features import ObstacleFeature
 from .symbolic import SymbolicResidual, compile_function
 from .symbolic_kinematics import SymbolicKinematics
@@ -432,7 +433,7 @@ class CompiledHorizonCosts:
         self._norms: list = []  # every distinct norm of the knots with its (kind, p, q) at the last check
         self._reads_obstacle = np.array(knot.reads_obstacle, dtype=bool)
         self._plan: list = [None] * T  # per knot, (diff run, values run) of the variant its activity needs
-        self._needs = [self._skipped_needs()] * T
+        self._needs = [kinematic_needs(t.residual for t in ts) for ts in self._skipped]
 
     @classmethod
     def create(cls, costs, cdatas, L) -> CompiledHorizonCosts | None:  # noqa: N803
@@ -459,22 +460,6 @@ class CompiledHorizonCosts:
             return None
         return cls(knot, list(costs), list(cdatas), L)
 
-    def _skipped_needs(self) -> tuple[str, tuple[int, ...] | None]:
-        from ..kinematics import NONE, highest_level
-        from .residuals import kinematic_frames, kinematic_level
-
-        residuals = [t.residual for t in self._skipped[0]]
-        levels = [kinematic_level(r) for r in residuals]
-        frames: set[int] | None = set()
-        for r, level in zip(residuals, levels, strict=True):
-            if level != NONE:
-                f = kinematic_frames(r)
-                if f is None:
-                    frames = None
-                    break
-                frames.update(f)
-        return highest_level(levels), None if frames is None else tuple(sorted(frames))
-
     def kinematic_needs(self) -> list:
         """Per knot, the Pinocchio kinematics the skipped terms read (``(level, frames)``)."""
         return self._needs
@@ -492,6 +477,8 @@ class CompiledHorizonCosts:
         if old is None or any(a[0] != b[0] for a, b in zip(old, stamp, strict=True)):
             self._ok = self._structure_holds()
             if self._ok:
+                # a frame edit is a structural edit: what the skipped terms read may have moved
+                self._needs = [kinematic_needs(t.residual for t in ts) for ts in self._skipped]
                 # the residuals' parameter arrays (a numeric evaluation can rebind them, which only
                 # happens while this batch does not fit, so after an edit that this check follows)
                 self._param_arrays = [[r.params for r in rs] for rs in self._residuals]

@@ -28,7 +28,6 @@ import pinocchio as pin
 
 from .._lazy import LazyAttribute
 from ..errors import InvalidInputError
-from ..kinematics import NONE, highest_level
 from . import CostConfigError
 from .norms import _DERIVS, _VALUE, Norm, NormKind
 from .residuals import (
@@ -40,8 +39,7 @@ from .residuals import (
     Residual,
     ResidualData,
     StateResidual,
-    kinematic_frames,
-    kinematic_level,
+    kinematic_needs,
     link_revisions,
     unlink_revisions,
 )
@@ -478,18 +476,7 @@ class CostSum:
         cached = self.__dict__.get("_needs_cache")
         if cached is not None and cached[0] == self._revision.structure:
             return cached[1]
-        residuals = [t._residual for t in self._terms.values()]
-        levels = [kinematic_level(r) for r in residuals]
-        frames: set[int] | None = set()
-        for r, level in zip(residuals, levels, strict=True):
-            if level == NONE:
-                continue
-            f = kinematic_frames(r)
-            if f is None:
-                frames = None
-                break
-            frames.update(f)
-        needs = (highest_level(levels), None if frames is None else tuple(sorted(frames)))
+        needs = kinematic_needs(t._residual for t in self._terms.values())
         self._needs_cache = (self._revision.structure, needs)
         return needs
 

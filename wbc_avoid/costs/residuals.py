@@ -33,7 +33,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import InvalidInputError
-from ..kinematics import NONE, POSITION, VELOCITY, free_flyer_model, has_free_flyer_prefix
+from ..kinematics import NONE, POSITION, VELOCITY, free_flyer_model, has_free_flyer_prefix, highest_level
 from ..state import StateMultibody
 from . import CostConfigError
 
@@ -50,6 +50,7 @@ __all__ = [
     "StateResidual",
     "kinematic_frames",
     "kinematic_level",
+    "kinematic_needs",
 ]
 
 
@@ -131,6 +132,24 @@ def kinematic_frames(res: Residual) -> tuple[int, ...] | None:
             return None
         frames = res.frames
     return None if frames is None else tuple(int(f) for f in frames)
+
+
+def kinematic_needs(residuals) -> tuple[str, tuple[int, ...] | None]:
+    """What these residuals read together: ``(level, frames)``, the highest :func:`kinematic_level`
+    (``"none"`` for no residual) and the union of their :func:`kinematic_frames` (None: any frame;
+    residuals of level ``"none"`` read no frame)."""
+    residuals = list(residuals)
+    levels = [kinematic_level(r) for r in residuals]
+    frames: set[int] | None = set()
+    for r, level in zip(residuals, levels, strict=True):
+        if level == NONE:
+            continue
+        f = kinematic_frames(r)
+        if f is None:
+            frames = None
+            break
+        frames.update(f)
+    return highest_level(levels), None if frames is None else tuple(sorted(frames))
 
 
 def link_revisions(residual: Residual, revisions) -> None:

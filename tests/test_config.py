@@ -26,7 +26,8 @@ DEFAULTS = {
     "weights": "paper", "smooth": False, "tof_inside": "signed", "cps_inside": "linear", "skin_faults": False,
     "avoidance_margin": 0.3, "effort_weight": 10.0, "effort_limit_weight": 100.0, "effort_limit_margin": 0.1,
     "contact_weight": 1000.0, "contact_smoothing": 0.05, "capture_weight": 0.0, "capture_margin": 0.03, "capture_after": 0.0,
-    "clearance_weight": 0.0, "clearance_margin": 0.05, "weight_overrides": {}, "standing_weights": {}, "compiled_costs": None,
+    "clearance_weight": 0.0, "clearance_margin": 0.05, "tail_value": 0.0, "weight_overrides": {}, "standing_weights": {},
+    "compiled_costs": None,
 }  # fmt: skip
 
 
@@ -94,6 +95,9 @@ def test_max_iter_must_be_an_integer_of_at_least_one(bad):
         ({"capture_after": 2.0}, "costs.capture_after"),  # beyond the horizon
         ({"clearance_weight": -1.0}, "costs.clearance_weight"),
         ({"clearance_margin": float("nan")}, "costs.clearance_margin"),
+        ({"tail_value": -1.0}, "costs.tail_value"),
+        ({"tail_value": 11.0}, "costs.tail_value"),
+        ({"tail_value": 0.01}, "costs.tail_value"),  # shorter than one knot of dt
         ({"weight_overrides": {"height": -1.0}}, "costs.weight_overrides['height']"),
         ({"weight_overrides": {1: 1.0}}, "costs.weight_overrides"),
         ({"standing_weights": {"height": True}}, "costs.standing_weights['height']"),

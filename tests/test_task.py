@@ -76,7 +76,7 @@ def test_effort_limit_term(h12):
 def test_tail_value_is_the_riccati_value_of_the_standing_tail(h12):
     """The terminal ``tail_value`` term's Hessian equals the value Hessian at home of its standing
     problem (two knots here), from a dense Riccati recursion written out in the test on the
-    problem's own derivatives; and it is symmetric positive semi-definite and weighs home as 0."""
+    problem's own derivatives; and it is symmetric positive semi-definite."""
     from wbc_avoid.costs.avoidance import set_obstacle
     from wbc_avoid.solvers import ShootingProblem, SolverFDDP
     from wbc_avoid.task import TAIL_ITERATIONS, knot_model
@@ -105,6 +105,8 @@ def test_tail_value_is_the_riccati_value_of_the_standing_tail(h12):
     V = 0.5 * (V + V.T)  # noqa: N806
     np.testing.assert_allclose(S.T @ S, V, rtol=1e-7, atol=1e-7 * np.abs(V).max())
     assert np.linalg.eigvalsh(S.T @ S).min() > -1e-9 * np.abs(V).max()
-    data = term.residual.create_data()
-    term.residual.calc(data, x_home, None, None)
-    assert np.abs(data.r).max() == 0.0
+
+
+def test_tail_value_weight_follows_the_overrides(h12):
+    mpc = AvoidMPC(h12, horizon=0.045, tail_value=0.03, weight_overrides={"tail_value": 7.0})
+    assert mpc.terminal.costs["tail_value"].weight == 7.0

@@ -571,10 +571,12 @@ class CostSettings(_Group):
         clearance_margin: distance [m] below which the ``clearance`` term costs.
         tail_value: duration [s] of standing past the horizon whose cost the terminal knot adds,
             as a ``tail_value`` term: the quadratic model, at home (home targets, no obstacle),
-            of the cost-to-go of ``tail_value`` more seconds of the running knots (those at the
-            horizon's end) and the terminal knot, from a Riccati sweep of that standing problem
-            (:func:`~wbc_avoid.task.tail_value_term`; an LQR terminal value). Not in the paper;
-            0 leaves it out. It lets a shorter horizon keep the balance the long one buys.
+            of the cost-to-go of ``tail_value`` more seconds of running knots of ``dt`` (with the
+            costs of a knot at the horizon's end) and the terminal knot, from a Riccati sweep of
+            that standing problem (:func:`~wbc_avoid.task.tail_value_term`; an LQR terminal
+            value), 0 or in [dt, 10]. Built with the usual weights (not ``standing_weights``). Not
+            in the paper; 0 leaves it out. It lets a shorter horizon keep the balance the long
+            one buys (``benchmarks/RESULTS.md``, "Real time: a standing tail's LQR value").
         weight_overrides: cost term name -> weight (before the dt scaling of running knots), for
             any term of the knots (standing, avoidance, effort, contact, ...); ``AvoidMPC``
             refuses names of no term.
@@ -607,7 +609,7 @@ class CostSettings(_Group):
         "capture_after": Range(0.0, unit="s"),
         "clearance_weight": Range(0.0),
         "clearance_margin": Range(0.0, unit="m"),
-        "tail_value": Range(0.0, unit="s"),
+        "tail_value": Range(0.0, 10.0, unit="s"),
         "weight_overrides": Range(0.0),
         "standing_weights": Range(0.0),
     }
@@ -681,6 +683,9 @@ class MPCConfig:
             raise InvalidInputError(
                 f"MPCConfig.costs.capture_after must be at most the horizon ({horizon:g} s), got {self.costs.capture_after!r}"
             )
+        tail, dt = self.costs.tail_value, self.transcription.dt
+        if 0.0 < tail < dt:
+            raise InvalidInputError(f"MPCConfig.costs.tail_value must be 0 or at least one knot of dt = {dt:g} s, got {tail!r}")
         if self.replan.warm_start == "shift" and not self.transcription.uniform:
             raise InvalidInputError(
                 "MPCConfig.replan.warm_start='shift' needs knots of equal duration (MPCConfig.transcription.n_knots=None)"

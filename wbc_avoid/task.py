@@ -10,7 +10,7 @@ import casadi as ca
 import numpy as np
 
 from .config import MPCConfig
-from .costs import CostSum, CostTerm, LinearStateResidual, Norm, NormKind
+from .costs import CostConfigError, CostSum, CostTerm, LinearStateResidual, Norm, NormKind
 from .costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle
 from .costs.contact_costs import contact_terms
 from .costs.features import JointPositions, JointVelocities
@@ -18,6 +18,7 @@ from .costs.safety import ClearanceResidual
 from .costs.standing import standing_terms
 from .costs.symbolic import SymbolicResidual
 from .dynamics import IntegratedActionModel
+from .errors import InvalidInputError
 from .robot import Robot
 from .solvers import ShootingProblem, SolverFDDP
 
@@ -96,14 +97,14 @@ def knot_model(
         avoid.append(CostTerm("clearance", residual, Norm(NormKind.RECTIFY, p=0.01), c.clearance_weight))
     for term in avoid:
         costs.add(term)
+    if terminal and c.tail_value > 0:
+        costs.add(tail_value_term(robot, config, avoidance, obstacle_radius))
     for name, value in c.weight_overrides.items():
         if name in costs:
             costs.set_weight(name, value)
     if standing_capture:
         costs.set_weight("capture_point", 0.0)
         costs.set_active("capture_point", False)
-    if terminal and c.tail_value > 0:
-        costs.add(tail_value_term(robot, config, avoidance, obstacle_radius))
     if not terminal:
         # Running costs are a Riemann sum over the horizon: a knot of duration dt_k counts
         # dt_k / dt times a knot of dt (1 on the paper's uniform grid), so coarse far knots
@@ -126,6 +127,10 @@ def tail_value_term(robot: Robot, config: MPCConfig, avoidance: AvoidanceConfig,
     use). The term is ``0.5 dxᵀ Vxx dx`` (:meth:`LinearStateResidual.from_value`, quadratic
     norm, weight 1), dx = x ⊖ x_home: an LQR terminal cost about home, truncated at
     ``tail_value`` seconds (the gradient Vx is left out, see the code).
+
+    Limits: it is built with the usual weights, so at the replans that use ``standing_weights``
+    it is the usual tail's value; and the horizon's last state counts in both the terminal knot's
+    own terms and the tail's first knot (one knot's costs against ``tail_value / dt`` of them).
     """
     dt, duration = config.transcription.dt, config.costs.tail_value
     n = max(1, round(duration / dt))
@@ -140,12 +145,16 @@ def tail_value_term(robot: Robot, config: MPCConfig, avoidance: AvoidanceConfig,
     solver = SolverFDDP(problem, reg_init=config.solver.reg_init)
     solver.solve(np.tile(x_home, (n + 1, 1)), np.tile(robot.u_home, (n, 1)), max_iter=TAIL_ITERATIONS)
     problem.calc_diff()
+    where = f"MPCConfig.costs.tail_value = {duration!r}"
     if solver.backward_pass(0.0) is not None:
-        raise RuntimeError("tail_value_term: the standing problem's Riccati sweep met a Hessian that is not positive definite")
+        raise InvalidInputError(f"{where}: the standing tail's Riccati sweep met a Quu that is not positive definite")
     V = solver.V[0]  # noqa: N806  [[c, Vxᵀ], [Vx, Vxx]]
     # The quadratic part only: the gradient at home is not zero (the standing solution from home
     # moves a little), and along Vxx's weak directions (eigenvalues down to 1e-3) it puts the
     # model's minimum far from home (knees bent 0.5 rad, velocities of norm 15): measured, a
     # 0.5 s horizon with it drifted sideways and fell 17 of the first 30 seed-0 launches.
-    residual = LinearStateResidual.from_value(model.state, x_home, V[1:, 1:], np.zeros(model.state.ndx), model.nu)
+    try:
+        residual = LinearStateResidual.from_value(model.state, x_home, V[1:, 1:], np.zeros(model.state.ndx), model.nu)
+    except CostConfigError as exc:
+        raise InvalidInputError(f"{where}: the standing tail's value is not a convex quadratic ({exc})") from None
     return CostTerm("tail_value", residual, Norm(NormKind.QUADRATIC), 1.0)

@@ -32,6 +32,7 @@ them. Same numbers as the per-residual path up to the rounding of the product
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import shutil
@@ -78,6 +79,18 @@ on the compiled knot (0.043 against 0.045 ms per evaluation) and compiled in 109
 (-O0: 29 s, but 4x slower to run)."""
 
 
+@functools.lru_cache(maxsize=8)
+def _compiler_identity(compiler: str | None) -> str:
+    """The compiler's path and its ``--version`` output (a compiler upgraded in place builds anew)."""
+    if compiler is None:
+        return "none"
+    try:
+        out = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        out = ""
+    return f"{compiler}\n{out}"
+
+
 def compile_function(function: ca.Function, folder: Path | None = None) -> ca.Function:
     """C-compiled copy of a CasADi function, cached on disk by a hash of its definition, the CasADi
     version, the compiler and :data:`COMPILE_FLAGS`."""
@@ -85,7 +98,7 @@ def compile_function(function: ca.Function, folder: Path | None = None) -> ca.Fu
     folder.mkdir(parents=True, exist_ok=True)
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     # the library depends on the definition, the code generator and the build
-    recipe = "\n".join([function.serialize(), ca.__version__, str(compiler), *COMPILE_FLAGS])
+    recipe = "\n".join([function.serialize(), ca.__version__, _compiler_identity(compiler), *COMPILE_FLAGS])
     key = hashlib.sha256(recipe.encode()).hexdigest()[:20]
     name = function.name()
     library = folder / f"{name}_{key}.so"

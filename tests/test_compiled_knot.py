@@ -282,10 +282,16 @@ def test_the_compiled_horizon_equals_the_numeric_batch(h12):
     np.testing.assert_allclose(b.costs, a.costs, rtol=1e-9)
     assert _rel(b.L, a.L) < 1e-9
     assert b.running_datas[3].costs.values["cps_proximity"] > 0.0
-    for mpc in (numeric, compiled):  # a norm parameter edited in place (no revision moves)
-        mpc.problem.running_models[2].costs["effort_limit"].norm.p *= 4.0
+    for mpc in (numeric, compiled):  # a norm parameter edited in place (the compiled functions hold it)
+        mpc.problem.running_models[2].costs["control"].norm.p *= 4.0
         mpc.problem.calc()
         mpc.problem.calc_diff()
+    np.testing.assert_allclose(b.costs, a.costs, rtol=1e-9)
+    assert _rel(b.L, a.L) < 1e-9
+    a.use_batch = False  # knot by knot, each term with its own norm: neither batch may be stale
+    a.calc()
+    a.calc_diff()
+    a.use_batch = True
     np.testing.assert_allclose(b.costs, a.costs, rtol=1e-9)
     assert _rel(b.L, a.L) < 1e-9
     for mpc in (numeric, compiled):

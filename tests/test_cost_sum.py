@@ -626,3 +626,33 @@ def test_only_changes_count_as_edits() -> None:
     term.weight = 4.0
     assert a.revision == (3, 3) and b.revision == (4, 2)  # b no longer holds it
     assert not old.__dict__.get("_revisions")  # the replaced residual is unlinked from both sums
+
+
+def test_an_in_place_norm_edit_is_a_structural_edit() -> None:
+    """A norm's kind or parameter changed in place moves the structure count of every sum holding a
+    term with that norm (a norm can be shared by many knots' terms), and of no other; a replaced or
+    removed term's old norm no longer moves it. Bad values are refused, naming the parameter."""
+    state = StateVector(6)
+    shared = Norm(NormKind.L2, p=0.5)
+    a, b, other = CostSum(state, 2), CostSum(state, 2), CostSum(state, 2)
+    a.add(CostTerm("t", ControlResidual(2, ndx=6), shared, 1.0))
+    b.add(CostTerm("t", ControlResidual(2, ndx=6), shared, 1.0))
+    other.add(CostTerm("t", ControlResidual(2, ndx=6), Norm(NormKind.L2, p=0.5), 1.0))
+    assert a.revision == b.revision == other.revision == (1, 0)
+    shared.p = 0.7
+    assert a.revision == b.revision == (2, 0) and other.revision == (1, 0)
+    shared.kind = NormKind.SMOOTH_ABS  # an int or a NormKind
+    assert shared.kind is NormKind.SMOOTH_ABS and a.revision == b.revision == (3, 0)
+    shared.kind = int(NormKind.L2)
+    assert shared.kind is NormKind.L2 and a.revision == (4, 0)
+    for bad in ("x", float("nan"), -1.0):
+        with pytest.raises(CostConfigError, match="parameter p"):
+            shared.p = bad
+    assert shared.p == 0.7 and a.revision == (4, 0)  # a refused value is no edit
+    a["t"].norm = Norm(NormKind.QUADRATIC)  # a replaced norm: an edit of a only
+    assert a.revision == (5, 0) and b.revision == (4, 0)
+    shared.p = 0.9
+    assert a.revision == (5, 0) and b.revision == (5, 0)  # a no longer holds it
+    b.remove("t")
+    shared.p = 1.0
+    assert b.revision == (6, 0) and not shared._revisions

@@ -76,7 +76,10 @@ def test_edits_between_calls(h12):
     _evaluate(p, xs, us, True)
     c5 = mpc._costs[5]
     c5.set_weight("posture", 3.0)
-    c5["control"].norm.p = 0.7  # in place (shared by the knots)
+    _assert_same(_evaluate(p, xs, us, False), _evaluate(p, xs, us, True))
+    c5["control"].norm.p = 0.7  # in place, this knot's norm only: no other edit moves the revisions
+    assert not p._batch.cost_batch.prepare()  # its knots' norms differ now: the per-knot path
+    _assert_same(_evaluate(p, xs, us, False), _evaluate(p, xs, us, True))
     name = mpc._avoid_names[5][0]
     was = c5[name].active
     c5.set_active(name, not was)

@@ -430,7 +430,6 @@ class CompiledHorizonCosts:
         self._skip_z = [np.zeros((T, t.residual.nr, nz)) for t in self._skipped[0]]
         self._no_obstacle = np.zeros(3)
         self._stamp, self._ok = None, False
-        self._norms: list = []  # every distinct norm of the knots with its (kind, p, q) at the last check
         self._reads_obstacle = np.array(knot.reads_obstacle, dtype=bool)
         self._plan: list = [None] * T  # per knot, (diff run, values run) of the variant its activity needs
         self._needs = [kinematic_needs(t.residual for t in ts) for ts in self._skipped]
@@ -470,9 +469,8 @@ class CompiledHorizonCosts:
         structure is checked again; after any edit of a knot's sum, its weights and activity are
         gathered and its variant picked again."""
         stamp = revisions(self.costs)
-        if stamp == self._stamp:
-            # a norm can be edited in place (no revision moves): the compiled functions hold its parameters
-            return self._ok and all((n.kind, n.p, n.q) == v for n, v in self._norms)
+        if stamp == self._stamp:  # an in-place norm edit moves the revisions too
+            return self._ok
         old = self._stamp
         if old is None or any(a[0] != b[0] for a, b in zip(old, stamp, strict=True)):
             self._ok = self._structure_holds()
@@ -511,8 +509,6 @@ class CompiledHorizonCosts:
         )
         norms = [(t.norm.kind, t.norm.p, t.norm.q) for t in self._skipped[0]]
         ok = ok and all([(t.norm.kind, t.norm.p, t.norm.q) for t in ts] == norms for ts in self._skipped)
-        distinct = {id(t.norm): t.norm for ts in (*self._terms, *self._skipped) for t in ts}
-        self._norms = [(n, (n.kind, n.p, n.q)) for n in distinct.values()]
         return ok
 
     def _gather(self, xs: np.ndarray, us: np.ndarray, pin_datas: list, derivatives: bool, forces, dforces) -> None:

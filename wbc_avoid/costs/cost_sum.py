@@ -49,7 +49,8 @@ __all__ = ["CostSum", "CostSumData", "CostTerm", "CostTermData"]
 class Revision:
     """Edit counts of one :class:`CostSum`, which the batches over its knots compare with the
     counts they planned from. ``structure``: a term added, removed or renamed, its residual or
-    norm replaced, or a residual's frame changed (see :func:`~wbc_avoid.costs.residuals.link_revisions`);
+    norm replaced, a norm's kind or parameters edited in place, or a residual's frame changed (see
+    :func:`~wbc_avoid.costs.residuals.link_revisions`);
     ``values``: a term's weight or activity changed. Setting a value it already has is no edit."""
 
     __slots__ = ("structure", "values")
@@ -57,6 +58,13 @@ class Revision:
     def __init__(self) -> None:
         self.structure = 0
         self.values = 0
+
+
+def _unlink_norm(norm: Norm, revisions) -> None:
+    """Undo one link of each of these revisions to ``norm`` (an in-place edit of a norm moves the
+    structure count of the sums holding it, :class:`~wbc_avoid.costs.norms.Norm`)."""
+    for r in revisions:
+        norm._revisions.remove(r)
 
 
 def revisions(costs) -> tuple:
@@ -126,7 +134,11 @@ class CostTerm:
 
     @norm.setter
     def norm(self, value: Norm) -> None:
+        old = getattr(self, "_norm", None)
+        if old is not None:
+            _unlink_norm(old, self._sums)
         self._norm = value
+        value._revisions.extend(self._sums)
         for r in self._sums:
             r.structure += 1
 
@@ -508,6 +520,7 @@ class CostSum:
         rev = self._revision
         term._sums = (*term._sums, rev)
         link_revisions(res, (rev,))
+        term.norm._revisions.append(rev)
         rev.structure += 1
         return term
 
@@ -520,6 +533,7 @@ class CostSum:
         sums.remove(rev)
         term._sums = tuple(sums)
         unlink_revisions(term.residual, (rev,))
+        _unlink_norm(term.norm, (rev,))
         rev.structure += 1
         return term
 

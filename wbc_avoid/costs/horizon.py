@@ -185,7 +185,6 @@ class HorizonCostBatch:
         ]  # fused blocks: X rows start at the same index as their columns
         self._was_active = np.ones((T, nt), dtype=bool)
         self._actions: list = []
-        self._distinct_norms: tuple = ()
         self._stamp, self._ok = None, False
 
     # ------------------------------------------------------------------ build
@@ -229,15 +228,10 @@ class HorizonCostBatch:
     def prepare(self) -> bool:
         """True when every knot still has the planned terms and norms (weights and activity gathered).
 
-        The full check runs only after an edit of some sum (:attr:`CostSum.revision`); else only
-        the (distinct) norms are compared with the plan, since a norm can be changed in place."""
+        The full check runs only after an edit of some sum (:attr:`CostSum.revision`, which an
+        in-place edit of a norm moves too)."""
         stamp = revisions(self.costs)
         if self._stamp == stamp:
-            if self._ok:
-                params = self._norm_params
-                for norm, j in self._distinct_norms:
-                    if (norm.kind, norm.p, norm.q) != params[j]:
-                        return False
             return self._ok
         self._ok = self._check()
         self._stamp = stamp
@@ -246,7 +240,6 @@ class HorizonCostBatch:
     def _check(self) -> bool:
         W, A = self.W, self._A  # noqa: N806
         nt = len(self._names)
-        distinct = {}
         for k, c in enumerate(self.costs):
             terms = _terms_as_planned(c, self.cdatas[k], self._residuals[k], self._tdatas[k])
             if terms is None:
@@ -260,13 +253,11 @@ class HorizonCostBatch:
                     self._norm_params[j] = (norm.kind, norm.p, norm.q)
                 if (norm.kind, norm.p, norm.q) != self._norm_params[j]:
                     return False
-                distinct[id(norm)] = (norm, j)
                 if not self._copy[k][j] and self._rdatas[k][j].r.base is None:
                     return False  # a residual replaced its r buffer
                 active = t._active
                 W[k, j] = t._weight if active else 0.0
                 A[k, j] = 1.0 if active else 0.0
-        self._distinct_norms = tuple(distinct.values())
         # fused structure unchanged (a member added to a group rebuilds its fused function)
         for k in range(self.T):
             for gi, terms_g in enumerate(self._group_terms):

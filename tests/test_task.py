@@ -4,6 +4,7 @@ finite differences, on running knots only."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from wbc_avoid import AvoidMPC
 
@@ -110,3 +111,14 @@ def test_tail_value_is_the_riccati_value_of_the_standing_tail(h12):
 def test_tail_value_weight_follows_the_overrides(h12):
     mpc = AvoidMPC(h12, horizon=0.045, tail_value=0.03, weight_overrides={"tail_value": 7.0})
     assert mpc.terminal.costs["tail_value"].weight == 7.0
+
+
+def test_tail_value_term_refuses_a_tail_without_knots(h12):
+    """Called directly with a configuration whose tail is off (0 s), the builder names the field
+    instead of building a one-knot tail."""
+    from wbc_avoid import InvalidInputError
+    from wbc_avoid.task import tail_value_term
+
+    mpc = AvoidMPC(h12, horizon=0.045)
+    with pytest.raises(InvalidInputError, match="MPCConfig.costs.tail_value = 0.0"):
+        tail_value_term(h12, mpc.config, mpc.avoidance_config, mpc.config_radius)

@@ -133,7 +133,10 @@ def tail_value_term(robot: Robot, config: MPCConfig, avoidance: AvoidanceConfig,
     own terms and the tail's first knot (one knot's costs against ``tail_value / dt`` of them).
     """
     dt, duration = config.transcription.dt, config.costs.tail_value
-    n = max(1, round(duration / dt))
+    if not duration >= dt:  # the configuration refuses 0 < tail_value < dt; 0 means no term
+        where = f"MPCConfig.costs.tail_value = {duration!r}"
+        raise InvalidInputError(f"{where}: tail_value_term needs a tail of at least one knot (dt = {dt!r} s)")
+    n = round(duration / dt)
     flat = config.with_options(tail_value=0.0)
     start = config.transcription.horizon
     model, avoid = knot_model(robot, flat, avoidance, terminal=False, dt=dt, start=start, obstacle_radius=obstacle_radius)

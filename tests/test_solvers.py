@@ -11,7 +11,7 @@ import pytest
 import scipy.linalg as sla
 from scipy.optimize import lsq_linear
 
-from wbc_avoid import InvalidInputError, SolverError
+from wbc_avoid import SolverError
 from wbc_avoid.solvers import (
     ActionModel,
     ActionModelLQ,
@@ -674,66 +674,3 @@ def test_regularisation_options_still_converge():
         sol = SolverFDDP(p, **kw).solve(max_iter=100)
         assert sol.converged, kw
         assert sol.history[0].reg == kw["reg_init"] and sol.history[-1].reg < kw["reg_init"]
-
-
-def test_interpolating_line_search_steps():
-    """After a rejected trial the "interpolate" step is the minimiser of the quadratic through the
-    cost at 0 (slope g) and at the trial, kept within [interp_lo α, α / 2] and above the smallest
-    of ``alphas``; α / 2 after a non-finite trial or where the quadratic has no minimum."""
-    solver = SolverFDDP(lq_problem(), line_search="interpolate")
-    g, c = -10.0, 400.0  # the cost along the step: g α + c α² (its minimum at α = g / (-2c) = 1/80)
-    assert solver._next_alpha(1, 0.1, g * 0.1 + c * 0.01, g) == pytest.approx(0.0125, rel=1e-12)
-    assert solver._next_alpha(1, 1.0, g + c, g) == pytest.approx(0.1)  # 1/80 is below α / 10
-    assert solver._next_alpha(1, 1.0, g + 4.0, g) == pytest.approx(0.5)  # 5/4 is above α / 2
-    assert solver._next_alpha(1, 1.0, None, g) == 0.5  # non-finite
-    assert solver._next_alpha(1, 1.0, 3.0, 2.0) == 0.5  # g >= 0: no minimum ahead
-    assert solver._next_alpha(1, 1.0, g + 0.5 * 0.0, g) == 0.5  # no curvature
-    assert solver._next_alpha(1, 2.0**-8, 1.0, g) == 2.0**-9  # floored at the smallest of alphas
-    lo = SolverFDDP(lq_problem(), line_search="interpolate", interp_lo=0.01)
-    assert lo._next_alpha(1, 1.0, g + c, g) == pytest.approx(0.0125, rel=1e-12)
-    for bad in ({"line_search": "armijo"}, {"interp_lo": 0.0}, {"interp_lo": 0.6}):
-        with pytest.raises(InvalidInputError, match=next(iter(bad))):
-            SolverFDDP(lq_problem(), **bad)
-
-
-class QuarticLQ(CopiedLQ):
-    """An LQ knot plus ``w (u·u)²`` whose Gauss-Newton-like model leaves the quartic's curvature out
-    (exact gradient, ``Luu`` of the LQ part): full steps overshoot, as near a dodge."""
-
-    w = 50.0
-
-    def calc(self, data, x, u=None):
-        super().calc(data, x, u)
-        if u is not None:
-            data.cost += self.w * float(u @ u) ** 2
-
-    def calc_diff(self, data, x, u=None):
-        super().calc_diff(data, x, u)
-        if u is not None:
-            data.Lu += 4.0 * self.w * float(u @ u) * u
-
-
-@pytest.mark.parametrize("solver_cls", [SolverFDDP, SolverBoxFDDP])
-def test_interpolating_line_search_takes_fewer_trials_where_full_steps_overshoot(solver_cls):
-    """Where the model misses curvature, 30 iterations of the interpolating search end at a lower
-    cost than backtracking's with fewer line-search trials, and each iteration's cost decreases;
-    a trial that overflows is halved."""
-    results = {}
-    for rule in ("backtracking", "interpolate"):
-        p0 = lq_problem()
-        p = ShootingProblem(p0.x0, [QuarticLQ(m) for m in p0.running_models], p0.terminal_model)
-        solver = solver_cls(p, line_search=rule)
-        calls = []
-        forward = solver.forward_pass
-        solver.forward_pass = lambda a, forward=forward, calls=calls: calls.append(a) or forward(a)
-        sol = solver.solve(max_iter=30)
-        assert np.all(np.diff([e.cost for e in sol.history]) <= 1e-12)
-        results[rule] = (sol.cost, len(calls))
-    (cost_b, n_b), (cost_i, n_i) = results["backtracking"], results["interpolate"]
-    assert cost_i < cost_b and n_i < 0.7 * n_b, results
-    p0 = lq_problem()
-    u_star = solver_cls(p0).solve().us[3]
-    running = list(p0.running_models)
-    running[3] = BlowUpModel(running[3], 0.75 * np.abs(u_star).max())
-    sol = solver_cls(ShootingProblem(p0.x0, running, p0.terminal_model), line_search="interpolate").solve(max_iter=1)
-    assert sol.history[0].step == 0.5 and np.isfinite(sol.cost)  # α = 1 overflowed: halved

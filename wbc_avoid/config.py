@@ -398,12 +398,6 @@ class SolverSettings(_Group):
         adaptive_line_search: start each replan's line search at twice the step accepted by the
             previous replan (capped at 1) instead of at 1: consecutive replans solve nearly the
             same problem, so the trials above that step are mostly rejected work.
-        line_search: "backtracking" (the step lengths 1, 1/2, ..., 1/512 in turn) or "interpolate"
-            (after a rejected trial, the minimiser of the quadratic through the cost at 0, its
-            expected slope there and the trial's cost, kept within a tenth and a half of the last
-            step; :class:`~wbc_avoid.solvers.ddp.SolverFDDP`). Near a dodge the full step can raise
-            the cost a thousandfold (the wrench cone's penalty on forces the Gauss-Newton model
-            sees only to first order) and backtracking takes 7-9 trials to the accepted 1/64-1/128.
         bounded: keep the position targets inside the joint ranges and the effort bounds
             (box-FDDP; ``AvoidMPC._effort_bounds``); False: FDDP without bounds.
         effort_bounds: the effort part of the box. "none": the joint ranges only, with the torque
@@ -443,7 +437,6 @@ class SolverSettings(_Group):
     time_budget: float | None = None
     reg_init: float = 0.0
     adaptive_line_search: bool = False
-    line_search: Literal["backtracking", "interpolate"] = "backtracking"
     bounded: bool = True
     effort_bounds: Literal["none", "contain", "clip"] = "none"
 

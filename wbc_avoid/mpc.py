@@ -212,8 +212,7 @@ class AvoidMPC:
         self.avoidance = [terms for _, terms in knots]  # per knot, for the obstacle prediction
         x0 = np.r_[robot.q_home, np.zeros(robot.nv)]
         self.problem = ShootingProblem(x0, self.running, self.terminal)
-        solver_cls = SolverBoxFDDP if self.bounded else SolverFDDP
-        self.solver = solver_cls(self.problem, reg_init=solver.reg_init, line_search=solver.line_search)
+        self.solver = (SolverBoxFDDP if self.bounded else SolverFDDP)(self.problem, reg_init=solver.reg_init)
         self.state = self.terminal.state
         self.knot_times = np.r_[0.0, np.cumsum(self.knot_dts)]
         self._avoid_names = [[t.name for t in terms] for terms in self.avoidance]

@@ -212,14 +212,6 @@ class SolverFDDP:
             failed line search beyond it stops with ``LINE_SEARCH_FAILED``.
         reg_vxx: also add μI to V_{k+1}'s state block (Tassa's state regularisation).
         alphas: line-search step lengths, decreasing, first one 1.
-        line_search: "backtracking" tries ``alphas`` in turn. "interpolate" starts at
-            ``alphas[0]`` and, after a rejected trial at α with cost change d, tries the
-            minimiser of the quadratic through the cost at 0 (its slope there: ``g`` of the
-            expected model) and at α, ``α' = -g α² / (2 (d - g α))``, kept within
-            [``interp_lo`` α, α / 2] (α / 2 after a non-finite trial or where that quadratic
-            has no minimum), down to ``alphas[-1]``: at most ``len(alphas)`` trials, each at
-            least as short a step as backtracking's.
-        interp_lo: the smallest ratio of successive "interpolate" trials (0 < interp_lo <= 0.5).
         th_accept, th_accept_neg: acceptance ratios (see the module docstring).
         callbacks: callables receiving each :class:`IterationLog`; one returning
             True stops the solve (``StopReason.CALLBACK``).
@@ -241,8 +233,6 @@ class SolverFDDP:
         reg_factor: float = 10.0,
         reg_vxx: bool = False,
         alphas: Iterable[float] | None = None,
-        line_search: str = "backtracking",
-        interp_lo: float = 0.1,
         th_accept: float = 0.1,
         th_accept_neg: float = 2.0,
         th_stepdec: float = 0.5,
@@ -263,12 +253,6 @@ class SolverFDDP:
         self.alphas = tuple(float(a) for a in (2.0 ** -np.arange(10) if alphas is None else alphas))
         if not self.alphas or any(a <= 0.0 or a > 1.0 for a in self.alphas):
             raise InvalidInputError("alphas must be a non-empty sequence in (0, 1]")
-        if line_search not in ("backtracking", "interpolate"):
-            raise InvalidInputError(f"line_search must be 'backtracking' or 'interpolate', got {line_search!r}")
-        self.line_search = line_search
-        if not 0.0 < interp_lo <= 0.5:
-            raise InvalidInputError(f"interp_lo must be in (0, 0.5], got {interp_lo!r}")
-        self.interp_lo = float(interp_lo)
         self.th_accept, self.th_accept_neg = float(th_accept), float(th_accept_neg)
         self.th_stepdec, self.th_stepinc = float(th_stepdec), float(th_stepinc)
         self.callbacks = list(callbacks)
@@ -607,17 +591,6 @@ class SolverFDDP:
         return float(cost)
 
     # ------------------------------------------------------------------ solve
-    def _next_alpha(self, n_try: int, alpha: float, change: float | None, g: float) -> float:
-        """The "interpolate" step after a rejected trial at ``alpha`` whose cost changed by
-        ``change`` (None: non-finite), given the expected model's slope ``g`` at 0."""
-        half = 0.5 * alpha
-        curvature = None if change is None else change - g * alpha  # c α² of the quadratic through both points
-        if curvature is None or not curvature > 0.0 or g >= 0.0:
-            nxt = half
-        else:
-            nxt = min(half, max(self.interp_lo * alpha, -g * alpha * alpha / (2.0 * curvature)))
-        return max(nxt, self.alphas[-1])
-
     def _increase(self, reg: float) -> float:
         return max(reg * self.reg_factor, self.reg_min, _REG_FLOOR)
 
@@ -685,32 +658,22 @@ class SolverFDDP:
                 it += 1
                 self._log(it, cost, gap, 0.0, reg_used, stop, 0.0, 0.0, t_start, t_it)
                 break
-            accepted, time_up, n_bad, n_try, alpha, dv, dv_exp = False, False, 0, 0, 0.0, 0.0, 0.0
+            accepted, time_up, n_bad, alpha, dv, dv_exp = False, False, 0, 0.0, 0.0, 0.0
             tol = 1e-12 * max(1.0, abs(cost))
-            interpolate = self.line_search == "interpolate"
-            alpha_min = self.alphas[-1]
-            nxt = self.alphas[0]
-            while nxt is not None:
-                alpha = nxt
-                if n_try > 0 and time_budget is not None and time.perf_counter() - t_start >= time_budget:
+            for i, alpha in enumerate(self.alphas):
+                if i > 0 and time_budget is not None and time.perf_counter() - t_start >= time_budget:
                     time_up = True
                     break
-                n_try += 1
                 cost_try = self.forward_pass(alpha)
-                if cost_try is not None:
-                    dv = cost - cost_try
-                    dv_exp = -(alpha * g + 0.5 * alpha * alpha * h)
-                    ratio = self.th_accept if dv_exp >= 0.0 else self.th_accept_neg
-                    if dv >= ratio * dv_exp - tol:
-                        accepted = True
-                        break
-                else:
+                if cost_try is None:
                     n_bad += 1
-                nxt = self._next_alpha(n_try, alpha, None if cost_try is None else -dv, g) if interpolate else (
-                    self.alphas[n_try] if n_try < len(self.alphas) else None
-                )
-                if interpolate and nxt is not None and (n_try >= len(self.alphas) or alpha <= alpha_min):
-                    nxt = None
+                    continue
+                dv = cost - cost_try
+                dv_exp = -(alpha * g + 0.5 * alpha * alpha * h)
+                ratio = self.th_accept if dv_exp >= 0.0 else self.th_accept_neg
+                if dv >= ratio * dv_exp - tol:
+                    accepted = True
+                    break
             t_fwd += time.perf_counter() - t2
             it += 1
             if accepted:
@@ -721,7 +684,7 @@ class SolverFDDP:
                 elif alpha <= self.th_stepinc:
                     reg = self._increase(reg)
             else:
-                if n_bad == n_try and not time_up:
+                if n_bad == len(self.alphas):
                     raise SolverError("every line-search trial produced non-finite values (NaN/Inf in the rollout)")
                 p.datas_overwritten()  # a rejected trial; the derivatives are still valid
                 reg = self._increase(reg)

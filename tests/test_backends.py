@@ -1,6 +1,6 @@
-"""Grid backends (issue 21): the same records on the local backend and on Ray, a Ray worker killed
-mid-episode is rerun and its episode written once, run_mpc.py --backend / --address, Ray is an
-optional extra (the Ray tests skip without it; CI installs ".[dev,ray]")."""
+"""Grid backends (issue 21): the same records on the local backend and on Ray, a Ray worker or a
+local pool worker killed mid-episode is rerun and its episode written once, run_mpc.py --backend /
+--address, Ray is an optional extra (the Ray tests skip without it; CI installs ".[dev,ray]")."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from conftest import load_benchmark
 
-from wbc_avoid.backends import LocalBackend, RayBackend, WorkerStartError, make_backend
+from wbc_avoid.backends import LocalBackend, RayBackend, WorkerLostError, WorkerStartError, make_backend
 from wbc_avoid.errors import InvalidInputError
 from wbc_avoid.evaluation import GridProgress, make_controller, run_grid
 from wbc_avoid.launcher import sample_trajectories
@@ -152,6 +152,35 @@ def test_a_killed_ray_worker_is_rerun_and_its_episode_written_once(h12, ray_loca
         assert sorted(int(r["trajectory"]) for r in store.rows()) == [0, 1, 2, 3]  # exactly one record per episode
     plain = _grid(tmp_path / "plain", LocalBackend(), "hold", trajectories, HOLD, workers=1)
     assert [r["hit_time"] for r in rows] == [r["hit_time"] for r in plain]  # and the rerun episode is the same episode
+
+
+def test_a_killed_local_pool_worker_is_rerun_and_its_episode_written_once(h12, tmp_path):
+    """The local pool loses a worker mid-episode: the run goes on in a new pool (it used to wait for
+    the dead worker forever), every episode is written once and the rerun one is the same episode."""
+    trajectories = TrajectorySet.of(sample_trajectories(h12, 4, seed=4))
+    marker = tmp_path / "killed"
+    progress = GridProgress(stream=io.StringIO())
+    options = {"marker": str(marker)}
+    local = LocalBackend()
+    rows = _grid(tmp_path / "o", local, "hold", trajectories, HOLD, options, workers=2, progress=progress, factory=_killing_factory)
+    assert marker.is_file()  # a worker process was killed mid-episode
+    assert [n for n in progress.notes if "pool worker was lost (pool 1/3)" in n]
+    assert sorted(int(r["trajectory"]) for r in rows) == [0, 1, 2, 3]
+    with ResultsStore(tmp_path / "o" / STORE_NAME) as store:
+        assert sorted(int(r["trajectory"]) for r in store.rows()) == [0, 1, 2, 3]
+    plain = _grid(tmp_path / "plain", LocalBackend(), "hold", trajectories, HOLD, workers=1)
+    assert [r["hit_time"] for r in rows] == [r["hit_time"] for r in plain]
+
+
+def test_a_local_pool_that_keeps_losing_workers_stops_the_run(h12, tmp_path):
+    """With one try, the lost worker stops the run with WorkerLostError (not a hang)."""
+    trajectories = TrajectorySet.of(sample_trajectories(h12, 2, seed=4))
+    options = {"marker": str(tmp_path / "killed")}
+    with pytest.raises(WorkerLostError, match="lost in each of 1 pools"):
+        _grid(tmp_path / "o", LocalBackend(tries=1), "hold", trajectories, HOLD, options, workers=2, factory=_killing_factory)
+    for bad in (0, 1.5, True):
+        with pytest.raises(InvalidInputError, match="LocalBackend.tries"):
+            LocalBackend(tries=bad)
 
 
 def test_a_worker_that_cannot_start_stops_the_run(h12, ray_local, tmp_path, monkeypatch):

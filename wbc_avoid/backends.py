@@ -153,13 +153,26 @@ def _run_pool_job(job: Job) -> EpisodeResult:
 class LocalBackend:
     """This machine: one worker runs in this process, more in a pool of spawned processes.
 
-    A pool worker killed mid-episode is not retried (the pool waits for it): interrupt the run and
-    start it again, it resumes from the store."""
+    Args:
+        tries: pools started before :class:`WorkerLostError`. A pool worker that dies mid-episode
+            (its process killed, e.g. by the out-of-memory killer) breaks the pool: the episodes
+            it had not finished fail together, since the pool cannot tell which one killed the
+            worker. They are run again in a new pool; an episode that kills every worker it
+            runs on thus stops the run after ``tries`` pools. The episodes already finished are
+            kept (each is yielded once).
+    """
 
+    tries: int = 3
     name: ClassVar[str] = "local"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.tries, bool) or not isinstance(self.tries, int) or self.tries < 1:
+            raise InvalidInputError(f"LocalBackend.tries must be an integer >= 1, got {self.tries!r}")
 
     def run(self, task: GridTask, jobs: Sequence[Job], workers: int | None, note: Note) -> Iterator[EpisodeResult]:
         import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures.process import BrokenProcessPool
 
         workers = min(workers or os.cpu_count() or 1, len(jobs))
         if workers <= 1:
@@ -168,9 +181,28 @@ class LocalBackend:
                 yield from map(worker.run, jobs)
             return
         first, start = _FirstResults(), time.perf_counter()
-        with mp.get_context("spawn").Pool(workers, initializer=_init_pool_worker, initargs=(task,)) as pool:
-            for result in pool.imap_unordered(_run_pool_job, jobs):
-                yield first(result, start)
+        left = list(jobs)
+        for attempt in range(1, self.tries + 1):
+            pool = ProcessPoolExecutor(min(workers, len(left)), mp.get_context("spawn"), _init_pool_worker, (task,))
+            futures = {pool.submit(_run_pool_job, job): job for job in left}
+            done = set()
+            try:
+                for future in as_completed(futures):
+                    try:
+                        result = future.result()
+                    except BrokenProcessPool:
+                        break
+                    done.add(future)
+                    yield first(result, start)
+            finally:
+                pool.shutdown(wait=True, cancel_futures=True)
+            left = [job for future, job in futures.items() if future not in done]
+            if not left:
+                return
+            if attempt < self.tries:
+                note(f"local: a pool worker was lost (pool {attempt}/{self.tries}); {len(left)} unfinished episode(s) go to a new pool")
+        lost = f"a local pool worker was lost in each of {self.tries} pools"
+        raise WorkerLostError(f"{lost}; {len(left)} episode(s) unfinished (run again to resume from the store)")
 
 
 class WorkerLostError(RuntimeError):

@@ -33,7 +33,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, finite_number
 
 __all__ = [
     "EFFORT_LIMIT_WEIGHT",
@@ -189,7 +189,7 @@ def _convert(where: str, value, hint, rule: Range):
             raise wrong()
         return int(value)
     if hint is float:
-        if not (np.isfinite(value) and rule.holds(value)):
+        if not (finite_number(value) and rule.holds(value)):
             raise wrong()
         return float(value)
     if hint is str:

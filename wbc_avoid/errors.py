@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import math
+import numbers
+
+import numpy as np
+
 
 class WbcAvoidError(Exception):
     """Base class of every error raised by wbc_avoid."""
@@ -28,3 +33,12 @@ class InvalidInputError(WbcAvoidError, ValueError):
 
 class SolverError(WbcAvoidError, RuntimeError):
     """A solver hit a numerical failure (non-finite values, no positive-definite Quu)."""
+
+
+def finite_number(value) -> bool:
+    """Whether ``value`` is a finite real number: a Python or numpy int or float, not a bool (nor
+    numpy's), a string or NaN/Inf. The one rule every input check of the package applies to a
+    number (the configuration, observations, episode settings, perturbations, trajectory files)."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        return False
+    return math.isfinite(value)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, finite_number
 from .robot import Robot
 
 __all__ = [
@@ -146,8 +146,7 @@ def load_trajectories(path: str | Path, robot: Robot | None = None) -> list[Traj
     def bad(k: int, key: str, what: str, value) -> InvalidInputError:
         return InvalidInputError(f"malformed trajectories file {path}: entry {k} {key} must be {what}, got {value!r}")
 
-    def number(x) -> bool:  # a JSON number (true/false are not numbers)
-        return isinstance(x, int | float) and not isinstance(x, bool) and bool(np.isfinite(x))
+    number = finite_number  # a JSON number (true/false are not numbers)
 
     for k, row in enumerate(rows):
         if not isinstance(row, dict) or set(row) != set(_FIELDS):

@@ -21,7 +21,6 @@ good plan, or holds ``home`` if there is none, and counts the failure in
 
 from __future__ import annotations
 
-import numbers
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -32,7 +31,7 @@ import pinocchio as pin
 from .config import MPCConfig, preset
 from .costs.avoidance import SENSOR_SETS, AvoidanceConfig, set_obstacle, set_skin_faults
 from .dynamics import IntegratedActionModel
-from .errors import InvalidInputError, SolverError
+from .errors import InvalidInputError, SolverError, finite_number
 from .observation import BallisticObstacle, Observation, ObstacleModel
 from .perturbation import SkinFaults
 from .robot import Robot
@@ -166,9 +165,9 @@ class AvoidMPC:
     ) -> None:
         if sensors not in SENSOR_SETS:
             raise InvalidInputError(f"unknown sensor set {sensors!r}; choose from {SENSOR_SETS}")
-        number = isinstance(sensing_range, numbers.Real) and not isinstance(sensing_range, bool)
-        if not (number and np.isfinite(sensing_range) and sensing_range > 0):
+        if not (finite_number(sensing_range) and sensing_range > 0):
             raise InvalidInputError(f"sensing_range must be a positive finite number, got {sensing_range!r}")
+        sensing_range = float(sensing_range)
         if config is None:
             config = preset(sensors)
         elif not isinstance(config, MPCConfig):
@@ -388,7 +387,7 @@ class AvoidMPC:
 
     def replan_due(self, time: float) -> bool:
         """Whether the replan schedule (``replan_rate``) asks for a replan at ``time`` [s]."""
-        if isinstance(time, bool) or not (isinstance(time, numbers.Real) and np.isfinite(time)):
+        if not finite_number(time):
             raise InvalidInputError(f"replan_due: time must be a finite number in s, got {time!r}")
         return time + 1e-12 >= self._next_replan
 

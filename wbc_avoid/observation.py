@@ -10,13 +10,12 @@ under gravity (9.81 m/s^2, no bounce).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, finite_number
 from .launcher import ballistic
 
 __all__ = ["BallisticObstacle", "Observation", "ObstacleModel"]
@@ -47,8 +46,9 @@ class Observation:
     obstacle_velocity: np.ndarray
 
     def __post_init__(self) -> None:
-        if not _finite_number(self.time):
+        if not finite_number(self.time):
             raise InvalidInputError(f"Observation.time must be a finite number in s, got {self.time!r}")
+        object.__setattr__(self, "time", float(self.time))  # a numpy or exact number, stored as a float
         for name, size in (("q", None), ("v", None), ("obstacle_position", 3), ("obstacle_velocity", 3)):
             value = getattr(self, name)
             arr = np.asarray(value)
@@ -60,9 +60,6 @@ class Observation:
                 raise InvalidInputError(f"Observation.{name}[{bad[0]}] must be finite, got {arr[bad[0]]!r}")
 
 
-def _finite_number(value) -> bool:
-    """A finite int or float (not a bool, not a string)."""
-    return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
 
 
 class ObstacleModel(Protocol):

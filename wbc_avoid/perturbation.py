@@ -84,7 +84,7 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, finite_number
 
 __all__ = [
     "KINDS",
@@ -153,7 +153,7 @@ class Perturbation(_PerturbationFields):
         if kind not in KINDS:
             raise InvalidInputError(f"Perturbation.kind must be one of {sorted(KINDS)}, got {kind!r}")
         unit, low, high = KINDS[kind]
-        if isinstance(amount, bool) or not (isinstance(amount, numbers.Real) and math.isfinite(amount) and low < amount <= high):
+        if not (finite_number(amount) and low < amount <= high):
             raise InvalidInputError(f"Perturbation.amount of {kind!r} must be a number in ({low:g}, {high:g}] ({unit}), got {amount!r}")
         if kind == "dead_sites" and amount >= 1.0:
             raise InvalidInputError(f"Perturbation.amount of 'dead_sites' must be a fraction below 1, got {amount!r}")

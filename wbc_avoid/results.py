@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, finite_number
 from .launcher import Trajectory
 from .sim import EpisodeConfig, EpisodeRecord
 
@@ -176,7 +176,7 @@ class TrajectorySet:
 def _episode_json(episode: EpisodeConfig) -> str:
     settings = {f.name: getattr(episode, f.name) for f in fields(episode)}
     # 3 and 3.0 are the same duration: numbers as floats (booleans and None as they are).
-    return canonical_json({k: float(v) if isinstance(v, int | float) and not isinstance(v, bool) else v for k, v in settings.items()})
+    return canonical_json({k: float(v) if finite_number(v) else v for k, v in settings.items()})
 
 
 @dataclass(frozen=True, order=True)

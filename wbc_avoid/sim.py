@@ -27,9 +27,9 @@ from typing import Protocol, runtime_checkable
 import mujoco
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, finite_number
 from .launcher import Trajectory
-from .observation import Observation, _finite_number
+from .observation import Observation
 from .perturbation import Perturbation, episode_effects
 from .robot import Robot
 
@@ -106,8 +106,10 @@ class EpisodeConfig:
 
     def __post_init__(self) -> None:
         for name in ("duration", "fall_height", "clearance_range"):
-            if not _finite_number(getattr(self, name)):
+            if not finite_number(getattr(self, name)):
                 raise InvalidInputError(f"EpisodeConfig.{name} must be a finite number, got {getattr(self, name)!r}")
+        for name in ("duration", "fall_height", "clearance_range"):
+            object.__setattr__(self, name, float(getattr(self, name)))  # numpy or exact numbers, stored as floats
         if not self.duration > 0:
             raise InvalidInputError(f"EpisodeConfig.duration must be positive, got {self.duration!r}")
         if not self.clearance_range > 0:
@@ -118,8 +120,9 @@ class EpisodeConfig:
         if self.latency is not None:
             if not self.realtime:
                 raise InvalidInputError(f"EpisodeConfig.latency={self.latency!r} needs realtime=True")
-            if not (_finite_number(self.latency) and self.latency >= 0):
+            if not (finite_number(self.latency) and self.latency >= 0):
                 raise InvalidInputError(f"EpisodeConfig.latency must be a finite time >= 0 in s or None, got {self.latency!r}")
+            object.__setattr__(self, "latency", float(self.latency))
         if self.perturbation is not None and not isinstance(self.perturbation, Perturbation):
             raise InvalidInputError(f"EpisodeConfig.perturbation must be a Perturbation or None, got {self.perturbation!r}")
 

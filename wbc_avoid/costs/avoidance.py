@@ -95,6 +95,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from ..errors import finite_number
 from ..perturbation import SkinFaults, tof_sigma
 from ..robot import Robot
 from ..sensors.tof import MAX_RANGE
@@ -258,10 +259,7 @@ class AvoidanceConfig:
 
 
 def _positive(value) -> bool:
-    try:
-        return bool(np.isfinite(value) and value > 0)
-    except TypeError:
-        return False
+    return finite_number(value) and value > 0
 
 
 class ObstacleResidual(SymbolicResidual):

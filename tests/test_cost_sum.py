@@ -656,3 +656,19 @@ def test_an_in_place_norm_edit_is_a_structural_edit() -> None:
     b.remove("t")
     shared.p = 1.0
     assert b.revision == (6, 0) and not shared._revisions
+
+
+def test_a_copied_sum_keeps_its_norms_linked() -> None:
+    """A deep copy (or a pickle) of a sum links the copied norms to the copy's revision only."""
+    import copy
+    import pickle
+
+    state = StateVector(6)
+    norm = Norm(NormKind.L22, p=0.1, q=3.0)
+    a = CostSum(state, 2)
+    a.add(CostTerm("t", ControlResidual(2, ndx=6), norm, 1.0))
+    for b in (copy.deepcopy(a), pickle.loads(pickle.dumps(a))):
+        assert (b["t"].norm.kind, b["t"].norm.p, b["t"].norm.q) == (NormKind.L22, 0.1, 3.0)
+        before = a.revision
+        b["t"].norm.p = 0.2
+        assert a.revision == before and b.revision == (2, 0) and norm.p == 0.1

@@ -146,8 +146,6 @@ def load_trajectories(path: str | Path, robot: Robot | None = None) -> list[Traj
     def bad(k: int, key: str, what: str, value) -> InvalidInputError:
         return InvalidInputError(f"malformed trajectories file {path}: entry {k} {key} must be {what}, got {value!r}")
 
-    number = finite_number  # a JSON number (true/false are not numbers)
-
     for k, row in enumerate(rows):
         if not isinstance(row, dict) or set(row) != set(_FIELDS):
             raise InvalidInputError(f"malformed trajectories file {path}: entry {k} must have exactly the fields {sorted(_FIELDS)}")
@@ -157,10 +155,10 @@ def load_trajectories(path: str | Path, robot: Robot | None = None) -> list[Traj
             raise bad(k, "target_site", "a site name", row["target_site"])
         for key in ("position", "velocity"):
             vec = row[key]
-            if not (isinstance(vec, list) and len(vec) == 3 and all(number(x) for x in vec)):
+            if not (isinstance(vec, list) and len(vec) == 3 and all(finite_number(x) for x in vec)):
                 raise bad(k, key, "3 finite numbers [m or m/s]", vec)
         for key in ("speed", "flight_time", "launch_time"):
-            if not number(row[key]) or row[key] < 0:
+            if not finite_number(row[key]) or row[key] < 0:
                 raise bad(k, key, "a finite number >= 0", row[key])
         if robot is not None and row["target_site"] not in robot.cps_sites:
             raise InvalidInputError(f"trajectories file {path}: entry {k} targets unknown site {row['target_site']!r}")

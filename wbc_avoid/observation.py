@@ -61,7 +61,6 @@ class Observation:
 
 
 
-
 class ObstacleModel(Protocol):
     """Predicts the obstacle centre [m] at given times [s] after the observation."""
 

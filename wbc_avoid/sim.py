@@ -108,7 +108,6 @@ class EpisodeConfig:
         for name in ("duration", "fall_height", "clearance_range"):
             if not finite_number(getattr(self, name)):
                 raise InvalidInputError(f"EpisodeConfig.{name} must be a finite number, got {getattr(self, name)!r}")
-        for name in ("duration", "fall_height", "clearance_range"):
             object.__setattr__(self, name, float(getattr(self, name)))  # numpy or exact numbers, stored as floats
         if not self.duration > 0:
             raise InvalidInputError(f"EpisodeConfig.duration must be positive, got {self.duration!r}")

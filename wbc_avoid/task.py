@@ -133,8 +133,8 @@ def tail_value_term(robot: Robot, config: MPCConfig, avoidance: AvoidanceConfig,
     own terms and the tail's first knot (one knot's costs against ``tail_value / dt`` of them).
     """
     dt, duration = config.transcription.dt, config.costs.tail_value
+    where = f"MPCConfig.costs.tail_value = {duration!r}"
     if not duration >= dt:  # the configuration refuses 0 < tail_value < dt; 0 means no term
-        where = f"MPCConfig.costs.tail_value = {duration!r}"
         raise InvalidInputError(f"{where}: tail_value_term needs a tail of at least one knot (dt = {dt!r} s)")
     n = round(duration / dt)
     flat = config.with_options(tail_value=0.0)
@@ -148,7 +148,6 @@ def tail_value_term(robot: Robot, config: MPCConfig, avoidance: AvoidanceConfig,
     solver = SolverFDDP(problem, reg_init=config.solver.reg_init)
     solver.solve(np.tile(x_home, (n + 1, 1)), np.tile(robot.u_home, (n, 1)), max_iter=TAIL_ITERATIONS)
     problem.calc_diff()
-    where = f"MPCConfig.costs.tail_value = {duration!r}"
     if solver.backward_pass(0.0) is not None:
         raise InvalidInputError(f"{where}: the standing tail's Riccati sweep met a Quu that is not positive definite")
     V = solver.V[0]  # noqa: N806  [[c, Vxᵀ], [Vx, Vxx]]

@@ -60,13 +60,6 @@ class Revision:
         self.values = 0
 
 
-def _unlink_norm(norm: Norm, revisions) -> None:
-    """Undo one link of each of these revisions to ``norm`` (an in-place edit of a norm moves the
-    structure count of the sums holding it, :class:`~wbc_avoid.costs.norms.Norm`)."""
-    for r in revisions:
-        norm._revisions.remove(r)
-
-
 def revisions(costs) -> tuple:
     """The :attr:`CostSum.revision` of each sum (None for a cost object without one): what a
     batch over these knots compares with the revisions it planned from."""
@@ -136,9 +129,9 @@ class CostTerm:
     def norm(self, value: Norm) -> None:
         old = getattr(self, "_norm", None)
         if old is not None:
-            _unlink_norm(old, self._sums)
+            unlink_revisions(old, self._sums)
         self._norm = value
-        value._revisions.extend(self._sums)
+        link_revisions(value, self._sums)
         for r in self._sums:
             r.structure += 1
 
@@ -520,7 +513,7 @@ class CostSum:
         rev = self._revision
         term._sums = (*term._sums, rev)
         link_revisions(res, (rev,))
-        term.norm._revisions.append(rev)
+        link_revisions(term.norm, (rev,))
         rev.structure += 1
         return term
 
@@ -533,7 +526,7 @@ class CostSum:
         sums.remove(rev)
         term._sums = tuple(sums)
         unlink_revisions(term.residual, (rev,))
-        _unlink_norm(term.norm, (rev,))
+        unlink_revisions(term.norm, (rev,))
         rev.structure += 1
         return term
 

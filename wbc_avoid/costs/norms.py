@@ -101,66 +101,52 @@ class Norm:
         CostConfigError: unknown id, missing, extra or invalid parameter.
     """
 
-    __slots__ = ("_kind", "_p", "_q", "_revisions")
+    __slots__ = ("kind", "p", "q", "_revisions")
 
     def __init__(self, kind: NormKind | int, p: float | None = None, q: float | None = None) -> None:
-        self._revisions: list = []  # the revisions of the cost sums holding a term with this norm
-        self._kind = _kind(kind)
-        names = _PARAMS[self._kind]
+        object.__setattr__(self, "_revisions", [])  # the revisions of the cost sums holding a term with this norm
+        self.kind = kind
+        names = _PARAMS[self.kind]
         given = {"p": p, "q": q}
         for name, value in given.items():
             if name in names and value is None:
-                raise CostConfigError(f"norm {self._kind.name} needs parameter {name}")
+                raise CostConfigError(f"norm {self.kind.name} needs parameter {name}")
             if name not in names and value is not None:
-                raise CostConfigError(f"norm {self._kind.name} takes parameters {names or 'none'}, got {name}={value!r}")
-        self._p = self._param("p", p) if "p" in names else 0.0
-        self._q = self._param("q", q) if "q" in names else 0.0
+                raise CostConfigError(f"norm {self.kind.name} takes parameters {names or 'none'}, got {name}={value!r}")
+        object.__setattr__(self, "p", self._param("p", p) if "p" in names else 0.0)
+        object.__setattr__(self, "q", self._param("q", q) if "q" in names else 0.0)
 
-    # An in-place edit is a structural edit of every cost sum holding the norm (their batches and
-    # compiled functions hold its kind and parameters): it moves their revisions' structure count.
-    @property
-    def kind(self) -> NormKind:
-        """MJPC norm id; settable in place (an int is converted)."""
-        return self._kind
-
-    @kind.setter
-    def kind(self, value: NormKind | int) -> None:
-        self._kind = _kind(value)
-        self._edited()
-
-    @property
-    def p(self) -> float:
-        """First parameter (0 for a norm without one); settable in place, validated as in the constructor."""
-        return self._p
-
-    @p.setter
-    def p(self, value: float) -> None:
-        self._p = self._param("p", value)
-        self._edited()
-
-    @property
-    def q(self) -> float:
-        """Second parameter (0 for a norm without one); settable in place, validated as in the constructor."""
-        return self._q
-
-    @q.setter
-    def q(self, value: float) -> None:
-        self._q = self._param("q", value)
-        self._edited()
-
-    def _edited(self) -> None:
-        for r in self._revisions:
+    def __setattr__(self, name: str, value) -> None:
+        """``kind`` (an int is converted), ``p`` and ``q`` are settable in place, validated as in the
+        constructor. An edit is a structural edit of every cost sum holding a term with the norm
+        (their batches and compiled functions hold its kind and parameters): it moves their
+        revisions' ``structure`` count. Reads stay plain slot reads (the norms are read per knot)."""
+        if name == "kind":
+            value = _kind(value)
+        elif name in ("p", "q"):
+            value = self._param(name, value)
+        else:  # _revisions (a copy or unpickling sets it too)
+            object.__setattr__(self, name, value)
+            return
+        object.__setattr__(self, name, value)
+        for r in getattr(self, "_revisions", ()):  # unset only while unpickling
             r.structure += 1
+
+    def __reduce__(self):
+        """Pickle and copy through the constructor (the parameters the kind takes), with the links."""
+        names = _PARAMS[self.kind]
+        args = (self.kind, self.p if "p" in names else None, self.q if "q" in names else None)
+        return Norm, args, (None, {"_revisions": self._revisions})
 
     def _param(self, name: str, value: float) -> float:
         try:
             value = float(value)
         except (TypeError, ValueError):
-            raise CostConfigError(f"norm {self._kind.name}: parameter {name} must be a number, got {value!r}") from None
+            raise CostConfigError(f"norm {self.kind.name}: parameter {name} must be a number, got {value!r}") from None
         if not math.isfinite(value):
-            raise CostConfigError(f"norm {self._kind.name}: parameter {name} must be finite, got {value}")
-        if value <= 0.0 and self._kind != NormKind.RECTIFY:
-            raise CostConfigError(f"norm {self._kind.name}: parameter {name} must be > 0, got {value}")
+            raise CostConfigError(f"norm {self.kind.name}: parameter {name} must be finite, got {value}")
+        if value <= 0.0 and self.kind != NormKind.RECTIFY:
+            raise CostConfigError(f"norm {self.kind.name}: parameter {name} must be > 0, got {value}")
         return value
 
     @classmethod

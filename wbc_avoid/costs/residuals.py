@@ -152,16 +152,20 @@ def kinematic_needs(residuals) -> tuple[str, tuple[int, ...] | None]:
     return highest_level(levels), None if frames is None else tuple(sorted(frames))
 
 
-def link_revisions(residual: Residual, revisions) -> None:
-    """Record that the sums with these :class:`~wbc_avoid.costs.cost_sum.Revision` hold ``residual``
-    (an edit of its frame moves their ``structure`` count)."""
+def link_revisions(part, revisions) -> None:
+    """Record that the sums with these :class:`~wbc_avoid.costs.cost_sum.Revision` hold ``part``, a
+    residual or a :class:`~wbc_avoid.costs.norms.Norm` of one of their terms (an edit of the
+    residual's frame, or of the norm's kind or parameters, moves their ``structure`` count)."""
     if revisions:
-        residual.__dict__.setdefault("_revisions", []).extend(revisions)
+        held = getattr(part, "_revisions", None)
+        if held is None:
+            held = part._revisions = []
+        held.extend(revisions)
 
 
-def unlink_revisions(residual: Residual, revisions) -> None:
+def unlink_revisions(part, revisions) -> None:
     """Undo one :func:`link_revisions` of each of these revisions."""
-    held = residual.__dict__.get("_revisions", [])
+    held = getattr(part, "_revisions", [])
     for r in revisions:
         held.remove(r)
 

@@ -672,3 +672,23 @@ def test_tail_value_keeps_a_short_horizon_standing(h12):
     assert short.fell
     tailed = run_episode(h12, AvoidMPC(h12, tail_value=1.0, **options), None, EpisodeConfig(duration=2.5))
     assert tailed.success and not tailed.fell, tailed
+
+
+@pytest.mark.parametrize(
+    ("options", "solver", "reg_vxx"),
+    [
+        ({}, "SolverBoxFDDP", False),
+        ({"bounded": False}, "SolverFDDP", False),
+        ({"step": "linear"}, "SolverBoxSQP", False),
+        ({"step": "linear", "bounded": False, "reg_vxx": True, "reg_init": 100.0}, "SolverSQP", True),
+    ],
+)
+def test_solver_settings_choose_the_solver(h12, options, solver, reg_vxx):
+    """``step``, ``bounded`` and ``reg_vxx`` reach the solver the replans use."""
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.15, **options)
+    assert type(mpc.solver).__name__ == solver
+    assert mpc.solver.reg_vxx is reg_vxx and mpc.solver.reg_init == options.get("reg_init", 0.0)
+    home = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([0.6, 0.0, 1.0]), np.array([-5.0, 0.0, 0.0]))
+    mpc.reset(home)
+    assert np.all(np.isfinite(mpc.act(home)))  # an obstacle in reach: the replan runs on that solver
+    assert mpc.stats()["replans"] >= 1 and mpc.stats()["failures"] == 0

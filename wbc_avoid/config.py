@@ -395,11 +395,22 @@ class SolverSettings(_Group):
             in the paper; () leaves the first plan as it was.
         time_budget: wall-clock time per replan [s] (None: no budget).
         reg_init: initial Levenberg–Marquardt regularisation of the solver at each replan.
+        reg_vxx: regularise the states too: ``reg`` times the identity added to the next knot's
+            value Hessian Vxx in the backward pass (Tassa's state regularisation; ``reg_init`` sets
+            it), not only to Quu. It shortens the steps in state, where the controls' Quu
+            regularisation leaves the posture changes of a dodge at full length.
         adaptive_line_search: start each replan's line search at twice the step accepted by the
             previous replan (capped at 1) instead of at 1: consecutive replans solve nearly the
             same problem, so the trials above that step are mostly rejected work.
         bounded: keep the position targets inside the joint ranges and the effort bounds
             (box-FDDP; ``AvoidMPC._effort_bounds``); False: FDDP without bounds.
+        step: how a line-search trial moves the plan. "rollout": FDDP's, the dynamics rolled out
+            under the new gains (:class:`~wbc_avoid.solvers.SolverFDDP`). "linear": every knot moved
+            along the linear step, the gaps left for a merit of cost plus ``mu`` times their
+            l1 norm to weigh (multiple-shooting SQP, :class:`~wbc_avoid.solvers.SolverSQP`).
+            Near a dodge the rollout under the dodge knots' high feedback gains curves the contact
+            forces far more than the Gauss-Newton model sees (``benchmarks/step_anatomy.py``), so
+            FDDP accepts steps of 1/64-1/128 there.
         effort_bounds: the effort part of the box. "none": the joint ranges only, with the torque
             limits left to the ``effort_limit`` term (:attr:`CostSettings.effort_limit_weight`).
             A box bounded at each replan's warm-start states keeps a replan's targets within
@@ -436,8 +447,10 @@ class SolverSettings(_Group):
     dodge_seeds: tuple[str | Mapping[str, float], ...] = ()
     time_budget: float | None = None
     reg_init: float = 0.0
+    reg_vxx: bool = False
     adaptive_line_search: bool = False
     bounded: bool = True
+    step: Literal["rollout", "linear"] = "rollout"
     effort_bounds: Literal["none", "contain", "clip"] = "none"
 
     def _check_together(self) -> None:

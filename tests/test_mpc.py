@@ -679,12 +679,12 @@ def test_tail_value_keeps_a_short_horizon_standing(h12):
     [
         ({}, "SolverBoxFDDP", False),
         ({"bounded": False}, "SolverFDDP", False),
-        ({"step": "linear"}, "SolverBoxSQP", False),
-        ({"step": "linear", "bounded": False, "reg_vxx": True, "reg_init": 100.0}, "SolverSQP", True),
+        ({"reg_vxx": True, "reg_init": 30.0}, "SolverBoxFDDP", True),
+        ({"bounded": False, "reg_vxx": True, "reg_init": 100.0}, "SolverFDDP", True),
     ],
 )
 def test_solver_settings_choose_the_solver(h12, options, solver, reg_vxx):
-    """``step``, ``bounded`` and ``reg_vxx`` reach the solver the replans use."""
+    """``bounded``, ``reg_init`` and ``reg_vxx`` reach the solver the replans use."""
     mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.15, **options)
     assert type(mpc.solver).__name__ == solver
     assert mpc.solver.reg_vxx is reg_vxx and mpc.solver.reg_init == options.get("reg_init", 0.0)

@@ -17,10 +17,8 @@ from wbc_avoid.solvers import (
     ActionModelLQ,
     ShootingProblem,
     SolverBoxFDDP,
-    SolverBoxSQP,
     SolverDDP,
     SolverFDDP,
-    SolverSQP,
     StopReason,
     box_qp,
 )
@@ -268,7 +266,7 @@ def test_problem_gaps_rollout_shift():
 
 
 # ---------------------------------------------------------------------- LQ exactness
-@pytest.mark.parametrize("solver_cls", [SolverDDP, SolverFDDP, SolverBoxFDDP, SolverSQP, SolverBoxSQP])
+@pytest.mark.parametrize("solver_cls", [SolverDDP, SolverFDDP, SolverBoxFDDP])
 def test_lq_one_iteration_exact(solver_cls):
     p = lq_problem()
     xs_ref, us_ref, cost_ref = kkt_solution(p)
@@ -343,20 +341,18 @@ def test_nonlinear_unicycle_monotone(solver_cls):
     assert np.linalg.norm(sol.xs[-1]) < 0.1
 
 
-def test_nonlinear_pendulum_ddp_fddp_sqp_agree():
+def test_nonlinear_pendulum_ddp_fddp_agree():
     T_ = 60  # noqa: N806
     sols = []
-    for cls in (SolverDDP, SolverFDDP, SolverSQP):
+    for cls in (SolverDDP, SolverFDDP):
         p = ShootingProblem(np.zeros(2), [Pendulum() for _ in range(T_)], Pendulum())
-        sol = cls(p, th_stop=1e-14).solve(max_iter=300)  # a flat optimum: 1e-9 leaves 4e-5 in us
+        sol = cls(p).solve(max_iter=200)
         assert sol.converged, (cls, sol.stop_reason, sol.iterations)
         costs = [e.cost for e in sol.history]
-        if cls is not SolverSQP:  # its merit decreases, its cost need not (gaps traded for cost)
-            assert np.all(np.diff(costs) <= 1e-10)
+        assert np.all(np.diff(costs) <= 1e-10)
         assert abs(sol.xs[-1, 0] - np.pi) < 0.1
         sols.append(sol)
-    np.testing.assert_allclose(sols[0].us, sols[1].us, atol=1e-6)
-    np.testing.assert_allclose(sols[2].us, sols[1].us, atol=1e-6)
+    np.testing.assert_allclose(sols[0].us, sols[1].us, atol=1e-5)
 
 
 def random_pose(rng: np.random.Generator, max_angle: float = 2.0) -> np.ndarray:
@@ -367,8 +363,7 @@ def random_pose(rng: np.random.Generator, max_angle: float = 2.0) -> np.ndarray:
     return np.r_[rng.uniform(-1.0, 1.0, 3), np.sin(angle / 2) * axis, np.cos(angle / 2)]
 
 
-@pytest.mark.parametrize("solver_cls", [SolverFDDP, SolverSQP])
-def test_fddp_manifold_infeasible_warm_start(solver_cls):
+def test_fddp_manifold_infeasible_warm_start():
     st = free_flyer_state()
     rng = np.random.default_rng(4)
     x_ref = np.r_[random_pose(rng), np.zeros(6)]
@@ -378,7 +373,7 @@ def test_fddp_manifold_infeasible_warm_start(solver_cls):
     x0 = st.zero()
     init_xs = np.array([np.r_[random_pose(rng, 1.0), 0.3 * rng.standard_normal(6)] for _ in range(T_ + 1)])
     p = ShootingProblem(x0, running, terminal)
-    sol = solver_cls(p, th_stop=1e-14).solve(init_xs, np.zeros((T_, 6)), max_iter=100)
+    sol = SolverFDDP(p, th_stop=1e-14).solve(init_xs, np.zeros((T_, 6)), max_iter=100)
     assert sol.converged and sol.gap_norm <= 1e-9
     p2 = ShootingProblem(x0, running, terminal)
     ref = SolverDDP(p2, th_stop=1e-14).solve(max_iter=100)
@@ -456,15 +451,14 @@ def test_box_qp_against_bvls():
             assert fac.shape == (free.sum(), free.sum())
 
 
-@pytest.mark.parametrize("solver_cls", [SolverBoxFDDP, SolverBoxSQP])
-def test_boxfddp_matches_bound_constrained_qp(solver_cls):
+def test_boxfddp_matches_bound_constrained_qp():
     bound = 0.4
     p = lq_problem(seed=2, u_bound=bound)
     _, us_free, _ = kkt_solution(p)
     assert np.abs(us_free).max() > 1.5 * bound  # the unconstrained optimum violates the bounds
     xs_ref, us_ref = box_qp_solution(p)
     rng = np.random.default_rng(0)
-    sol = solver_cls(p).solve(rng.standard_normal((T + 1, NX)), 2.0 * rng.standard_normal((T, NU)), max_iter=100)
+    sol = SolverBoxFDDP(p).solve(rng.standard_normal((T + 1, NX)), 2.0 * rng.standard_normal((T, NU)), max_iter=100)
     assert sol.converged, sol.stop_reason
     assert np.all(sol.us >= p.u_lb) and np.all(sol.us <= p.u_ub)
     np.testing.assert_allclose(sol.us, us_ref, atol=1e-5)

@@ -404,13 +404,6 @@ class SolverSettings(_Group):
             same problem, so the trials above that step are mostly rejected work.
         bounded: keep the position targets inside the joint ranges and the effort bounds
             (box-FDDP; ``AvoidMPC._effort_bounds``); False: FDDP without bounds.
-        step: how a line-search trial moves the plan. "rollout": FDDP's, the dynamics rolled out
-            under the new gains (:class:`~wbc_avoid.solvers.SolverFDDP`). "linear": every knot moved
-            along the linear step, the gaps left for a merit of cost plus ``mu`` times their
-            l1 norm to weigh (multiple-shooting SQP, :class:`~wbc_avoid.solvers.SolverSQP`).
-            Near a dodge the rollout under the dodge knots' high feedback gains curves the contact
-            forces far more than the Gauss-Newton model sees (``benchmarks/step_anatomy.py``), so
-            FDDP accepts steps of 1/64-1/128 there.
         effort_bounds: the effort part of the box. "none": the joint ranges only, with the torque
             limits left to the ``effort_limit`` term (:attr:`CostSettings.effort_limit_weight`).
             A box bounded at each replan's warm-start states keeps a replan's targets within
@@ -450,7 +443,6 @@ class SolverSettings(_Group):
     reg_vxx: bool = False
     adaptive_line_search: bool = False
     bounded: bool = True
-    step: Literal["rollout", "linear"] = "rollout"
     effort_bounds: Literal["none", "contain", "clip"] = "none"
 
     def _check_together(self) -> None:

@@ -35,7 +35,7 @@ from .errors import InvalidInputError, SolverError, finite_number
 from .observation import BallisticObstacle, Observation, ObstacleModel
 from .perturbation import SkinFaults
 from .robot import Robot
-from .solvers import ShootingProblem, Solution, SolverBoxFDDP, SolverBoxSQP, SolverFDDP, SolverSQP
+from .solvers import ShootingProblem, Solution, SolverBoxFDDP, SolverFDDP
 from .task import knot_model, running_weight_scale
 
 __all__ = ["AvoidMPC", "BallisticObstacle", "MPCStats", "ObstacleModel", "Plan"]
@@ -211,8 +211,7 @@ class AvoidMPC:
         self.avoidance = [terms for _, terms in knots]  # per knot, for the obstacle prediction
         x0 = np.r_[robot.q_home, np.zeros(robot.nv)]
         self.problem = ShootingProblem(x0, self.running, self.terminal)
-        solvers = {"rollout": (SolverFDDP, SolverBoxFDDP), "linear": (SolverSQP, SolverBoxSQP)}[solver.step]
-        self.solver = solvers[self.bounded](self.problem, reg_init=solver.reg_init, reg_vxx=solver.reg_vxx)
+        self.solver = (SolverBoxFDDP if self.bounded else SolverFDDP)(self.problem, reg_init=solver.reg_init, reg_vxx=solver.reg_vxx)
         self.state = self.terminal.state
         self.knot_times = np.r_[0.0, np.cumsum(self.knot_dts)]
         self._avoid_names = [[t.name for t in terms] for terms in self.avoidance]

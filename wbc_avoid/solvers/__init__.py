@@ -1,7 +1,7 @@
 """Optimal-control solvers: the knot interface, the shooting problem and the DDP family."""
 
 from .action import ActionData, ActionModel
-from .ddp import IterationLog, Solution, SolverBoxFDDP, SolverBoxSQP, SolverDDP, SolverFDDP, SolverSQP, StopReason, box_qp
+from .ddp import IterationLog, Solution, SolverBoxFDDP, SolverDDP, SolverFDDP, StopReason, box_qp
 from .lq import ActionModelLQ
 from .problem import ShootingProblem
 
@@ -13,10 +13,8 @@ __all__ = [
     "ShootingProblem",
     "Solution",
     "SolverBoxFDDP",
-    "SolverBoxSQP",
     "SolverDDP",
     "SolverFDDP",
-    "SolverSQP",
     "StopReason",
     "box_qp",
 ]

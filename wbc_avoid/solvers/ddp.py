@@ -1,5 +1,4 @@
-"""DDP-family solvers on a :class:`ShootingProblem`: DDP (iLQR), FDDP, box-FDDP and their
-multiple-shooting SQP variant (:class:`SolverSQP`, :class:`SolverBoxSQP`).
+"""DDP-family solvers on a :class:`ShootingProblem`: DDP (iLQR), FDDP and box-FDDP.
 
 All three share one backward pass written on the homogeneous quadratic forms
 of :mod:`wbc_avoid.solvers.problem` (z = [1, dx], n = 1 + ndx + nu)::
@@ -591,20 +590,6 @@ class SolverFDDP:
             return None
         return float(cost)
 
-    # ------------------------------------------------------------------ line-search merit
-    def _merit(self, cost: float) -> float:
-        """The line search's merit at the current iterate of cost ``cost``: the cost (a rollout
-        contracts the gaps with its step)."""
-        return cost
-
-    def _trial_merit(self, cost_try: float) -> float:
-        """The merit of the last :meth:`forward_pass`, of cost ``cost_try``."""
-        return cost_try
-
-    def _expected_merit(self, alpha: float, g: float, h: float) -> float:
-        """The merit's expected decrease at step ``alpha`` of the model (g, h)."""
-        return -(alpha * g + 0.5 * alpha * alpha * h)
-
     # ------------------------------------------------------------------ solve
     def _increase(self, reg: float) -> float:
         return max(reg * self.reg_factor, self.reg_min, _REG_FLOOR)
@@ -674,8 +659,7 @@ class SolverFDDP:
                 self._log(it, cost, gap, 0.0, reg_used, stop, 0.0, 0.0, t_start, t_it)
                 break
             accepted, time_up, n_bad, alpha, dv, dv_exp = False, False, 0, 0.0, 0.0, 0.0
-            merit = self._merit(cost)
-            tol = 1e-12 * max(1.0, abs(merit))
+            tol = 1e-12 * max(1.0, abs(cost))
             for i, alpha in enumerate(self.alphas):
                 if i > 0 and time_budget is not None and time.perf_counter() - t_start >= time_budget:
                     time_up = True
@@ -684,8 +668,8 @@ class SolverFDDP:
                 if cost_try is None:
                     n_bad += 1
                     continue
-                dv = merit - self._trial_merit(cost_try)
-                dv_exp = self._expected_merit(alpha, g, h)
+                dv = cost - cost_try
+                dv_exp = -(alpha * g + 0.5 * alpha * alpha * h)
                 ratio = self.th_accept if dv_exp >= 0.0 else self.th_accept_neg
                 if dv >= ratio * dv_exp - tol:
                     accepted = True
@@ -797,91 +781,3 @@ class SolverBoxFDDP(SolverFDDP):
         self._free[t] = free
         if fac is not None:
             Gt[free, 1:] = -dpotrs(fac, Q[z:, 1:z][free], lower=0)[0]
-
-
-class SolverSQP(SolverFDDP):
-    """Multiple-shooting Gauss-Newton SQP on the FDDP backward pass (the step of Jordana et al.,
-    "Stagewise implementations of sequential quadratic programming for model-predictive control",
-    2023, as in mim-solvers' SolverSQP; written here on this module's homogeneous forms).
-
-    The backward pass and the quadratic model are FDDP's. The step differs: a trial of length α
-    moves every knot along the linear rollout Δz of the gains from the gaps (the α = 1 step
-    that :meth:`expected_model` integrates), ``x_t ⊕ α dx_t``, ``u_t + α du_t``, instead of
-    rolling the nonlinear dynamics out under the feedback. Its knots are evaluated where they
-    land, so the gaps ``f(x_t, u_t) ⊖ x_{t+1}`` stay, shrunk to ``(1 - α) f`` plus the
-    dynamics' second-order terms. The line search accepts on the merit
-    ``J + mu Σ |f|₁`` (gaps summed over every knot and coordinate; ``mu`` [cost per unit of state
-    tangent]) with FDDP's acceptance ratios, its model ``ΔJ(α) - mu α Σ |f|₁``.
-
-    Where the feedback gains are high, a nonlinear rollout amplifies the step's second-order
-    terms along the horizon (``benchmarks/step_anatomy.py``); the linear step keeps each knot's
-    deviation what the model assumed, at the price of the gaps the merit weighs.
-    """
-
-    def __init__(self, problem: ShootingProblem, *, mu: float = 10.0, **options) -> None:
-        super().__init__(problem, **options)
-        if not (np.isfinite(mu) and mu >= 0.0):
-            raise InvalidInputError(f"mu must be a finite number >= 0, got {mu!r}")
-        self.mu = float(mu)
-        self.gap_l1_try = 0.0  # Σ |f|₁ of the last trial
-
-    def _merit(self, cost: float) -> float:
-        return cost + self.mu * float(np.abs(self.problem.fs).sum())
-
-    def _trial_merit(self, cost_try: float) -> float:
-        return cost_try + self.mu * self.gap_l1_try
-
-    def _expected_merit(self, alpha: float, g: float, h: float) -> float:
-        return -(alpha * g + 0.5 * alpha * alpha * h) + self.mu * alpha * float(np.abs(self.problem.fs).sum())
-
-    def backward_pass(self, reg: float) -> int | None:
-        """FDDP's Riccati sweep, then the linear rollout of its gains (the step's direction)."""
-        bad = super().backward_pass(reg)
-        if bad is None:
-            self.expected_model()
-        return bad
-
-    def _forward_pass(self, alpha: float) -> float | None:
-        """The knots at ``x_t ⊕ α dx_t``, ``u_t + α du_t`` (controls clipped into the box for the
-        box solver): their cost, with the trial's gaps in :attr:`gap_l1_try`; None if not finite."""
-        p = self.problem
-        st, T, z = p.state, p.T, self._z
-        D, xs, us, xt, ut = self._D, p.xs, p.us, self.xs_try, self.us_try  # noqa: N806
-        if p.vector_state:
-            np.multiply(D[:, 1:z], alpha, out=xt)
-            xt += xs
-        else:
-            for t in range(T + 1):
-                xt[t] = st.integrate(xs[t], alpha * D[t, 1:z])
-        np.multiply(D[:T, z:], alpha, out=ut)
-        ut += us
-        if self._box and self._bounded.any():
-            b = self._bounded
-            ut[b] = np.clip(ut[b], p.u_lb[b], p.u_ub[b])
-        cost = 0.0
-        if p.batch is not None:
-            for t, (m, d) in enumerate(zip(p.running_models, p.running_datas, strict=True)):
-                m.calc_dynamics(d, xt[t], ut[t])
-            cost = p.running_costs(xt, ut)
-        else:
-            for t, (m, d) in enumerate(zip(p.running_models, p.running_datas, strict=True)):
-                m.calc(d, xt[t], ut[t])
-                cost += d.cost
-        p.terminal_model.calc(p.terminal_data, xt[T], None)
-        cost += p.terminal_data.cost
-        gap = float(np.abs(st.diff(xt[0], p.x0)).sum())
-        for t, d in enumerate(p.running_datas):
-            gap += float(np.abs(st.diff(xt[t + 1], d.xnext)).sum())
-        self.gap_l1_try = gap
-        if not (np.isfinite(cost) and np.isfinite(gap) and np.all(np.isfinite(xt)) and np.all(np.isfinite(ut))):
-            return None
-        return float(cost)
-
-
-class SolverBoxSQP(SolverSQP):
-    """:class:`SolverSQP` with the control bounds of :class:`SolverBoxFDDP` (its box QP in the
-    backward pass, the initial controls clipped into the bounds, the trial controls clipped)."""
-
-    _box = True
-    _init_trajectory = SolverBoxFDDP._init_trajectory
-    _box_step = SolverBoxFDDP._box_step

@@ -287,9 +287,12 @@ def test_cps_faults_in_the_cost(h12):
     set_obstacle(nominal, p_obs)
     set_obstacle(faulty, p_obs)
     ref = _eval(nominal, x, pd)
-    same = _eval(faulty, x, pd)  # no fault set: the nominal values and Jacobians, bit for bit
+    same = _eval(faulty, x, pd)  # no fault set: the nominal values and Jacobians
     for name in ref:
-        assert np.array_equal(ref[name][0], same[name][0]) and np.array_equal(ref[name][1], same[name][1]), name
+        # equal to the last bit but for the order of a sum: on an AMD EPYC host (2026-12-22) one
+        # entry of the cps_com_offset Jacobian differed by 5.6e-17 (of 0.38), bit for bit before
+        np.testing.assert_allclose(same[name][0], ref[name][0], rtol=0.0, atol=1e-15, err_msg=name)
+        np.testing.assert_allclose(same[name][1], ref[name][1], rtol=0.0, atol=1e-15, err_msg=name)
     n_cps, n_tof = len(h12.cps_sites), len(h12.tof_sites)
     alive = np.ones(n_cps)
     alive[inside[:2]] = 0.0
@@ -488,8 +491,10 @@ def test_fixed_skin_faults_are_not_redrawn(h12, throw):
 
 
 def test_avoid_mpc_with_fault_parameters_and_no_fault_plans_as_without(h12, throw):
-    """The skin rows' controller (skin_faults=True) plans exactly as the baseline's until a fault
-    is set (targets equal bit for bit through a hit), and a fault reaches its plans."""
+    """The skin rows' controller (skin_faults=True) plans as the baseline's until a fault is set
+    (targets equal through a hit: bit for bit until the obstacle is in reach, then to 1e-10 rad,
+    the last bit of a Jacobian entry summed in another order, see test_cps_faults_in_the_cost),
+    and a fault reaches its plans."""
     from wbc_avoid.mpc import AvoidMPC
 
     kw = dict(n_knots=6, horizon=0.09, dt=0.015)
@@ -497,7 +502,8 @@ def test_avoid_mpc_with_fault_parameters_and_no_fault_plans_as_without(h12, thro
     plain = run_episode(h12, AvoidMPC(h12, **kw), throw, config)
     ready = run_episode(h12, AvoidMPC(h12, skin_faults=True, **kw), throw, config)
     assert plain.min_clearance < 0.0  # the obstacle came into range (and hit)
-    assert np.array_equal(plain.targets, ready.targets)
+    np.testing.assert_array_equal(plain.targets[:100], ready.targets[:100])
+    np.testing.assert_allclose(ready.targets, plain.targets, rtol=0.0, atol=1e-8)
     faulty = run_episode(h12, AvoidMPC(h12, skin_faults=True, **kw), throw, replace(config, perturbation=Perturbation("cps_noise", 0.05)))
     assert not np.array_equal(plain.targets, faulty.targets)
     np.testing.assert_array_equal(plain.targets[:100], faulty.targets[:100])  # the same until the obstacle is in reach

@@ -398,7 +398,11 @@ class SolverSettings(_Group):
         reg_vxx: regularise the states too: ``reg`` times the identity added to the next knot's
             value Hessian Vxx in the backward pass (Tassa's state regularisation; ``reg_init`` sets
             it), not only to Quu. It shortens the steps in state, where the controls' Quu
-            regularisation leaves the posture changes of a dodge at full length.
+            regularisation leaves the posture changes of a dodge at full length: near a dodge the
+            contact wrench curves in the posture far beyond the Gauss-Newton model, and FDDP then
+            backtracks to steps of 1/64-1/128 (``benchmarks/step_anatomy.py``). With ``reg_init``
+            30 on the 0.7 s horizon of 20 ms knots with the tail it takes full steps there;
+            ``benchmarks/RESULTS.md``, "Real time: the curvature FDDP's model misses near a dodge".
         adaptive_line_search: start each replan's line search at twice the step accepted by the
             previous replan (capped at 1) instead of at 1: consecutive replans solve nearly the
             same problem, so the trials above that step are mostly rejected work.

@@ -66,28 +66,6 @@ class StepProfile:
     terms: list[TermProfile] = field(default_factory=list)
 
 
-def _direction(problem, gains: np.ndarray) -> np.ndarray:
-    """The α = 1 linear rollout [1, dx, du] per knot from the gaps (the FDDP step direction),
-    from the problem's homogeneous dynamics Jacobians ``F`` and gaps ``fs`` and ``gains`` [k | K]."""
-    T, z = problem.T, 1 + problem.ndx
-    D = np.zeros((T + 1, z + problem.nu))  # noqa: N806
-    D[:, 0] = 1.0
-    D[0, 1:z] = problem.fs[0]
-    for t in range(T):
-        D[t, z:] = gains[t] @ D[t, :z]
-        D[t + 1, :z] = problem.F[t] @ D[t]
-    return D
-
-
-def _model(problem, D: np.ndarray) -> tuple[float, float]:  # noqa: N803
-    """(g, h) of the problem's current derivatives along ``D``: the gradient and Gauss-Newton terms."""
-    T, z = problem.T, 1 + problem.ndx
-    d = D[:T, 1:]
-    g = float(np.einsum("ti,ti->", problem.L[:, 0, 1:], d) + problem.LxT @ D[T, 1:z])
-    h = float(np.einsum("ti,tij,tj->", d, problem.L[:, 1:, 1:], d) + D[T, 1:z] @ problem.LxxT @ D[T, 1:z])
-    return g, h
-
-
 def _term_costs(problem, solver, alpha: float, names: list[str]) -> tuple[float, dict[str, float]]:
     """The total and per-term cost of the rollout of step ``alpha`` (knot by knot, unbatched)."""
     batched = problem.use_batch
@@ -111,14 +89,13 @@ def _models(problem):
 def profile_step(solver, eps: float = 1e-5, alphas=(1.0, 0.5, 0.25, 0.125, 0.0625)) -> StepProfile:
     """Profile the step of ``solver``'s last backward pass at the problem's current iterate (see
     the module docstring). Leaves the derivatives at the iterate; the datas hold a rollout."""
-    problem = solver.problem
-    D = _direction(problem, solver.KK)  # noqa: N806
-    g, h = _model(problem, D)
     from wbc_avoid.solvers import SolverBoxFDDP
 
+    problem = solver.problem
+    g, h = solver.expected_model()  # the step's direction comes with it; the gains and F do not move below
     clipped = 0
     if isinstance(solver, SolverBoxFDDP):  # its rollouts clip the controls to the problem's box
-        u_step = problem.us + eps * D[: problem.T, 1 + problem.ndx :]
+        u_step = problem.us + eps * solver.step_direction[: problem.T, 1 + problem.ndx :]
         clipped = int(np.count_nonzero((u_step < problem.u_lb) | (u_step > problem.u_ub)))
     names = sorted({name for m in _models(problem) for name in m.costs.active_names})
     # α = 0 is the iterate itself (the contracted rollout of α = 0 reproduces xs, us); tiny α > 0
@@ -133,14 +110,12 @@ def profile_step(solver, eps: float = 1e-5, alphas=(1.0, 0.5, 0.25, 0.125, 0.062
         for costs, _ in saved:
             costs.set_active(name, False)
         problem.invalidate()
-        problem.calc()
-        problem.calc_diff()
-        g_off, h_off = _model(problem, D)
+        problem.calc_diff()  # with a calc first
+        g_off, h_off = solver.expected_model()
         for costs, active in saved:
             costs.set_active(name, active)
         shares[name] = (g - g_off, h - h_off)
     problem.invalidate()
-    problem.calc()
     problem.calc_diff()
     problem.datas_overwritten()
 
@@ -200,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
             state["reports"].append(report(pending[2], head))
         state["pending"] = None
 
-    def timed_backward(reg):
+    def profiled_backward(reg):
         flush()
         out = backward(reg)
         if out is None and state["replans"] and len(state["reports"]) < args.reports:
@@ -222,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             flush()
 
-    solver.backward_pass, solver.forward_pass, mpc.plan = timed_backward, counted_forward, tracked_plan
+    solver.backward_pass, solver.forward_pass, mpc.plan = profiled_backward, counted_forward, tracked_plan
     record = run_episode(robot, mpc, trajectory, EpisodeConfig(duration=args.duration, record_targets=False))
     outcome = "success" if record.success else "hit" if record.hit else "fell" if record.fell else "failed"
     print(f"AvoidMPC {args.config} at {args.sensing_range} m, {mpc.T} knots, trajectory {args.trajectory}, {args.duration:g} s: {outcome}")

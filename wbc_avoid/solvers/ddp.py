@@ -298,6 +298,12 @@ class SolverFDDP:
         return self.KK[:, :, 0]
 
     @property
+    def step_direction(self) -> np.ndarray:
+        """The α = 1 linear rollout ``[1, dx, du]`` per knot (T+1, 1 + ndx + nu) that the last
+        :meth:`expected_model` integrated (dx[0] = f0; a view, rewritten by the next call)."""
+        return self._D
+
+    @property
     def xs(self) -> np.ndarray:
         return self.problem.xs
 

@@ -29,7 +29,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 HERE = Path(__file__).resolve().parent
 WALL = {"wall_time", "real_time_factor", "recorded_at"}
-STATS_WALL = {"solve_time", "max_solve_time", "prepare_time", "replan_ms"}
+STATS_WALL = {"solve_time", "max_solve_time", "prepare_time", "replan_ms", "preparation_ms", "lag_ms"}
 
 
 def comparable(rows: list[dict[str, str]]) -> list[dict]:

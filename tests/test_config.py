@@ -24,6 +24,7 @@ DEFAULTS = {
     "time_budget": None, "reg_init": 0.0, "reg_vxx": False, "adaptive_line_search": False, "bounded": True,
     "effort_bounds": "none",
     "replan_rate": 50.0, "feedback_gain": 0.0, "warm_start": None, "targets": "hold", "lookahead": None, "standing_after": "pass",
+    "prepare": "none",
     "weights": "paper", "smooth": False, "tof_inside": "signed", "cps_inside": "linear", "skin_faults": False,
     "avoidance_margin": 0.3, "effort_weight": 10.0, "effort_limit_weight": 100.0, "effort_limit_margin": 0.1,
     "contact_weight": 1000.0, "contact_smoothing": 0.05, "capture_weight": 0.0, "capture_margin": 0.03, "capture_after": 0.0,

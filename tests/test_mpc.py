@@ -692,3 +692,105 @@ def test_solver_settings_choose_the_solver(h12, options, solver, reg_vxx):
     mpc.reset(home)
     assert np.all(np.isfinite(mpc.act(home)))  # an obstacle in reach: the replan runs on that solver
     assert mpc.stats()["replans"] >= 1 and mpc.stats()["failures"] == 0
+
+
+@pytest.mark.parametrize("timing", [{"latency": 0.0}, {"latency": 0.04, "lookahead": 0.04}])
+def test_prepared_replans_at_a_fixed_latency_are_the_unprepared_episode(h12, timing):
+    """Both ``prepare`` modes at a fixed latency (the preparation charged nothing and made at the
+    step of its observation, so "iterations" predicts nothing): bit for bit the episode without
+    it, through the obstacle's first replan; at zero latency that is the synchronous episode."""
+    trajectory = torso_shot(h12, (1.5, 0.0, 1.2))
+    latency, options = timing["latency"], {k: v for k, v in timing.items() if k != "latency"}
+    records, stats = [], []
+    for mode in ("none", "derivatives", "iterations"):
+        mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3, prepare=mode, **options)
+        records.append(run_episode(h12, mpc, trajectory, EpisodeConfig(duration=0.3, realtime=True, latency=latency)))
+        stats.append(mpc.stats())
+    if latency == 0.0:
+        mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3)
+        records.append(run_episode(h12, mpc, trajectory, EpisodeConfig(duration=0.3)))
+    for other in records[1:]:
+        np.testing.assert_array_equal(other.targets, records[0].targets)
+        assert other.min_clearance == records[0].min_clearance
+    assert stats[0]["preparation_ms"] == []
+    for s in stats[1:]:
+        assert len(s["preparation_ms"]) == s["replans"] > 5 and s["lag_ms"] == [0.0] * s["replans"]
+        assert s["iterations"] == stats[0]["iterations"]
+
+
+@pytest.mark.parametrize("mode", ["derivatives", "iterations"])
+def test_prepared_replans_observe_at_the_time_prepared_for(h12, mode):
+    """Measured real time with ``prepare``: every plan is made from an observation at or after
+    the time its preparation returned, starts at that observation (its knot 0), and the lag is
+    recorded; each preparation is for an observation ahead of its own, by whole prediction steps."""
+    mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3, prepare=mode)
+    asked, made = [], []
+    prepare, plan = mpc.prepare, mpc.plan
+
+    def prepared(observation, lead=None):
+        out = prepare(observation, lead)
+        asked.append((observation.time, lead, out))
+        return out
+
+    def planned(observation):
+        out = plan(observation)
+        made.append((observation.time, out))
+        return out
+
+    mpc.prepare, mpc.plan = prepared, planned
+    run_episode(h12, mpc, torso_shot(h12, (1.5, 0.0, 1.2)), EpisodeConfig(duration=0.5, realtime=True, stop_on_failure=False))
+    stats = mpc.stats()
+    assert len(made) >= 3 and len(asked) in (len(made), len(made) + 1)
+    assert all(lead is None for _, lead, _ in asked)
+    for t, _, out in asked:  # the longest recent preparation ahead (at first, reset's)
+        assert out > t and (out - t) / mpc.PREDICT_DT == pytest.approx(round((out - t) / mpc.PREDICT_DT), abs=1e-9)
+    for (t_obs, p), (_, _, observe_at), lag in zip(made, asked, stats["lag_ms"], strict=False):
+        assert t_obs >= observe_at - 1e-9 and p is not None and p.time == t_obs
+        assert lag == pytest.approx(1e3 * (t_obs - observe_at), abs=0.01)
+
+
+def test_prepare_refuses_bad_leads_and_early_observations(h12):
+    mpc = AvoidMPC(h12, horizon=0.15, prepare="derivatives", warmup_iter=2)
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3))
+    mpc.reset(obs)
+    for lead in (-0.01, float("nan"), "0.02", True):
+        with pytest.raises(InvalidInputError, match="lead"):
+            mpc.prepare(obs, lead)
+    assert mpc.prepare(obs, 0.02) == pytest.approx(obs.time + 0.02)
+    with pytest.raises(InvalidInputError, match="before the time prepared for"):
+        mpc.plan(obs)
+    v = np.random.default_rng(2).normal(scale=0.1, size=h12.nv)
+    later = Observation(obs.time + 0.02, obs.q, v, obs.obstacle_position, obs.obstacle_velocity)
+    prepared = mpc.plan(later)
+    # the same plan as the whole replan from the later observation (the obstacle out of reach at both)
+    plain = AvoidMPC(h12, horizon=0.15, warmup_iter=2)
+    plain.reset(obs)
+    whole = plain.plan(later)
+    assert prepared.time == whole.time == later.time
+    for name in ("xs", "us", "K"):
+        np.testing.assert_array_equal(getattr(prepared, name), getattr(whole, name), err_msg=name)
+    off = AvoidMPC(h12, horizon=0.15, warmup_iter=2)
+    off.reset(obs)
+    assert off.prepare(obs) is None and off.stats()["preparation_ms"] == []
+
+
+def test_prepared_iterations_start_from_the_state_predicted_at_the_observation(h12):
+    """``prepare="iterations"`` runs every iteration but the last line search from the state
+    predicted ``lead`` ahead (under the applied standing plan): where the observation then equals
+    that prediction, the plan is bit for bit the whole replan from it; the standing plan moves
+    the robot, so the prediction is not the state prepared at."""
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3))
+    x = np.r_[obs.q, obs.v]
+    mpc = AvoidMPC(h12, horizon=0.15, prepare="iterations", warmup_iter=2)
+    mpc.reset(obs)
+    predicted = mpc._predict(0.0, x, 0.02)
+    assert np.linalg.norm(mpc.state.diff(x, predicted)) > 1e-4
+    assert mpc.prepare(obs, 0.02) == pytest.approx(0.02)
+    later = Observation(0.02, predicted[: h12.nq], predicted[h12.nq :], obs.obstacle_position, obs.obstacle_velocity)
+    prepared = mpc.plan(later)
+    plain = AvoidMPC(h12, horizon=0.15, warmup_iter=2)
+    plain.reset(obs)
+    whole = plain.plan(later)
+    for name in ("xs", "us", "K"):
+        np.testing.assert_array_equal(getattr(prepared, name), getattr(whole, name), err_msg=name)
+    assert mpc.stats()["iterations"] == plain.stats()["iterations"] == 2

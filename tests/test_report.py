@@ -99,3 +99,21 @@ def test_figures_draw_the_papers_figures(tmp_path, monkeypatch):
     assert sorted(seg[0][0][1] for seg in segments) == pytest.approx([0.029, 0.056])
     lines, _, _ = drawn["fig7_action_magnitude_220.png"]
     assert lines["paper mean cps (0.029)"][1] == [0.029, 0.029] and lines["paper mean tof (0.056)"][1] == [0.056, 0.056]
+
+
+def test_replan_time_line_gives_the_feedback_phase_and_the_preparations():
+    from wbc_avoid.report import replan_time_line
+
+    def row(stats):
+        return {"controller_stats": json.dumps(stats)}
+
+    plain = [row({"replan_ms": [10.0, 30.0]}), row({"replan_ms": [20.0]}), row({})]
+    assert replan_time_line(plain, 0.025) == (
+        "Replan time: median 20.0 ms, p95 29.0 ms, max 30.0 ms over 3 replans; 33% over the 25 ms replan period."
+    )
+    prepared = [row({"replan_ms": [5.0, 7.0], "preparation_ms": [16.0, 18.0]})]
+    assert replan_time_line(prepared, None) == (
+        "Replan time (feedback phase, from the observation): median 6.0 ms, p95 6.9 ms, max 7.0 ms over 2 replans."
+        " Preparation before the observation: median 17.0 ms, p95 17.9 ms, max 18.0 ms."
+    )
+    assert replan_time_line([row({})], 0.02) is None

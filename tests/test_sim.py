@@ -8,7 +8,7 @@ import pytest
 
 from wbc_avoid import InvalidInputError
 from wbc_avoid.launcher import Trajectory, aimed_trajectory
-from wbc_avoid.sim import EpisodeConfig, HoldHome, run_episode
+from wbc_avoid.sim import EpisodeConfig, HoldHome, PreparingPlanner, run_episode
 
 
 def aimed_at(robot, site: str, start: np.ndarray, speed: float = 5.0, miss: np.ndarray | None = None) -> Trajectory:
@@ -127,6 +127,43 @@ def test_realtime_applies_each_plan_its_latency_after_its_observation(h12):
     planner = _StepPlanner(period_steps=10)
     record = run_episode(h12, planner, None, EpisodeConfig(duration=0.04, realtime=True, latency=0.001))
     assert record.plan_delays == [1, 1] and record.targets[0, 0] == -1.0 and record.targets[1, 0] == 0.0
+
+
+class _PreparingStepPlanner(_StepPlanner):
+    """A :class:`_StepPlanner` that prepares each replan for the observation ``wait_steps`` steps
+    after the step it prepares at (``prepared``: those steps)."""
+
+    def __init__(self, period_steps: int, wait_steps: int) -> None:
+        super().__init__(period_steps)
+        self.wait, self.prepared, self.leads = wait_steps * 0.002, [], []
+
+    def plan(self, observation):
+        self.next += self.period  # AvoidMPC's schedule: one period after the last due time
+        self.made.append(round(observation.time / 0.002))
+        return float(self.made[-1])
+
+    def prepare(self, observation, lead=None):
+        self.prepared.append(round(observation.time / 0.002))
+        self.leads.append(lead)
+        return observation.time + self.wait
+
+
+def test_realtime_preparing_planner_observes_when_its_preparation_asks(h12):
+    """A preparation at step n asking for the observation 6 steps later, a fixed latency of 4
+    steps and a 10-step period: the plan is made from step n + 6 and acts from n + 10; the next
+    preparation starts at the step that plan takes effect (the planner was busy until then)."""
+    planner = _PreparingStepPlanner(period_steps=10, wait_steps=6)
+    assert isinstance(planner, PreparingPlanner) and not isinstance(_StepPlanner(10), PreparingPlanner)
+    record = run_episode(h12, planner, None, EpisodeConfig(duration=0.1, realtime=True, latency=0.008))
+    assert planner.prepared == [0, 10, 20, 30, 40] and planner.made == [6, 16, 26, 36, 46]
+    assert planner.leads == [0.0] * 5  # a fixed latency charges the preparation nothing
+    assert record.plan_delays == [4] * 5
+    expected = np.array([-1.0 if s < 10 else 6.0 + 10.0 * ((s - 10) // 10) for s in range(50)])
+    np.testing.assert_array_equal(record.targets[:, 0], expected)
+    # the synchronous loop never prepares
+    planner = _PreparingStepPlanner(period_steps=10, wait_steps=6)
+    run_episode(h12, planner, None, EpisodeConfig(duration=0.04))
+    assert planner.prepared == [] and planner.made == [0, 10]
 
 
 def test_realtime_latency_zero_is_the_synchronous_episode(h12):

@@ -11,7 +11,7 @@ import pytest
 import scipy.linalg as sla
 from scipy.optimize import lsq_linear
 
-from wbc_avoid import SolverError
+from wbc_avoid import InvalidInputError, SolverError
 from wbc_avoid.solvers import (
     ActionModel,
     ActionModelLQ,
@@ -674,3 +674,85 @@ def test_regularisation_options_still_converge():
         sol = SolverFDDP(p, **kw).solve(max_iter=100)
         assert sol.converged, kw
         assert sol.history[0].reg == kw["reg_init"] and sol.history[-1].reg < kw["reg_init"]
+
+
+# ---------------------------------------------------------------------- real-time iteration
+def _manifold_mpc_problem(seed: int, box: bool) -> tuple[ShootingProblem, np.ndarray, np.ndarray, np.ndarray]:
+    """A free-flyer problem (gaps, a manifold state, optionally bounds), an infeasible warm start
+    and a second initial state."""
+    st = free_flyer_state()
+    rng = np.random.default_rng(seed)
+    x_ref = np.r_[random_pose(rng), np.zeros(6)]
+    running = [FloatingBody(st, x_ref) for _ in range(12)]
+    p = ShootingProblem(np.r_[random_pose(rng), 0.2 * rng.standard_normal(6)], running, FloatingBody(st, x_ref, w=10.0))
+    if box:
+        p.u_lb[:], p.u_ub[:] = -0.3, 0.3
+    xs = np.array([np.r_[random_pose(rng, 1.0), 0.3 * rng.standard_normal(6)] for _ in range(p.T + 1)])
+    us = 0.2 * rng.standard_normal((p.T, 6))
+    return p, xs, us, np.r_[random_pose(rng), 0.2 * rng.standard_normal(6)]
+
+
+@pytest.mark.parametrize("solver_cls", [SolverFDDP, SolverBoxFDDP])
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_prepared_solve_equals_the_plain_solve_from_the_new_state(solver_cls, iterations):
+    """prepare() at one x0, update_x0 to another, solve(prepared=True): bit for bit the solve from
+    the other x0 (no knot, no derivative and no backward pass reads x0; only fs[0] does)."""
+    plain, xs, us, x1 = _manifold_mpc_problem(3, box=solver_cls is SolverBoxFDDP)
+    plain.set_x0(x1)
+    ref = solver_cls(plain, reg_init=1e-3, reg_vxx=True).solve(xs.copy(), us.copy(), max_iter=iterations)
+    p, _, _, _ = _manifold_mpc_problem(3, box=solver_cls is SolverBoxFDDP)
+    solver = solver_cls(p, reg_init=1e-3, reg_vxx=True)
+    solver.prepare(xs.copy(), us.copy())
+    assert p.evaluated and p.differentiated
+    p.update_x0(x1)
+    assert p.evaluated and p.differentiated
+    np.testing.assert_array_equal(p.fs[0], plain.state.diff(xs[0], x1))
+    sol = solver.solve(max_iter=iterations, prepared=True)
+    assert sol.iterations == ref.iterations == iterations
+    for name in ("xs", "us", "K", "k"):
+        np.testing.assert_array_equal(getattr(sol, name), getattr(ref, name), err_msg=name)
+    assert sol.cost == ref.cost and [e.cost for e in sol.history] == [e.cost for e in ref.history]
+
+
+def test_prepared_solve_refuses_a_problem_changed_since():
+    p, xs, us, x1 = _manifold_mpc_problem(4, box=False)
+    solver = SolverFDDP(p)
+    with pytest.raises(InvalidInputError, match="needs prepare"):
+        solver.solve(max_iter=1, prepared=True)  # never prepared
+    solver.prepare(xs, us)
+    p.set_x0(x1)  # invalidates the evaluations, unlike update_x0
+    with pytest.raises(InvalidInputError, match="needs prepare"):
+        solver.solve(max_iter=1, prepared=True)
+    solver.prepare(xs, us)
+    with pytest.raises(InvalidInputError, match="init_xs and init_us"):
+        solver.solve(xs, us, max_iter=1, prepared=True)
+    solver.prepare(xs, us)
+    solver.solve(max_iter=1, prepared=True)
+    with pytest.raises(InvalidInputError, match="needs prepare"):  # one preparation serves one solve
+        solver.solve(max_iter=1, prepared=True)
+
+
+@pytest.mark.parametrize("solver_cls", [SolverFDDP, SolverBoxFDDP])
+def test_prepared_iterations_then_the_last_line_search_are_the_whole_solve(solver_cls):
+    """prepare(iterations=3), then solve(prepared=True, max_iter=1) at the same x0: bit for bit
+    three iterations of a plain solve, counted and logged as three; a changed x0 changes only the
+    last iteration (the first two ran at the old one)."""
+    box = solver_cls is SolverBoxFDDP
+    plain, xs, us, x1 = _manifold_mpc_problem(5, box=box)
+    ref = solver_cls(plain, reg_init=1e-3, reg_vxx=True).solve(xs.copy(), us.copy(), max_iter=3)
+    p, _, _, _ = _manifold_mpc_problem(5, box=box)
+    solver = solver_cls(p, reg_init=1e-3, reg_vxx=True)
+    solver.prepare(xs.copy(), us.copy(), iterations=3)
+    sol = solver.solve(max_iter=1, prepared=True)
+    assert sol.iterations == ref.iterations == 3 and [e.iteration for e in sol.history] == [0, 1, 2]
+    for name in ("xs", "us", "K", "k"):
+        np.testing.assert_array_equal(getattr(sol, name), getattr(ref, name), err_msg=name)
+    assert [e.cost for e in sol.history] == [e.cost for e in ref.history] and sol.reg == ref.reg
+    solver.prepare(xs.copy(), us.copy(), iterations=3)
+    p.update_x0(x1)
+    moved = solver.solve(max_iter=1, prepared=True)
+    assert [e.cost for e in moved.history[:2]] == [e.cost for e in ref.history[:2]]
+    assert not np.array_equal(moved.us, ref.us)
+    for bad in (0, 1.0, True, "2"):
+        with pytest.raises(InvalidInputError, match="iterations"):
+            solver.prepare(iterations=bad)

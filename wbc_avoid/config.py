@@ -497,6 +497,18 @@ class ReplanSettings(_Group):
             grows along the whole horizon), while the avoidance terms still count at the knots
             where it is in reach; "reach" only in the first case (the rule behind the session-11
             ``standing_iter`` figures).
+        prepare: how much of each replan a real-time loop runs before its observation (the
+            real-time iteration of Diehl et al. 2005), in :meth:`~wbc_avoid.mpc.AvoidMPC.prepare`:
+            the warm start shifted to the time the next observation will be taken, the obstacle
+            predicted from the latest observation, the avoidance gating and weights, and then
+            "derivatives": the first iteration's evaluation, derivatives and backward pass, none
+            of which reads the initial state; "iterations": every iteration but the last line
+            search, from the state predicted at the observation's time (the observed state rolled
+            out under the targets that act until then, as for ``lookahead``), then the last
+            iteration's derivatives and backward pass. The feedback phase
+            (:meth:`~wbc_avoid.mpc.AvoidMPC.plan`) sets the observed state and goes on from the
+            prepared line search. "none": a replan is one solve after its observation. Without a
+            preparation (the synchronous loop) every mode solves as "none" does.
     """
 
     PATH: ClassVar[str] = "MPCConfig.replan"
@@ -512,6 +524,7 @@ class ReplanSettings(_Group):
     targets: Literal["hold", "smooth"] = "hold"
     lookahead: float | Literal["measured"] | None = None
     standing_after: Literal["pass", "reach"] = "pass"
+    prepare: Literal["none", "derivatives", "iterations"] = "none"
 
 
 @_refuse_unknown_keywords

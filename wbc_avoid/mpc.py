@@ -21,6 +21,7 @@ good plan, or holds ``home`` if there is none, and counts the failure in
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -64,7 +65,11 @@ class Plan:
 @dataclass
 class MPCStats:
     """Counters of one episode: replans, solver iterations, failures, time spent solving [s],
-    and the wall time of every replan [s] (``plan_times``: warm start, solve and bookkeeping)."""
+    and the wall time of every replan [s] (``plan_times``: warm start, solve and bookkeeping; with
+    ``MPCConfig.replan.prepare`` in a real-time loop, the feedback phase only). ``prepare_time``:
+    the standing plan :meth:`AvoidMPC.reset` solves; ``preparation_times``: the wall time [s] of
+    every :meth:`AvoidMPC.prepare`, and ``lags`` how much later [s] than the time it prepared for
+    each prepared replan's observation came."""
 
     replans: int = 0
     iterations: int = 0
@@ -77,6 +82,8 @@ class MPCStats:
     dodge_starts: dict[str, int] = field(default_factory=dict)
     plan_times: list[float] = field(default_factory=list)
     prepare_time: float = 0.0
+    preparation_times: list[float] = field(default_factory=list)
+    lags: list[float] = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return {
@@ -91,7 +98,22 @@ class MPCStats:
             "dodge_starts": dict(self.dodge_starts),
             "prepare_time": round(self.prepare_time, 6),
             "replan_ms": [round(1e3 * t, 2) for t in self.plan_times],
+            "preparation_ms": [round(1e3 * t, 2) for t in self.preparation_times],
+            "lag_ms": [round(1e3 * t, 2) for t in self.lags],
         }
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """A replan's preparation (:meth:`AvoidMPC.prepare`): the observation time [s] it prepared
+    for, the plan's start time [s] (that, plus the lookahead), whether the obstacle came within
+    reach at it, the solver iterations to run, and the solver's error if the preparation failed."""
+
+    observe_at: float
+    plan_at: float
+    fresh: bool
+    iterations: int  # of the feedback phase
+    error: SolverError | None = None
 
 
 DODGE_SEEDS: dict[str, dict[str, float]] = {
@@ -253,8 +275,10 @@ class AvoidMPC:
         self._alphas = self.solver.alphas  # the full line-search schedule
         self._last_step = 0.0
         self._next_replan = 0.0
+        self._prepared: _Prepared | None = None  # the preparation the next plan() goes on from
+        self._first_lead = 0.0  # [s] the first preparation's estimate of its time (reset)
         self._predictor = None
-        if self.lookahead is not None:  # the step model of the state prediction: no costs
+        if self.lookahead is not None or replan.prepare == "iterations":  # the step model of the state prediction: no costs
             self._predictor = IntegratedActionModel.from_robot(self.robot, dt=self.PREDICT_DT, actuation="pd", pd_theta=self.pd_theta)
             self._predictor_data = self._predictor.create_data()
 
@@ -325,6 +349,7 @@ class AvoidMPC:
         """
         self.stats_ = MPCStats()
         self._plan = self._applied = self._previous = self._applied_at = None
+        self._prepared = None
         self._last_step = 0.0
         self._last_stop = np.inf
         self._avoid_was_on = False
@@ -343,8 +368,17 @@ class AvoidMPC:
         self._set_standing_mode(True)
         self.solver.alphas = self._alphas
         start = time.perf_counter()
+        mode = self.config.replan.prepare
+        self._first_lead = 0.0
         try:
-            solution = _finite(self.solver.solve(max_iter=self.warmup_iter, time_budget=None))
+            if mode == "none":
+                solution = self.solver.solve(max_iter=self.warmup_iter, time_budget=None)
+            else:  # the same solve, in two parts: the first's time is the first replan's estimate of its preparation
+                prepared = self.warmup_iter if mode == "iterations" else 1
+                self.solver.prepare(iterations=prepared)
+                self._first_lead = time.perf_counter() - start
+                solution = self.solver.solve(max_iter=self.warmup_iter - prepared + 1, time_budget=None, prepared=True)
+            _finite(solution)
         except SolverError as exc:  # the first replan then starts cold; home is held until it succeeds
             self._failed(exc, x)
         else:
@@ -400,13 +434,67 @@ class AvoidMPC:
         ``observation.time`` where the schedule fell behind (a slow planner replans back to back).
         """
         x = self._state_of(observation)
+        prepared = self._prepared
+        if prepared is not None and observation.time < prepared.observe_at - 1e-9:
+            raise InvalidInputError(
+                f"AvoidMPC.plan: observation at t={observation.time!r} s, before the time prepared for ({prepared.observe_at!r} s)"
+            )
         start = time.perf_counter()
-        solved = self._replan(observation, x)
+        self._prepared = None
+        solved = self._replan(observation, x) if prepared is None else self._feedback(prepared, observation, x)
         self.stats_.plan_times.append(time.perf_counter() - start)
         self._next_replan += self.replan_period
         if self._next_replan <= observation.time + 1e-12:
             self._next_replan = observation.time + self.replan_period
         return self._plan if solved else None
+
+    def prepare(self, observation: Observation, lead: float | None = None) -> float | None:
+        """The preparation phase of the next replan (``MPCConfig.replan.prepare``), made before
+        its observation; the time [s] at which :meth:`plan` should then be given one (None, doing
+        nothing, where ``prepare`` is off).
+
+        The plan is prepared for the observation ``lead`` [s] after this one (None: the longest of
+        the episode's last five preparations rounded up to whole :attr:`PREDICT_DT` steps; before
+        the first, the time :meth:`reset` took for the same part of its standing solve), or for
+        the next replan due if later: the warm start shifted there,
+        the obstacle predicted from this observation, the avoidance gating and weights, and the
+        solver's part of the mode (``prepare`` "derivatives" or "iterations",
+        :meth:`SolverFDDP.prepare`). :meth:`plan` with an observation at that time or later
+        goes on from there; a later one (a preparation longer than ``lead``) makes a plan that
+        starts at its own time, with the obstacle predicted for the time prepared for
+        (``stats()["lag_ms"]``). At the replan where an obstacle first comes within reach with
+        ``dodge_seeds``, nothing is prepared and :meth:`plan` solves from scratch.
+        """
+        mode = self.config.replan.prepare
+        if mode == "none":
+            return None
+        x = self._state_of(observation)
+        if lead is None:  # a whole number of prediction steps
+            lead = self.PREDICT_DT * math.ceil(max(self.stats_.preparation_times[-5:], default=self._first_lead) / self.PREDICT_DT - 1e-9)
+        elif not (finite_number(lead) and lead >= 0.0):
+            raise InvalidInputError(f"AvoidMPC.prepare: lead must be a finite time >= 0 in s or None, got {lead!r}")
+        start = time.perf_counter()
+        lead = float(lead)
+        if observation.time + lead < self._next_replan - 1e-9:  # not before the next replan due
+            lead = self._next_replan - observation.time
+        observe_at = observation.time + lead
+        ahead = self._lookahead_time()
+        if mode == "iterations" and lead + ahead > 0.0:
+            x = self._predict(observation.time, x, lead + ahead)
+        self.problem.set_x0(x)  # "derivatives": a stand-in, the feedback phase sets the observed state
+        fresh, iterations = self._setup(observation, x, observe_at + ahead, lead + ahead)
+        self._prepared = None
+        if not (fresh and self.dodge_seeds):
+            error, prepared, feedback = None, 1, iterations
+            if mode == "iterations":
+                prepared, feedback = iterations, 1
+            try:
+                self.solver.prepare(iterations=prepared)
+            except SolverError as exc:
+                error = exc
+            self._prepared = _Prepared(observe_at, observe_at + ahead, fresh, feedback, error)
+        self.stats_.preparation_times.append(time.perf_counter() - start)
+        return observe_at
 
     def apply(self, plan: Plan) -> None:
         """Make ``plan`` the one :meth:`control` follows (with ``targets="smooth"``, blended in from
@@ -494,6 +582,27 @@ class AvoidMPC:
         if ahead > 0.0:
             x = self._predict(observation.time, x, ahead)
         self.problem.set_x0(x)  # invalidates the problem's evaluations: the warm start below writes xs/us in place
+        fresh, iterations = self._setup(observation, x, t_plan, ahead)
+        return self._solve(x, t_plan, fresh, iterations, prepared=False)
+
+    def _feedback(self, prepared: _Prepared, observation: Observation, x: np.ndarray) -> bool:
+        """The feedback phase of a prepared replan: the observed state (predicted over the
+        lookahead) as x0, then the solve from the prepared backward pass."""
+        ahead = prepared.plan_at - prepared.observe_at
+        self.stats_.lags.append(max(0.0, observation.time - prepared.observe_at))
+        if ahead > 0.0:
+            x = self._predict(observation.time, x, ahead)
+        if prepared.error is not None:
+            return self._solve_failed(prepared.error, x, prepared.fresh)
+        self.problem.update_x0(x)  # keeps the prepared derivatives: only the gap fs[0] moves
+        return self._solve(x, observation.time + ahead, prepared.fresh, prepared.iterations, prepared=True)
+
+    def _setup(self, observation: Observation, x: np.ndarray, t_plan: float, lead: float) -> tuple[bool, int]:
+        """Make the problem for a plan starting at ``t_plan`` [s], ``lead`` [s] after the
+        observation's time (the warm start shifted there,
+        the effort box, the obstacle predicted from ``observation``, gating, the weights, the
+        line-search schedule); whether the obstacle first comes within reach at it, and the
+        iterations to run."""
         if self._plan is not None:
             elapsed = t_plan - self._plan.time
             if self.warm_start == "shift":
@@ -503,14 +612,14 @@ class AvoidMPC:
                 self.problem.xs[:], self.problem.us[:] = self._warm_start(elapsed)
         if self.bounded:
             self._effort_bounds()
-        obstacle = self.obstacle_model.predict(observation, ahead + self.knot_times)
+        obstacle = self.obstacle_model.predict(observation, lead + self.knot_times)
         for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
             set_obstacle(terms, p_obs)
+        self._obstacle = obstacle
         on = self._select_avoidance(obstacle)
         fresh, self._avoid_was_on = on and not self._avoid_was_on, on
         standing = not on or (self.standing_after == "pass" and bool(np.all(np.diff(np.linalg.norm(obstacle - x[:3], axis=1)) > 0.0)))
         self._set_standing_mode(standing)
-        start = time.perf_counter()
         if self._plan is None or fresh:
             # a cold start, or the replan at which an obstacle first comes within reach
             iterations = max(self.max_iter, self.warmup_iter)
@@ -520,17 +629,20 @@ class AvoidMPC:
         if self.adaptive_line_search:
             first = 1.0 if self._plan is None or self._last_step <= 0.0 else min(1.0, 2.0 * self._last_step)
             self.solver.alphas = tuple(a for a in self._alphas if a <= first + 1e-12) or self._alphas[-1:]
+        return fresh, iterations
+
+    def _solve(self, x: np.ndarray, t_plan: float, fresh: bool, iterations: int, prepared: bool) -> bool:
+        """Solve the problem :meth:`_setup` made (with the dodge seeds at a fresh obstacle); True
+        when a plan starting at ``t_plan`` [s] was stored."""
+        start = time.perf_counter()
         try:
             if fresh and self.dodge_seeds:
-                solution = self._solve_from_starts(obstacle)
+                solution = self._solve_from_starts(self._obstacle)
             else:
-                solution = self.solver.solve(max_iter=iterations, time_budget=self.time_budget)
+                solution = self.solver.solve(max_iter=iterations, time_budget=self.time_budget, prepared=prepared)
             _finite(solution)
         except SolverError as exc:
-            self._failed(exc, x)
-            if fresh:
-                self._avoid_was_on = False  # the obstacle's first plan failed: the next replan is its first again
-            return False
+            return self._solve_failed(exc, x, fresh)
         finally:
             elapsed = time.perf_counter() - start
             self.stats_.solve_time += elapsed
@@ -540,6 +652,13 @@ class AvoidMPC:
         self.stats_.costs.append(solution.cost)
         self._store(solution, t_plan)
         return True
+
+    def _solve_failed(self, exc: SolverError, x: np.ndarray, fresh: bool) -> bool:
+        """:meth:`_failed`; where the obstacle had just come within reach, the next replan is its first again. False."""
+        self._failed(exc, x)
+        if fresh:
+            self._avoid_was_on = False
+        return False
 
     def _failed(self, exc: SolverError, x: np.ndarray) -> None:
         """Count a failed solve; the next replan restarts from home targets at ``x`` and iterates

@@ -71,17 +71,32 @@ def replan_times(rows: list[dict[str, str]]) -> np.ndarray:
     return 1e-3 * np.asarray(out, dtype=float)
 
 
+def preparation_times(rows: list[dict[str, str]]) -> np.ndarray:
+    """Wall time [s] of every preparation (``MPCConfig.replan.prepare``) of the rows' episodes
+    (``controller_stats["preparation_ms"]``; empty where nothing was prepared)."""
+    out = [ms for r in rows for ms in json.loads(r["controller_stats"] or "{}").get("preparation_ms", [])]
+    return 1e-3 * np.asarray(out, dtype=float)
+
+
 def replan_time_line(rows: list[dict[str, str]], period: float | None) -> str | None:
     """``Replan time: median 12.1 ms, p95 17.8 ms, max 31.0 ms over 900 replans; 3% over the 20 ms replan period.``
-    (None without timed replans); ``period`` [s] the replan period (None: not compared)."""
+    (None without timed replans); ``period`` [s] the replan period (None: not compared). Where
+    replans were prepared, the replan time is the feedback phase's (from the observation to the
+    plan) and a second sentence gives the preparations'."""
     times = replan_times(rows)
     if times.size == 0:
         return None
     med, p95, worst = np.percentile(times, [50, 95, 100])
-    line = f"Replan time: median {1e3 * med:.1f} ms, p95 {1e3 * p95:.1f} ms, max {1e3 * worst:.1f} ms over {times.size} replans"
+    prepared = preparation_times(rows)
+    what = "Replan time (feedback phase, from the observation)" if prepared.size else "Replan time"
+    line = f"{what}: median {1e3 * med:.1f} ms, p95 {1e3 * p95:.1f} ms, max {1e3 * worst:.1f} ms over {times.size} replans"
     if period is not None:
         line += f"; {np.mean(times > period):.0%} over the {1e3 * period:.0f} ms replan period"
-    return line + "."
+    line += "."
+    if prepared.size:
+        med, p95, worst = np.percentile(prepared, [50, 95, 100])
+        line += f" Preparation before the observation: median {1e3 * med:.1f} ms, p95 {1e3 * p95:.1f} ms, max {1e3 * worst:.1f} ms."
+    return line
 
 
 def summary_markdown(

@@ -15,6 +15,10 @@ Two timings of a :class:`Planner` (``EpisodeConfig.realtime``):
   at step n + ceil(c / timestep), c its measured compute time (or ``EpisodeConfig.latency``, a
   fixed charge); until then the previous plan acts. The next replan starts no earlier than the
   step where the last one took effect (an asynchronous planner thread, simulated in one process).
+  A :class:`PreparingPlanner` first prepares the replan from the observation of the step it
+  starts at (charged its measured time, nothing with a fixed latency); its plan is then made
+  from the observation of the step at which the preparation ended or the time it prepared for,
+  whichever is later, and charged as above.
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ from .observation import Observation
 from .perturbation import Perturbation, episode_effects
 from .robot import Robot
 
-__all__ = ["Controller", "EpisodeConfig", "EpisodeRecord", "HoldHome", "Observation", "Planner", "Scene", "run_episode"]
+__all__ = ["Controller", "EpisodeConfig", "EpisodeRecord", "HoldHome", "Observation", "Planner", "PreparingPlanner", "Scene", "run_episode"]
 
 
 class Controller(Protocol):
@@ -61,6 +65,16 @@ class Planner(Protocol):
     def apply(self, plan: object) -> None: ...
 
     def control(self, observation: Observation) -> np.ndarray: ...
+
+
+@runtime_checkable
+class PreparingPlanner(Planner, Protocol):
+    """A :class:`Planner` that can do part of a replan before its observation: ``prepare`` from
+    the latest observation, with ``lead`` [s] the time until the observation it should prepare
+    for (None: its own estimate), returns the time [s] from which ``plan`` wants its observation,
+    or None where it prepared nothing (``plan`` then does the whole replan)."""
+
+    def prepare(self, observation: Observation, lead: float | None = None) -> float | None: ...
 
 
 class HoldHome:
@@ -242,8 +256,10 @@ def run_episode(
     start = time.perf_counter()
     controller.reset(_observe(robot, scene, d) if channel is None else channel(_observe(robot, scene, d), 0))
     realtime = config.realtime and isinstance(controller, Planner)
+    preparing = realtime and isinstance(controller, PreparingPlanner)
     timestep = float(mj.opt.timestep)
     pending = None  # (plan, step at which it takes effect)
+    ready = None  # the step from which the replan in progress takes its observation
     delays: list[int] = []
     step = 0
     for step in range(n_steps):
@@ -258,9 +274,19 @@ def run_episode(
                 if pending[0] is not None:  # a failed plan kept the planner busy, and the old plan acting
                     controller.apply(pending[0])
                 pending = None
-            if pending is None and controller.replan_due(observation.time):
+            if pending is None and ready is None and controller.replan_due(observation.time):
                 if noise is not None:
                     controller.set_skin_faults(noise())
+                ready = step
+                if preparing:
+                    t0 = time.perf_counter()
+                    observe_at = controller.prepare(observation, None if config.latency is None else 0.0)
+                    if observe_at is not None:
+                        charge = time.perf_counter() - t0 if config.latency is None else 0.0
+                        wait = max(charge, observe_at - observation.time)
+                        ready = step + math.ceil(wait / timestep - 1e-9)
+            if ready is not None and step >= ready:
+                ready = None
                 t0 = time.perf_counter()
                 plan = controller.plan(observation)
                 charge = time.perf_counter() - t0 if config.latency is None else config.latency

@@ -285,6 +285,7 @@ class SolverFDDP:
         self._bounded = np.zeros(T, dtype=bool)
         self._free = np.ones((T, nu))  # 1.0 for the controls free in the last box QP
         self._has_gaps = False
+        self._prepared: tuple | None = None  # (cost, reg, t_diff, t_bwd, history) of prepare()
 
     # ------------------------------------------------------------------ public views
     @property
@@ -604,20 +605,8 @@ class SolverFDDP:
         reg = reg / self.reg_factor
         return self.reg_min if reg < max(self.reg_min, _REG_FLOOR) else reg
 
-    def solve(
-        self,
-        init_xs: np.ndarray | None = None,
-        init_us: np.ndarray | None = None,
-        max_iter: int = 100,
-        time_budget: float | None = None,
-    ) -> Solution:
-        """Iterate from (init_xs, init_us) (None: the problem's stored trajectory, e.g. after
-        :meth:`ShootingProblem.shift`) for at most ``max_iter`` iterations and ``time_budget`` s.
-
-        The budget is checked before each iteration and between line-search trials, so one
-        iteration may overrun it. Raises :class:`SolverError` on numerical failure.
-        """
-        t_start = time.perf_counter()
+    def _start(self, init_xs: np.ndarray | None, init_us: np.ndarray | None) -> float:
+        """Take the initial guess and bounds in; its cost (SolverError where it is not finite)."""
         p = self.problem
         if p.T == 0:
             raise InvalidInputError("empty horizon")
@@ -627,10 +616,89 @@ class SolverFDDP:
         if not np.isfinite(cost) or not np.all(np.isfinite(p.xnexts)):
             bad = [k for k in range(p.T + 1) if not np.isfinite(p.costs[k]) or (k < p.T and not np.all(np.isfinite(p.xnexts[k])))]
             raise SolverError(f"non-finite cost or next state at the initial guess (knots {bad[:5]})")
+        return cost
+
+    def _backward(self, reg: float) -> float:
+        """The backward pass at the stored derivatives, regularised up from ``reg`` until every
+        Quu is positive definite; the regularisation it used."""
+        while (bad := self.backward_pass(reg)) is not None:
+            reg = self._increase(reg)
+            if reg > self.reg_max:
+                raise SolverError(f"Quu is not positive definite at knot {bad} even with regularisation {self.reg_max:g}")
+        return reg
+
+    def prepare(self, init_xs: np.ndarray | None = None, init_us: np.ndarray | None = None, iterations: int = 1) -> None:
+        """The preparation phase of a real-time iteration (Diehl et al. 2005): of the next
+        :meth:`solve`, the first ``iterations - 1`` iterations at the current x0 (a predicted
+        state), then the next iteration's evaluation, derivatives and backward pass.
+
+        The last three do not read x0 (only the gap fs[0] does, in the expected improvement and
+        the forward pass), so the caller may then set the measured state with
+        :meth:`ShootingProblem.update_x0` and call ``solve(prepared=True)``, which starts at that
+        iteration's line search; with ``max_iter=1`` the solve is then the ``iterations``-th
+        iteration alone. Any other change to the problem in between (trajectory, bounds,
+        costs) voids the preparation: ``solve(prepared=True)`` then raises InvalidInputError where
+        it can tell (the derivatives no longer valid). Raises :class:`SolverError` on numerical
+        failure, as :meth:`solve` would.
+        """
+        if isinstance(iterations, bool) or not isinstance(iterations, int | np.integer) or iterations < 1:
+            raise InvalidInputError(f"prepare: iterations must be an integer >= 1, got {iterations!r}")
+        self._prepared = None
+        t0 = time.perf_counter()
+        history: list[IterationLog] = []
+        if iterations > 1:
+            first = self.solve(init_xs, init_us, max_iter=int(iterations) - 1)
+            cost, reg, history = first.cost, first.reg, first.history
+            t_diff, t_bwd = first.time_calc_diff, first.time_backward + first.time_forward
+            t1 = time.perf_counter()
+            if not self.problem.differentiated:  # (a converged solve stopped at its derivatives)
+                self.problem.calc_diff()
+            t_diff += time.perf_counter() - t1
+        else:
+            cost, reg = self._start(init_xs, init_us), self.reg_init
+            self.problem.calc_diff()
+            t_diff, t_bwd = time.perf_counter() - t0, 0.0
+        t1 = time.perf_counter()
+        reg = self._backward(reg)
+        self._prepared = (cost, reg, t_diff, t_bwd + time.perf_counter() - t1, history)
+
+    def solve(
+        self,
+        init_xs: np.ndarray | None = None,
+        init_us: np.ndarray | None = None,
+        max_iter: int = 100,
+        time_budget: float | None = None,
+        prepared: bool = False,
+    ) -> Solution:
+        """Iterate from (init_xs, init_us) (None: the problem's stored trajectory, e.g. after
+        :meth:`ShootingProblem.shift`) for at most ``max_iter`` iterations and ``time_budget`` s.
+
+        ``prepared``: continue from :meth:`prepare` (``init_xs``/``init_us`` must then be None):
+        the first iteration uses its derivatives and backward pass with the current x0;
+        ``max_iter`` counts this call's iterations, while the Solution's ``iterations``, history
+        and times include the preparation's (its ``time_total`` does not). The budget is
+        checked before each iteration and between line-search trials, so one iteration may
+        overrun it. Raises :class:`SolverError` on numerical failure.
+        """
+        t_start = time.perf_counter()
+        p = self.problem
+        ready, self._prepared = self._prepared, None
+        if prepared:
+            if init_xs is not None or init_us is not None:
+                raise InvalidInputError("solve(prepared=True) continues the prepared trajectory: init_xs and init_us must be None")
+            if ready is None or not p.differentiated:
+                raise InvalidInputError("solve(prepared=True) needs prepare() first, with only update_x0 on the problem since")
+            cost, reg, t_diff, t_bwd, earlier = ready
+        else:
+            cost = self._start(init_xs, init_us)
+            reg = self.reg_init
+            t_diff = t_bwd = 0.0
+            earlier = []
         self.history.clear()
-        reg = self.reg_init
-        t_diff = t_bwd = t_fwd = 0.0
-        need_diff, gains_current = True, False
+        self.history.extend(earlier)
+        base = len(earlier)  # the prepared iterations, counted and logged first
+        t_fwd = 0.0
+        need_diff, gains_current = not prepared, False
         converged, reason = False, StopReason.MAX_ITER
         stop = np.nan
         it = 0
@@ -645,10 +713,8 @@ class SolverFDDP:
                 t1 = time.perf_counter()
                 t_diff += t1 - t_it
             t1 = time.perf_counter()
-            while (bad := self.backward_pass(reg)) is not None:
-                reg = self._increase(reg)
-                if reg > self.reg_max:
-                    raise SolverError(f"Quu is not positive definite at knot {bad} even with regularisation {self.reg_max:g}")
+            if not (prepared and it == 0):  # else the prepared backward pass, at regularisation reg
+                reg = self._backward(reg)
             reg_used = reg
             gains_current = True
             gap = p.gap_norm
@@ -662,7 +728,7 @@ class SolverFDDP:
             if stop <= self.th_stop and gap <= self.th_gap:
                 converged, reason = True, StopReason.CONVERGED
                 it += 1
-                self._log(it, cost, gap, 0.0, reg_used, stop, 0.0, 0.0, t_start, t_it)
+                self._log(base + it, cost, gap, 0.0, reg_used, stop, 0.0, 0.0, t_start, t_it)
                 break
             accepted, time_up, n_bad, alpha, dv, dv_exp = False, False, 0, 0.0, 0.0, 0.0
             tol = 1e-12 * max(1.0, abs(cost))
@@ -694,7 +760,7 @@ class SolverFDDP:
                     raise SolverError("every line-search trial produced non-finite values (NaN/Inf in the rollout)")
                 p.datas_overwritten()  # a rejected trial; the derivatives are still valid
                 reg = self._increase(reg)
-            stop_cb = self._log(it, cost, p.gap_norm, alpha if accepted else 0.0, reg_used, stop, dv_exp, dv, t_start, t_it)
+            stop_cb = self._log(base + it, cost, p.gap_norm, alpha if accepted else 0.0, reg_used, stop, dv_exp, dv, t_start, t_it)
             if stop_cb:
                 reason = StopReason.CALLBACK
                 break
@@ -714,7 +780,7 @@ class SolverFDDP:
             k=self.k.copy(),
             cost=float(cost),
             gap_norm=p.gap_norm,
-            iterations=it,
+            iterations=base + it,
             converged=converged,
             stop_reason=reason,
             stop=float(stop),

@@ -142,6 +142,31 @@ class ShootingProblem:
         self._x0[:] = x0
         self._calc_valid = self._diff_valid = False
 
+    def update_x0(self, x0: np.ndarray) -> None:
+        """A new initial state that keeps the evaluations and derivatives at (xs, us).
+
+        No knot reads x0: only the gap ``fs[0] = x0 ⊖ xs[0]`` (and the gap norm) changes, so a
+        backward pass made before the call stays valid (the feedback phase of a real-time
+        iteration: :meth:`~wbc_avoid.solvers.SolverFDDP.prepare`). Where the gaps are not those
+        of (xs, us) (no ``calc`` there yet) this is :meth:`set_x0`.
+        """
+        if not (self._calc_valid or self._diff_valid):  # derivatives at (xs, us) came after its calc, gaps gathered
+            self.set_x0(x0)
+            return
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (self.nx,) or not np.all(np.isfinite(x0)):
+            raise InvalidInputError(f"x0 must be a finite vector of size {self.nx}, got shape {x0.shape}")
+        self._x0[:] = x0
+        if self._vector_state:
+            np.subtract(x0, self.xs[0], out=self.fs[0])
+        else:
+            self.fs[0] = self.state.diff(self.xs[0], x0)
+
+    @property
+    def differentiated(self) -> bool:
+        """The stacked derivatives are those at the current (xs, us)."""
+        return self._diff_valid
+
     def shift(self, steps: int = 1) -> None:
         """Shift the stored trajectory by ``steps`` knots in place (MPC warm start).
 

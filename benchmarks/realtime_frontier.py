@@ -3,7 +3,9 @@
 Each run a folder's results store holds (one design, timing, duration and trajectory set: its
 :class:`~wbc_avoid.results.RunKey`) is a row, giving the success, hits and falls, and the replan
 times recorded in the episodes (median, p95, max; what the planner took in that run, under that
-run's load), so that designs run separately can be set side by side on the same trajectories.
+run's load; for a design with ``prepare``, the feedback phase from the observation, with the
+preparations before it in the last column), so that designs run separately can be set side by
+side on the same trajectories.
 Episodes are paired on what every run holds: the same trajectory set and index, sensor set and range.
 
     python benchmarks/run_mpc.py --range 0.15 --limit 30 --out results/sync
@@ -22,7 +24,7 @@ import numpy as np
 
 def main(argv: list[str] | None = None) -> int:
     from wbc_avoid.errors import InvalidInputError
-    from wbc_avoid.report import replan_times
+    from wbc_avoid.report import preparation_times, replan_times
     from wbc_avoid.results import STORE_NAME, ResultsStore
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -46,17 +48,19 @@ def main(argv: list[str] | None = None) -> int:
     if not common:
         p.error("the runs share no episode (trajectory set and index, configuration and range)")
     print(f"{len(common)} episodes common to every folder\n")
-    print("| design (AvoidMPC options) | timing | success | hits | falls | replan time median / p95 / max [ms] |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("| design (AvoidMPC options) | timing | success | hits | falls | replan time median / p95 / max [ms] | preparation median / p95 [ms] |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for (_folder, run), by_key in runs.items():
         rows = [by_key[k] for k in sorted(common)]
         times = replan_times(rows)
         spread = " / ".join(f"{1e3 * t:.1f}" for t in np.percentile(times, [50, 95, 100])) if times.size else "-"
+        prepared = preparation_times(rows)
+        ahead = " / ".join(f"{1e3 * t:.1f}" for t in np.percentile(prepared, [50, 95])) if prepared.size else "-"
         options, timing = run.options_text(), run.timing_text()
         n = len(rows)
         wins = sum(int(r["success"]) for r in rows)
         hits, falls = sum(int(r["hit"]) for r in rows), sum(int(r["fell"]) for r in rows)
-        print(f"| {options} | {timing} | {wins} / {n} ({wins / n:.0%}) | {hits} | {falls} | {spread} |")
+        print(f"| {options} | {timing} | {wins} / {n} ({wins / n:.0%}) | {hits} | {falls} | {spread} | {ahead} |")
     return 0
 
 

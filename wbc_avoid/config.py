@@ -393,7 +393,8 @@ class SolverSettings(_Group):
             and 5 losses on the first 31 of seed 1, where crouches that take the torso sites out
             of the path bring the head sphere (no skin) into it (``benchmarks/RESULTS.md``). Not
             in the paper; () leaves the first plan as it was.
-        time_budget: wall-clock time per replan [s] (None: no budget).
+        time_budget: wall-clock time per replan [s] (None: no budget); with
+            :attr:`ReplanSettings.prepare`, of its feedback phase (the preparation has none).
         reg_init: initial Levenberg–Marquardt regularisation of the solver at each replan.
         reg_vxx: regularise the states too: ``reg`` times the identity added to the next knot's
             value Hessian Vxx in the backward pass (Tassa's state regularisation; ``reg_init`` sets

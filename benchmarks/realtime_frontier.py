@@ -48,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     if not common:
         p.error("the runs share no episode (trajectory set and index, configuration and range)")
     print(f"{len(common)} episodes common to every folder\n")
-    print("| design (AvoidMPC options) | timing | success | hits | falls | replan time median / p95 / max [ms] | preparation median / p95 [ms] |")
+    columns = "success | hits | falls | replan time median / p95 / max [ms] | preparation median / p95 [ms]"
+    print(f"| design (AvoidMPC options) | timing | {columns} |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for (_folder, run), by_key in runs.items():
         rows = [by_key[k] for k in sorted(common)]

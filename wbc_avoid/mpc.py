@@ -277,6 +277,7 @@ class AvoidMPC:
         self._next_replan = 0.0
         self._prepared: _Prepared | None = None  # the preparation the next plan() goes on from
         self._first_lead = 0.0  # [s] the first preparation's estimate of its time (reset)
+        self._obstacle: np.ndarray | None = None  # (T+1, 3) [m] the obstacle the problem was last made for
         self._predictor = None
         if self.lookahead is not None or replan.prepare == "iterations":  # the step model of the state prediction: no costs
             self._predictor = IntegratedActionModel.from_robot(self.robot, dt=self.PREDICT_DT, actuation="pd", pd_theta=self.pd_theta)

@@ -718,17 +718,33 @@ def test_prepared_replans_at_a_fixed_latency_are_the_unprepared_episode(h12, tim
         assert s["iterations"] == stats[0]["iterations"]
 
 
+class _TickingClock:
+    """A stand-in for ``time.perf_counter`` advancing ``tick`` s per call: charges become deterministic."""
+
+    def __init__(self, tick: float) -> None:
+        self.t, self.tick = 0.0, tick
+
+    def __call__(self) -> float:
+        self.t += self.tick
+        return self.t
+
+
 @pytest.mark.parametrize("mode", ["derivatives", "iterations"])
-def test_prepared_replans_observe_at_the_time_prepared_for(h12, mode):
-    """Measured real time with ``prepare``: every plan is made from an observation at or after
-    the time its preparation returned, starts at that observation (its knot 0), and the lag is
-    recorded; each preparation is for an observation ahead of its own, by whole prediction steps."""
+def test_prepared_replans_observe_at_the_time_prepared_for(h12, mode, monkeypatch):
+    """Measured real time with ``prepare`` (a clock ticking per call, so that the charges do not
+    depend on the machine's load): every plan is made from an observation at or after the time
+    its preparation returned, starts at that observation (its knot 0), and the lag is recorded
+    (the first asks for its own observation's time, so it comes late); each other preparation
+    is for an observation ahead of its own, by whole prediction steps."""
+    import time
+
+    monkeypatch.setattr(time, "perf_counter", _TickingClock(5e-4))  # sim, AvoidMPC and the solver read it
     mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3, prepare=mode)
     asked, made = [], []
     prepare, plan = mpc.prepare, mpc.plan
 
     def prepared(observation, lead=None):
-        out = prepare(observation, lead)
+        out = prepare(observation, 0.0 if not asked else lead)  # the first one asks too early: it comes late
         asked.append((observation.time, lead, out))
         return out
 
@@ -740,9 +756,10 @@ def test_prepared_replans_observe_at_the_time_prepared_for(h12, mode):
     mpc.prepare, mpc.plan = prepared, planned
     run_episode(h12, mpc, torso_shot(h12, (1.5, 0.0, 1.2)), EpisodeConfig(duration=0.5, realtime=True, stop_on_failure=False))
     stats = mpc.stats()
-    assert len(made) >= 3 and len(asked) in (len(made), len(made) + 1)
+    assert len(made) >= 10 and len(asked) in (len(made), len(made) + 1)
     assert all(lead is None for _, lead, _ in asked)
-    for t, _, out in asked:  # the longest recent preparation ahead (at first, reset's)
+    assert asked[0][2] == asked[0][0] and stats["lag_ms"][0] > 0.0
+    for t, _, out in asked[1:]:  # the longest recent preparation ahead
         assert out > t and (out - t) / mpc.PREDICT_DT == pytest.approx(round((out - t) / mpc.PREDICT_DT), abs=1e-9)
     for (t_obs, p), (_, _, observe_at), lag in zip(made, asked, stats["lag_ms"], strict=False):
         assert t_obs >= observe_at - 1e-9 and p is not None and p.time == t_obs

@@ -22,6 +22,11 @@ from pathlib import Path
 import numpy as np
 
 
+def _percentiles_ms(times: np.ndarray, q: list[float]) -> str:
+    """``12.1 / 17.8 / 31.0``: the percentiles ``q`` of ``times`` [s] in ms ("-" for none)."""
+    return " / ".join(f"{1e3 * t:.1f}" for t in np.percentile(times, q)) if times.size else "-"
+
+
 def main(argv: list[str] | None = None) -> int:
     from wbc_avoid.errors import InvalidInputError
     from wbc_avoid.report import preparation_times, replan_times
@@ -53,10 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for (_folder, run), by_key in runs.items():
         rows = [by_key[k] for k in sorted(common)]
-        times = replan_times(rows)
-        spread = " / ".join(f"{1e3 * t:.1f}" for t in np.percentile(times, [50, 95, 100])) if times.size else "-"
-        prepared = preparation_times(rows)
-        ahead = " / ".join(f"{1e3 * t:.1f}" for t in np.percentile(prepared, [50, 95])) if prepared.size else "-"
+        spread, ahead = _percentiles_ms(replan_times(rows), [50, 95, 100]), _percentiles_ms(preparation_times(rows), [50, 95])
         options, timing = run.options_text(), run.timing_text()
         n = len(rows)
         wins = sum(int(r["success"]) for r in rows)

@@ -25,6 +25,18 @@ def h12() -> Robot:
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
+class TickingClock:
+    """A stand-in for ``time.perf_counter`` that advances ``tick`` seconds per call: budgets and
+    charged compute times become deterministic."""
+
+    def __init__(self, tick: float) -> None:
+        self.t, self.tick = 0.0, tick
+
+    def __call__(self) -> float:
+        self.t += self.tick
+        return self.t
+
+
 def load_benchmark(name: str):
     """The script ``benchmarks/<name>.py`` as a module (its ``main`` is not run)."""
     spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
+from conftest import TickingClock
 
 from wbc_avoid import InvalidInputError
 from wbc_avoid.evaluation import action_magnitude
@@ -718,17 +719,6 @@ def test_prepared_replans_at_a_fixed_latency_are_the_unprepared_episode(h12, tim
         assert s["iterations"] == stats[0]["iterations"]
 
 
-class _TickingClock:
-    """A stand-in for ``time.perf_counter`` advancing ``tick`` s per call: charges become deterministic."""
-
-    def __init__(self, tick: float) -> None:
-        self.t, self.tick = 0.0, tick
-
-    def __call__(self) -> float:
-        self.t += self.tick
-        return self.t
-
-
 @pytest.mark.parametrize("mode", ["derivatives", "iterations"])
 def test_prepared_replans_observe_at_the_time_prepared_for(h12, mode, monkeypatch):
     """Measured real time with ``prepare`` (a clock ticking per call, so that the charges do not
@@ -738,7 +728,7 @@ def test_prepared_replans_observe_at_the_time_prepared_for(h12, mode, monkeypatc
     is for an observation ahead of its own, by whole prediction steps."""
     import time
 
-    monkeypatch.setattr(time, "perf_counter", _TickingClock(5e-4))  # sim, AvoidMPC and the solver read it
+    monkeypatch.setattr(time, "perf_counter", TickingClock(5e-4))  # sim, AvoidMPC and the solver read it
     mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, warmup_iter=3, prepare=mode)
     asked, made = [], []
     prepare, plan = mpc.prepare, mpc.plan

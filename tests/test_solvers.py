@@ -9,6 +9,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import scipy.linalg as sla
+from conftest import TickingClock
 from scipy.optimize import lsq_linear
 
 from wbc_avoid import InvalidInputError, SolverError
@@ -628,17 +629,6 @@ def test_max_iter_time_budget_callbacks():
     solver.callbacks.append(lambda e: e.iteration == 0)
     sol = solver.solve(init_xs=p.rollout(np.zeros((p.T, 2))), init_us=np.zeros((p.T, 2)))
     assert sol.stop_reason is StopReason.CALLBACK and sol.iterations == 1
-
-
-class TickingClock:
-    """A stand-in for ``time.perf_counter`` that advances ``tick`` seconds per call: budgets become deterministic."""
-
-    def __init__(self, tick: float) -> None:
-        self.t, self.tick = 0.0, tick
-
-    def __call__(self) -> float:
-        self.t += self.tick
-        return self.t
 
 
 def test_time_budget_stops_the_solve(monkeypatch):

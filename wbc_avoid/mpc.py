@@ -106,11 +106,11 @@ class MPCStats:
 @dataclass(frozen=True)
 class _Prepared:
     """A replan's preparation (:meth:`AvoidMPC.prepare`): the observation time [s] it prepared
-    for, the plan's start time [s] (that, plus the lookahead), whether the obstacle came within
+    for, the lookahead [s] from there to the plan's start, whether the obstacle came within
     reach at it, the solver iterations to run, and the solver's error if the preparation failed."""
 
     observe_at: float
-    plan_at: float
+    ahead: float
     fresh: bool
     iterations: int  # of the feedback phase
     error: SolverError | None = None
@@ -277,7 +277,6 @@ class AvoidMPC:
         self._next_replan = 0.0
         self._prepared: _Prepared | None = None  # the preparation the next plan() goes on from
         self._first_lead = 0.0  # [s] the first preparation's estimate of its time (reset)
-        self._obstacle: np.ndarray | None = None  # (T+1, 3) [m] the obstacle the problem was last made for
         self._predictor = None
         if self.lookahead is not None or replan.prepare == "iterations":  # the step model of the state prediction: no costs
             self._predictor = IntegratedActionModel.from_robot(self.robot, dt=self.PREDICT_DT, actuation="pd", pd_theta=self.pd_theta)
@@ -457,9 +456,8 @@ class AvoidMPC:
         The plan is prepared for the observation ``lead`` [s] after this one (None: the longest of
         the episode's last five preparations rounded up to whole :attr:`PREDICT_DT` steps; before
         the first, the time :meth:`reset` took for the same part of its standing solve), or for
-        the next replan due if later: the warm start shifted there,
-        the obstacle predicted from this observation, the avoidance gating and weights, and the
-        solver's part of the mode (``prepare`` "derivatives" or "iterations",
+        the next replan due if later: the warm start shifted there, the obstacle predicted from
+        this observation, the avoidance gating and weights, and the solver's part of the mode (``prepare`` "derivatives" or "iterations",
         :meth:`SolverFDDP.prepare`). :meth:`plan` with an observation at that time or later
         goes on from there; a later one (a preparation longer than ``lead``) makes a plan that
         starts at its own time, with the obstacle predicted for the time prepared for
@@ -483,7 +481,7 @@ class AvoidMPC:
         if mode == "iterations" and lead + ahead > 0.0:
             x = self._predict(observation.time, x, lead + ahead)
         self.problem.set_x0(x)  # "derivatives": a stand-in, the feedback phase sets the observed state
-        fresh, iterations = self._setup(observation, x, observe_at + ahead, lead + ahead)
+        fresh, iterations, _ = self._setup(observation, x, observe_at + ahead, lead + ahead)
         self._prepared = None
         if not (fresh and self.dodge_seeds):
             error, prepared, feedback = None, 1, iterations
@@ -493,7 +491,7 @@ class AvoidMPC:
                 self.solver.prepare(iterations=prepared)
             except SolverError as exc:
                 error = exc
-            self._prepared = _Prepared(observe_at, observe_at + ahead, fresh, feedback, error)
+            self._prepared = _Prepared(observe_at, ahead, fresh, feedback, error)
         self.stats_.preparation_times.append(time.perf_counter() - start)
         return observe_at
 
@@ -583,27 +581,28 @@ class AvoidMPC:
         if ahead > 0.0:
             x = self._predict(observation.time, x, ahead)
         self.problem.set_x0(x)  # invalidates the problem's evaluations: the warm start below writes xs/us in place
-        fresh, iterations = self._setup(observation, x, t_plan, ahead)
-        return self._solve(x, t_plan, fresh, iterations, prepared=False)
+        fresh, iterations, obstacle = self._setup(observation, x, t_plan, ahead)
+        return self._solve(x, t_plan, fresh, iterations, obstacle)
 
     def _feedback(self, prepared: _Prepared, observation: Observation, x: np.ndarray) -> bool:
         """The feedback phase of a prepared replan: the observed state (predicted over the
         lookahead) as x0, then the solve from the prepared backward pass."""
-        ahead = prepared.plan_at - prepared.observe_at
+        ahead = prepared.ahead
         self.stats_.lags.append(max(0.0, observation.time - prepared.observe_at))
         if ahead > 0.0:
             x = self._predict(observation.time, x, ahead)
         if prepared.error is not None:
-            return self._solve_failed(prepared.error, x, prepared.fresh)
+            self._failed(prepared.error, x, prepared.fresh)
+            return False
         self.problem.update_x0(x)  # keeps the prepared derivatives: only the gap fs[0] moves
-        return self._solve(x, observation.time + ahead, prepared.fresh, prepared.iterations, prepared=True)
+        return self._solve(x, observation.time + ahead, prepared.fresh, prepared.iterations, None, prepared=True)
 
-    def _setup(self, observation: Observation, x: np.ndarray, t_plan: float, lead: float) -> tuple[bool, int]:
+    def _setup(self, observation: Observation, x: np.ndarray, t_plan: float, lead: float) -> tuple[bool, int, np.ndarray]:
         """Make the problem for a plan starting at ``t_plan`` [s], ``lead`` [s] after the
-        observation's time (the warm start shifted there,
-        the effort box, the obstacle predicted from ``observation``, gating, the weights, the
-        line-search schedule); whether the obstacle first comes within reach at it, and the
-        iterations to run."""
+        observation's time (the warm start shifted there, the effort box, the obstacle predicted
+        from ``observation``, gating, the weights, the line-search schedule); whether the
+        obstacle first comes within reach at it, the iterations to run, and the predicted obstacle
+        centres (T+1, 3) [m]."""
         if self._plan is not None:
             elapsed = t_plan - self._plan.time
             if self.warm_start == "shift":
@@ -616,7 +615,6 @@ class AvoidMPC:
         obstacle = self.obstacle_model.predict(observation, lead + self.knot_times)
         for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
             set_obstacle(terms, p_obs)
-        self._obstacle = obstacle
         on = self._select_avoidance(obstacle)
         fresh, self._avoid_was_on = on and not self._avoid_was_on, on
         standing = not on or (self.standing_after == "pass" and bool(np.all(np.diff(np.linalg.norm(obstacle - x[:3], axis=1)) > 0.0)))
@@ -630,20 +628,24 @@ class AvoidMPC:
         if self.adaptive_line_search:
             first = 1.0 if self._plan is None or self._last_step <= 0.0 else min(1.0, 2.0 * self._last_step)
             self.solver.alphas = tuple(a for a in self._alphas if a <= first + 1e-12) or self._alphas[-1:]
-        return fresh, iterations
+        return fresh, iterations, obstacle
 
-    def _solve(self, x: np.ndarray, t_plan: float, fresh: bool, iterations: int, prepared: bool) -> bool:
-        """Solve the problem :meth:`_setup` made (with the dodge seeds at a fresh obstacle); True
-        when a plan starting at ``t_plan`` [s] was stored."""
+    def _solve(
+        self, x: np.ndarray, t_plan: float, fresh: bool, iterations: int, obstacle: np.ndarray | None, prepared: bool = False
+    ) -> bool:
+        """Solve the problem :meth:`_setup` made for ``obstacle`` (read by the dodge seeds at a
+        fresh obstacle, which are never prepared), going on from the solver's preparation where
+        ``prepared``; True when a plan starting at ``t_plan`` [s] was stored."""
         start = time.perf_counter()
         try:
             if fresh and self.dodge_seeds:
-                solution = self._solve_from_starts(self._obstacle)
+                solution = self._solve_from_starts(obstacle)
             else:
                 solution = self.solver.solve(max_iter=iterations, time_budget=self.time_budget, prepared=prepared)
             _finite(solution)
         except SolverError as exc:
-            return self._solve_failed(exc, x, fresh)
+            self._failed(exc, x, fresh)
+            return False
         finally:
             elapsed = time.perf_counter() - start
             self.stats_.solve_time += elapsed
@@ -654,16 +656,12 @@ class AvoidMPC:
         self._store(solution, t_plan)
         return True
 
-    def _solve_failed(self, exc: SolverError, x: np.ndarray, fresh: bool) -> bool:
-        """:meth:`_failed`; where the obstacle had just come within reach, the next replan is its first again. False."""
-        self._failed(exc, x)
+    def _failed(self, exc: SolverError, x: np.ndarray, fresh: bool = False) -> None:
+        """Count a failed solve; the next replan restarts from home targets at ``x`` and iterates
+        ``max_iter`` times (not settled), while the applied plan keeps acting; where the obstacle
+        had just come within reach (``fresh``), the next replan is its first again."""
         if fresh:
             self._avoid_was_on = False
-        return False
-
-    def _failed(self, exc: SolverError, x: np.ndarray) -> None:
-        """Count a failed solve; the next replan restarts from home targets at ``x`` and iterates
-        ``max_iter`` times (not settled), while the applied plan keeps acting."""
         self.stats_.failures += 1
         self.stats_.last_error = str(exc)[:200]
         self.problem.xs[:] = x

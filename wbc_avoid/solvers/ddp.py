@@ -285,7 +285,7 @@ class SolverFDDP:
         self._bounded = np.zeros(T, dtype=bool)
         self._free = np.ones((T, nu))  # 1.0 for the controls free in the last box QP
         self._has_gaps = False
-        self._prepared: tuple | None = None  # (cost, reg, t_diff, t_bwd, history) of prepare()
+        self._prepared: tuple | None = None  # (cost, reg, history, t_diff, t_bwd, t_fwd) of prepare()
 
     # ------------------------------------------------------------------ public views
     @property
@@ -644,23 +644,19 @@ class SolverFDDP:
         if isinstance(iterations, bool) or not isinstance(iterations, int | np.integer) or iterations < 1:
             raise InvalidInputError(f"prepare: iterations must be an integer >= 1, got {iterations!r}")
         self._prepared = None
-        t0 = time.perf_counter()
-        history: list[IterationLog] = []
         if iterations > 1:
             first = self.solve(init_xs, init_us, max_iter=int(iterations) - 1)
             cost, reg, history = first.cost, first.reg, first.history
-            t_diff, t_bwd = first.time_calc_diff, first.time_backward + first.time_forward
-            t1 = time.perf_counter()
-            if not self.problem.differentiated:  # (a converged solve stopped at its derivatives)
-                self.problem.calc_diff()
-            t_diff += time.perf_counter() - t1
+            t_diff, t_bwd, t_fwd = first.time_calc_diff, first.time_backward, first.time_forward
         else:
-            cost, reg = self._start(init_xs, init_us), self.reg_init
+            cost, reg, history = self._start(init_xs, init_us), self.reg_init, []
+            t_diff = t_bwd = t_fwd = 0.0
+        t0 = time.perf_counter()
+        if not self.problem.differentiated:  # (a solve that converged stopped at its derivatives)
             self.problem.calc_diff()
-            t_diff, t_bwd = time.perf_counter() - t0, 0.0
         t1 = time.perf_counter()
         reg = self._backward(reg)
-        self._prepared = (cost, reg, t_diff, t_bwd + time.perf_counter() - t1, history)
+        self._prepared = (cost, reg, history, t_diff + t1 - t0, t_bwd + time.perf_counter() - t1, t_fwd)
 
     def solve(
         self,
@@ -688,16 +684,13 @@ class SolverFDDP:
                 raise InvalidInputError("solve(prepared=True) continues the prepared trajectory: init_xs and init_us must be None")
             if ready is None or not p.differentiated:
                 raise InvalidInputError("solve(prepared=True) needs prepare() first, with only update_x0 on the problem since")
-            cost, reg, t_diff, t_bwd, earlier = ready
+            cost, reg, earlier, t_diff, t_bwd, t_fwd = ready
         else:
-            cost = self._start(init_xs, init_us)
-            reg = self.reg_init
-            t_diff = t_bwd = 0.0
-            earlier = []
+            cost, reg, earlier = self._start(init_xs, init_us), self.reg_init, []
+            t_diff = t_bwd = t_fwd = 0.0
         self.history.clear()
         self.history.extend(earlier)
         base = len(earlier)  # the prepared iterations, counted and logged first
-        t_fwd = 0.0
         need_diff, gains_current = not prepared, False
         converged, reason = False, StopReason.MAX_ITER
         stop = np.nan

@@ -136,11 +136,15 @@ class ShootingProblem:
 
     def set_x0(self, x0: np.ndarray) -> None:
         """Copy a new initial state in place (the gap fs[0] changes, the trajectory does not)."""
+        self._copy_x0(x0)
+        self._calc_valid = self._diff_valid = False
+
+    def _copy_x0(self, x0: np.ndarray) -> None:
+        """Check ``x0`` (size, finite) and copy it in."""
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (self.nx,) or not np.all(np.isfinite(x0)):
             raise InvalidInputError(f"x0 must be a finite vector of size {self.nx}, got shape {x0.shape}")
         self._x0[:] = x0
-        self._calc_valid = self._diff_valid = False
 
     def update_x0(self, x0: np.ndarray) -> None:
         """A new initial state that keeps the evaluations and derivatives at (xs, us).
@@ -153,14 +157,8 @@ class ShootingProblem:
         if not (self._calc_valid or self._diff_valid):  # derivatives at (xs, us) came after its calc, gaps gathered
             self.set_x0(x0)
             return
-        x0 = np.asarray(x0, dtype=float)
-        if x0.shape != (self.nx,) or not np.all(np.isfinite(x0)):
-            raise InvalidInputError(f"x0 must be a finite vector of size {self.nx}, got shape {x0.shape}")
-        self._x0[:] = x0
-        if self._vector_state:
-            np.subtract(x0, self.xs[0], out=self.fs[0])
-        else:
-            self.fs[0] = self.state.diff(self.xs[0], x0)
+        self._copy_x0(x0)
+        self._first_gap()
 
     @property
     def differentiated(self) -> bool:
@@ -269,26 +267,33 @@ class ShootingProblem:
         xn = self.xnexts
         for k, d in enumerate(datas):
             xn[k] = d.xnext
+        self._first_gap()
         if self._vector_state:
-            np.subtract(self._x0, xs[0], out=self.fs[0])
             np.subtract(self.xnexts, xs[1:], out=self.fs[1:])
         else:
             st = self.state
             if type(st) is StateMultibody:  # StateMultibody.diff, the velocity rows at once
                 fs, model, nq, nv, difference = self.fs, st.model, st.nq, st.nv, pin.difference
-                st.diff(xs[0], self._x0, out=fs[0])
                 fq, xq, xnq = fs[1:, :nv], xs[1:, :nq], xn[:, :nq]
                 for k in range(T):
                     fq[k] = difference(model, xq[k], xnq[k])
                 np.subtract(xn[:, nq:], xs[1:, nq:], out=fs[1:, nv:])
             else:
-                self.fs[0] = st.diff(xs[0], self._x0)
                 for k in range(T):
                     self.fs[k + 1] = st.diff(xs[k + 1], self.xnexts[k])
         self.cost = float(self.costs.sum())
         self._calc_valid = True
         self._diff_valid = False
         return self.cost
+
+    def _first_gap(self) -> None:
+        """fs[0] = x0 ⊖ xs[0]."""
+        if self._vector_state:
+            np.subtract(self._x0, self.xs[0], out=self.fs[0])
+        elif type(self.state) is StateMultibody:
+            self.state.diff(self.xs[0], self._x0, out=self.fs[0])
+        else:
+            self.fs[0] = self.state.diff(self.xs[0], self._x0)
 
     def calc_diff(self, xs: np.ndarray | None = None, us: np.ndarray | None = None) -> None:
         """Derivatives of every knot at (xs, us) into the stacked buffers (calls ``calc`` if needed)."""

@@ -29,13 +29,14 @@ import numpy as np  # noqa: E402
 
 import wbc_avoid  # noqa: E402
 from wbc_avoid.costs import (  # noqa: E402
+    OBSTACLE,
     CostSum,
     CostTerm,
     Norm,
     NormKind,
     symbolic,  # noqa: E402
 )
-from wbc_avoid.costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle  # noqa: E402
+from wbc_avoid.costs.avoidance import AvoidanceConfig, avoidance_terms  # noqa: E402
 from wbc_avoid.costs.contact_costs import contact_terms  # noqa: E402
 from wbc_avoid.costs.features import JointPositions, JointVelocities  # noqa: E402
 from wbc_avoid.costs.numpy_terms import numpy_terms  # noqa: E402
@@ -100,8 +101,9 @@ def mpc_knots(robot, sensors: str, n: int, compile: bool, fuse: bool, seed: int 
             terms.append(CostTerm("effort", effort_residual(robot, am, ndx, nu, compile), Norm(NormKind.QUADRATIC), 10.0))
             terms += contact_terms(robot, ndx, nu, weight=100.0, compile=compile)
             avoid = avoidance_terms(robot, cfg, ndx, nu, compile=compile)
-            if k % 2 == 0:
-                set_obstacle(avoid, p_obs)  # in range of the torso sites at every other knot
+            if k % 2 == 0:  # in range of the torso sites at every other knot
+                for t in avoid:
+                    t.residual.set_knot_parameter(OBSTACLE, p_obs)
             terms += avoid
             if numpy:
                 terms = numpy_terms(terms)  # same features, groups and obstacle; numpy g
@@ -205,7 +207,8 @@ def main() -> None:
         for t in standing_terms(robot, ndx, nu):
             stand.add(t)
         avoid = avoidance_terms(robot, cfg, ndx, nu)
-        set_obstacle(avoid, p_obs)
+        for t in avoid:
+            t.residual.set_knot_parameter(OBSTACLE, p_obs)
         full = CostSum(state, nu)
         for t in list(stand) + avoid:
             full.add(t)

@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from wbc_avoid import Robot, load_h12  # noqa: E402
+from wbc_avoid.costs import OBSTACLE  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -118,3 +119,11 @@ def mujoco_at(robot: Robot, q: np.ndarray, p_obs: np.ndarray | None = None):
         d.qpos[adr : adr + 7] = np.r_[p_obs, 1.0, 0.0, 0.0, 0.0]
     mujoco.mj_forward(mj, d)
     return d
+
+
+def set_obstacle(terms, p_obs) -> None:
+    """Set the obstacle knot parameter on every term of a list whose residual reads it (the tests'
+    lists of terms outside a CostSum; a sum or a problem does it with ``set_knot_parameter``)."""
+    for term in terms:
+        if OBSTACLE in term.residual.knot_parameters:
+            term.residual.set_knot_parameter(OBSTACLE, p_obs)

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import kinematics_at, mujoco_at, random_state
+from conftest import kinematics_at, mujoco_at, random_state, set_obstacle
 
-from wbc_avoid.costs import CostConfigError, NormKind
-from wbc_avoid.costs.avoidance import TERM_NAMES, AvoidanceConfig, avoidance_terms, set_obstacle
+from wbc_avoid import InvalidInputError
+from wbc_avoid.costs import OBSTACLE, CostConfigError, CostSum, NormKind
+from wbc_avoid.costs.avoidance import TERM_NAMES, AvoidanceConfig, avoidance_terms
 from wbc_avoid.costs.skin_features import CPSDistances, SiteAxes, SitePositions, ToFRanges
 from wbc_avoid.sensors import ToFConfig, cps_distances_mujoco, tof_depths_mujoco
 from wbc_avoid.state import StateMultibody
@@ -548,11 +549,22 @@ def test_bad_config_values_raise(kwargs, match):
         AvoidanceConfig(**kwargs)
 
 
-def test_set_obstacle_checks_its_input(h12):
+def test_the_obstacle_knot_parameter_checks_its_input(h12):
+    """Every avoidance term reads the obstacle knot parameter; a sum of them hands it to each, and
+    refuses a value of the wrong size or not finite (naming it) and a name no term reads."""
     terms = avoidance_terms(h12, AvoidanceConfig(sensors="cps+tof", smooth=True))
-    with pytest.raises(CostConfigError, match="obstacle position"):
-        set_obstacle(terms, [0.0, 1.0])
-    set_obstacle(terms, [0.1, 0.2, 1.3])
+    costs = CostSum(StateMultibody(h12.model), h12.nu)
+    for t in terms:
+        assert dict(t.residual.knot_parameters) == {OBSTACLE: 3}
+        costs.add(t)
+    assert dict(costs.knot_parameters) == {OBSTACLE: 3}
+    with pytest.raises(InvalidInputError, match="knot parameter 'obstacle' must be 3 finite numbers"):
+        costs.set_knot_parameter(OBSTACLE, [0.0, 1.0])
+    with pytest.raises(InvalidInputError, match="knot parameter 'obstacle' must be 3 finite numbers"):
+        terms[0].residual.set_knot_parameter(OBSTACLE, [0.0, np.inf, 1.0])
+    with pytest.raises(InvalidInputError, match="no cost term reads the knot parameter 'target'"):
+        costs.set_knot_parameter("target", [0.0, 1.0, 2.0])
+    costs.set_knot_parameter(OBSTACLE, [0.1, 0.2, 1.3])
     for t in terms:
         for f in t.residual.features:
             if hasattr(f, "p_obs"):

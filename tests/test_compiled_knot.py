@@ -13,11 +13,10 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 import pytest
-from conftest import kinematics_at, random_state, state_fd
+from conftest import kinematics_at, random_state, set_obstacle, state_fd
 
 from wbc_avoid import AvoidMPC
 from wbc_avoid.costs import CostConfigError, CostSum, CostTerm, Norm, NormKind
-from wbc_avoid.costs.avoidance import set_obstacle
 from wbc_avoid.costs.compiled_knot import CompiledHorizonCosts, CompiledKnotCosts, CompiledKnotData, evaluate
 from wbc_avoid.costs.features import (
     CenterOfMass,

@@ -448,7 +448,7 @@ def compare(costs: CostSum, cdata, model, x, u, tol: float = 1e-12) -> None:
 @pytest.mark.parametrize("seed", (0, 1, 2))
 def test_standing_and_avoidance_match_the_dense_reference(h12, state, seed: int) -> None:
     """The stacked Gauss–Newton products give the term-by-term dense products (standing + CPS/ToF terms)."""
-    from wbc_avoid.costs.avoidance import set_obstacle
+    from conftest import set_obstacle
 
     model = h12.model
     rng = np.random.default_rng(seed)

@@ -60,9 +60,12 @@ def fd_step(am: IntegratedActionModel, data, x: np.ndarray, u: np.ndarray):
 
 
 @pytest.mark.parametrize(("actuation", "theta"), [("pd", 1.0), ("pd", 0.5), ("torque", 1.0)])
-@pytest.mark.parametrize("frames", ["feet", "none"])
+@pytest.mark.parametrize("frames", ["feet", "left_foot", "none"])
 def test_step_derivatives_match_central_differences(h12, actuation, theta, frames):
-    am = IntegratedActionModel.from_robot(h12, None if frames == "feet" else (), actuation=actuation, pd_theta=theta)
+    """The knot's derivatives against central differences on the manifold, with both feet, one foot
+    (a stance phase of a step) and no foot in contact."""
+    contacts = {"feet": None, "left_foot": h12.foot_frames[:1], "none": ()}[frames]
+    am = IntegratedActionModel.from_robot(h12, contacts, actuation=actuation, pd_theta=theta)
     data = am.create_data()
     assert data.Fx.shape == (54, 54) and data.Fu.shape == (54, 21)
     rng = np.random.default_rng(0)

@@ -296,6 +296,38 @@ def test_effort_bounds_default_per_sensor_set(h12, sensors):
     assert boxed.effort_bounds == "contain" and "effort_limit" not in boxed.running[0].costs
 
 
+def test_the_obstacle_is_a_knot_parameter_of_the_problem(h12):
+    """The MPC's problem declares one knot parameter, the obstacle centre; row k of its values
+    reaches every obstacle feature of knot k (the terminal knot's row T included) and the knots'
+    cost values follow it."""
+    from wbc_avoid.costs import OBSTACLE
+    from wbc_avoid.costs.skin_features import ObstacleFeature
+
+    mpc = AvoidMPC(h12, sensors="cps+tof", horizon=0.09)
+    p = mpc.problem
+    assert p.knot_parameters == {OBSTACLE: 3}
+    x = np.r_[h12.q_home, np.zeros(h12.nv)]
+    p.set_x0(x)
+    p.set_trajectory(np.tile(x, (p.T + 1, 1)), np.tile(h12.u_home, (p.T, 1)))
+    site = h12.model.frames[int(h12.cps_frame_ids[0])]
+    rows = np.tile(x[:3] + [0.0, 0.0, 1e3], (p.T + 1, 1))
+    p.calc()
+    far = np.array([d.costs.values["cps_proximity"] for d in p.running_datas])
+    pin_data = h12.model.createData()
+    pin.framesForwardKinematics(h12.model, pin_data, h12.q_home)
+    near = pin_data.oMf[int(h12.cps_frame_ids[0])].translation + [0.2, 0.0, 0.0]  # 5 cm off the first CPS site's surface
+    rows[1] = near
+    p.set_knot_parameter(OBSTACLE, rows)
+    for k, model in enumerate((*p.running_models, p.terminal_model)):
+        features = [f for t in model.costs for f in getattr(t.residual, "features", ()) if isinstance(f, ObstacleFeature)]
+        assert features, k
+        for f in features:
+            np.testing.assert_array_equal(f.p_obs, rows[k], err_msg=f"knot {k} ({site.name})")
+    p.calc()
+    values = np.array([d.costs.values["cps_proximity"] for d in p.running_datas])
+    assert np.all(far == 0.0) and values[1] > 0.0 and np.all(np.delete(values, 1) == 0.0)
+
+
 def test_clearance_oracle_term(h12):
     """The optional clearance term sits with the avoidance terms, sees the predicted obstacle of its own
     knot, and costs where the predicted sphere comes within the margin of the body (not before)."""

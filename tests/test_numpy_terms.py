@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import kinematics_at, random_state, residual_fd
+from conftest import kinematics_at, random_state, residual_fd, set_obstacle
 
-from wbc_avoid.costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle
+from wbc_avoid.costs.avoidance import AvoidanceConfig, avoidance_terms
 from wbc_avoid.costs.contact_costs import ContactWrenchCone
 from wbc_avoid.costs.features import JointPositions, JointVelocities
 from wbc_avoid.costs.numpy_terms import NumpyResidual, g_balance, numpy_g, numpy_residual, numpy_terms

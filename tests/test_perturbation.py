@@ -9,9 +9,9 @@ from dataclasses import replace
 import mujoco
 import numpy as np
 import pytest
-from conftest import kinematics_at, load_benchmark
+from conftest import kinematics_at, load_benchmark, set_obstacle
 
-from wbc_avoid.costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle, set_skin_faults
+from wbc_avoid.costs.avoidance import AvoidanceConfig, avoidance_terms, set_skin_faults
 from wbc_avoid.errors import InvalidInputError
 from wbc_avoid.launcher import Trajectory, aimed_trajectory
 from wbc_avoid.perturbation import (

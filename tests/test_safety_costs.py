@@ -8,7 +8,7 @@ import pytest
 from conftest import kinematics_at, mujoco_at, random_state, residual_fd
 
 from wbc_avoid import InvalidInputError
-from wbc_avoid.costs import CostConfigError, CostSum, CostTerm, Norm, NormKind
+from wbc_avoid.costs import OBSTACLE, CostConfigError, CostSum, CostTerm, Norm, NormKind
 from wbc_avoid.costs.safety import ClearanceResidual, JointLimitResidual
 from wbc_avoid.state import StateMultibody
 
@@ -53,7 +53,7 @@ def test_clearance_residual(h12):
         pin_data = kinematics_at(h12, q, v)
         centre = pin_data.oMf[h12.frame_id("torso_link")].translation + np.array([0.0, 0.0, 0.25])
         p_obs = centre + rng.uniform(0.3, 0.5) * rng.normal(size=3) / np.sqrt(3)
-        res.set_obstacle(p_obs)
+        res.set_knot_parameter(OBSTACLE, p_obs)
         res.calc(data, x, None, pin_data)
         res.calc_diff(data, x, None, pin_data)
         d = mujoco_at(h12, q, p_obs)
@@ -65,7 +65,9 @@ def test_clearance_residual(h12):
         err = np.linalg.norm(data.Rx[sep] - fd[sep]) / max(np.linalg.norm(fd[sep]), 1.0)
         assert err < 1e-5
         assert np.all(data.Rx[:, h12.nv :] == 0)
-    with pytest.raises(InvalidInputError, match="obstacle position"):
-        res.set_obstacle([0.0, np.nan, 1.0])
+    with pytest.raises(InvalidInputError, match="knot parameter 'obstacle' must be 3 finite numbers"):
+        res.set_knot_parameter(OBSTACLE, [0.0, np.nan, 1.0])
+    with pytest.raises(InvalidInputError, match="reads no knot parameter 'goal'"):
+        res.set_knot_parameter("goal", [0.0, 0.0, 1.0])
     with pytest.raises(CostConfigError, match="d_safe"):
         ClearanceResidual(h12, h12.nu, d_safe=-1.0)

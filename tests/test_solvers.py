@@ -746,3 +746,84 @@ def test_prepared_iterations_then_the_last_line_search_are_the_whole_solve(solve
     for bad in (0, 1.0, True, "2"):
         with pytest.raises(InvalidInputError, match="iterations"):
             solver.prepare(iterations=bad)
+
+
+# ---------------------------------------------------------------------- knot parameters
+class _TargetLQ(ActionModelLQ):
+    """An LQ knot that reads a knot parameter ``target`` (nx): its cost is 0.5 (x - t)ᵀQ(x - t) + ...,
+    through its linear term q = -Q t."""
+
+    @property
+    def knot_parameters(self):
+        return {"target": self.state.nx}
+
+    def set_knot_parameter(self, name, value):
+        if name != "target":
+            super().set_knot_parameter(name, value)
+        self.target = np.array(value, dtype=float)
+        self.q[:] = -self.Q @ self.target
+
+
+def _target_problem(seed: int = 0, skip: int = 2) -> ShootingProblem:
+    """A random LQ problem whose knots read ``target``, except running knot ``skip``."""
+    rng = np.random.default_rng(seed)
+    running = []
+    for k in range(T):
+        m = ActionModelLQ.random(NX, NU, rng)
+        if k != skip:
+            m.__class__ = _TargetLQ
+        running.append(m)
+    M = rng.standard_normal((NX, NX))  # noqa: N806
+    terminal = _TargetLQ(np.eye(NX), np.zeros((NX, 0)), M @ M.T / NX + np.eye(NX), np.zeros((0, 0)))
+    return ShootingProblem(rng.standard_normal(NX), running, terminal)
+
+
+def test_knot_parameters_reach_their_knots_and_void_the_evaluations():
+    """Row k of the values goes to knot k (row T to the terminal knot), a knot that does not read the
+    parameter keeps its own cost, and the evaluations and a preparation are void after it: the solve
+    then equals a fresh one on the same numbers."""
+    p = _target_problem()
+    assert p.knot_parameters == {"target": NX}
+    values = np.random.default_rng(1).normal(size=(T + 1, NX))
+    q_skipped = p.running_models[2].q.copy()
+    solver = SolverFDDP(p)
+    solver.prepare(iterations=1)
+    assert p.evaluated and p.differentiated
+    p.set_knot_parameter("target", values)
+    assert not p.evaluated and not p.differentiated
+    for k, m in enumerate((*p.running_models, p.terminal_model)):
+        if k == 2:
+            assert not hasattr(m, "target")
+            np.testing.assert_array_equal(m.q, q_skipped)
+        else:
+            np.testing.assert_array_equal(m.target, values[k])
+    with pytest.raises(InvalidInputError, match="needs prepare"):
+        solver.solve(max_iter=1, prepared=True)
+    xs, us, cost = kkt_solution(p)  # the LQ optimum with the new linear terms
+    sol = SolverFDDP(p).solve(max_iter=3)
+    np.testing.assert_allclose(sol.xs, xs, atol=1e-8)
+    assert sol.cost == pytest.approx(cost, rel=1e-9, abs=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("name", "values", "match"),
+    [
+        ("goal", np.zeros((T + 1, NX)), "no knot reads the knot parameter 'goal'"),
+        ("target", np.zeros((T, NX)), r"must have shape \(21, 6\), got \(20, 6\)"),
+        ("target", np.zeros(NX), r"must have shape \(21, 6\), got \(6,\)"),
+        ("target", np.where(np.arange(T + 1)[:, None] == 5, np.nan, np.zeros((T + 1, NX))), r"values at knots \[5\] are not finite"),
+        ("target", "near", "array of numbers"),
+    ],
+)
+def test_bad_knot_parameters_are_refused_before_any_knot_is_touched(name, values, match):
+    p = _target_problem()
+    p.set_knot_parameter("target", np.ones((T + 1, NX)))
+    p.calc()
+    with pytest.raises(InvalidInputError, match=match):
+        p.set_knot_parameter(name, values)
+    assert p.evaluated  # nothing changed
+    for k, m in enumerate((*p.running_models, p.terminal_model)):
+        if k != 2:
+            np.testing.assert_array_equal(m.target, np.ones(NX))
+    with pytest.raises(InvalidInputError, match="reads no knot parameter 'target'"):
+        p.running_models[2].set_knot_parameter("target", np.ones(NX))

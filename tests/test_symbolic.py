@@ -170,7 +170,7 @@ def _library(h12, fuse):
 
 def test_fused_group_path_equals_per_residual_path(h12):
     """Standing + CPS terms, obstacle in range: fused r, Rx (and the lazily filled J, Phi) = per-residual ones."""
-    from wbc_avoid.costs.avoidance import set_obstacle
+    from conftest import set_obstacle
 
     fused, plain = _library(h12, True), _library(h12, False)
     assert any(t.residual._fusable for t in fused) and not any(t.residual._fusable for t in plain)
@@ -205,7 +205,7 @@ def test_fused_group_path_equals_per_residual_path(h12):
 
 def test_fused_group_follows_parameters_and_obstacle_at_the_same_point(h12):
     """set_param / set_obstacle between two evaluations at the same x recompute the fused results."""
-    from wbc_avoid.costs.avoidance import set_obstacle
+    from conftest import set_obstacle
 
     terms = _library(h12, True)
     by = {t.name: t for t in terms}

@@ -78,7 +78,8 @@ def test_tail_value_is_the_riccati_value_of_the_standing_tail(h12):
     """The terminal ``tail_value`` term's Hessian equals the value Hessian at home of its standing
     problem (two knots here), from a dense Riccati recursion written out in the test on the
     problem's own derivatives; and it is symmetric positive semi-definite."""
-    from wbc_avoid.costs.avoidance import set_obstacle
+    from conftest import set_obstacle
+
     from wbc_avoid.solvers import ShootingProblem, SolverFDDP
     from wbc_avoid.task import TAIL_ITERATIONS, knot_model
 

@@ -30,7 +30,8 @@ import numpy as np
 import pinocchio as pin
 
 from .config import MPCConfig, preset
-from .costs.avoidance import SENSOR_SETS, AvoidanceConfig, set_obstacle, set_skin_faults
+from .costs import OBSTACLE
+from .costs.avoidance import SENSOR_SETS, AvoidanceConfig, set_skin_faults
 from .dynamics import IntegratedActionModel
 from .errors import InvalidInputError, SolverError, finite_number
 from .observation import BallisticObstacle, Observation, ObstacleModel
@@ -362,8 +363,7 @@ class AvoidMPC:
         if self.bounded:
             self._effort_bounds()
         far = np.tile(x[:3] + np.array([0.0, 0.0, 1e3]), (self.T + 1, 1))  # 1 km above: out of every sensor's range
-        for terms, p_obs in zip(self.avoidance, far, strict=True):
-            set_obstacle(terms, p_obs)
+        self.problem.set_knot_parameter(OBSTACLE, far)
         self._select_avoidance(far)
         self._set_standing_mode(True)
         self.solver.alphas = self._alphas
@@ -613,8 +613,7 @@ class AvoidMPC:
         if self.bounded:
             self._effort_bounds()
         obstacle = self.obstacle_model.predict(observation, lead + self.knot_times)
-        for terms, p_obs in zip(self.avoidance, obstacle, strict=True):
-            set_obstacle(terms, p_obs)
+        self.problem.set_knot_parameter(OBSTACLE, obstacle)
         on = self._select_avoidance(obstacle)
         fresh, self._avoid_was_on = on and not self._avoid_was_on, on
         standing = not on or (self.standing_after == "pass" and bool(np.all(np.diff(np.linalg.norm(obstacle - x[:3], axis=1)) > 0.0)))

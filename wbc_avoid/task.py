@@ -10,8 +10,8 @@ import casadi as ca
 import numpy as np
 
 from .config import MPCConfig
-from .costs import CostConfigError, CostSum, CostTerm, LinearStateResidual, Norm, NormKind
-from .costs.avoidance import AvoidanceConfig, avoidance_terms, set_obstacle
+from .costs import OBSTACLE, CostConfigError, CostSum, CostTerm, LinearStateResidual, Norm, NormKind
+from .costs.avoidance import AvoidanceConfig, avoidance_terms
 from .costs.contact_costs import contact_terms
 from .costs.features import JointPositions, JointVelocities
 from .costs.safety import ClearanceResidual
@@ -139,12 +139,12 @@ def tail_value_term(robot: Robot, config: MPCConfig, avoidance: AvoidanceConfig,
     n = round(duration / dt)
     flat = config.with_options(tail_value=0.0)
     start = config.transcription.horizon
-    model, avoid = knot_model(robot, flat, avoidance, terminal=False, dt=dt, start=start, obstacle_radius=obstacle_radius)
-    end, end_avoid = knot_model(robot, flat, avoidance, terminal=True, dt=dt, start=start + n * dt, obstacle_radius=obstacle_radius)
+    model, _ = knot_model(robot, flat, avoidance, terminal=False, dt=dt, start=start, obstacle_radius=obstacle_radius)
+    end, _ = knot_model(robot, flat, avoidance, terminal=True, dt=dt, start=start + n * dt, obstacle_radius=obstacle_radius)
     x_home = np.r_[robot.q_home, np.zeros(robot.nv)]
     far = x_home[:3] + np.array([0.0, 0.0, 1e3])  # 1 km above: out of every sensor's range
-    set_obstacle(avoid + end_avoid, far)
     problem = ShootingProblem(x_home, [model] * n, end)
+    problem.set_knot_parameter(OBSTACLE, np.tile(far, (n + 1, 1)))
     solver = SolverFDDP(problem, reg_init=config.solver.reg_init)
     solver.solve(np.tile(x_home, (n + 1, 1)), np.tile(robot.u_home, (n, 1)), max_iter=TAIL_ITERATIONS)
     problem.calc_diff()

@@ -17,6 +17,7 @@ class CostConfigError(WbcAvoidError, ValueError):
 from .cost_sum import CostSum, CostSumData, CostTerm, CostTermData  # noqa: E402
 from .norms import SINGULAR_HESSIAN_FLOOR, Norm, NormKind  # noqa: E402
 from .residuals import (  # noqa: E402
+    OBSTACLE,
     CoMPositionResidual,
     ControlResidual,
     FramePlacementData,
@@ -29,6 +30,7 @@ from .residuals import (  # noqa: E402
 )
 
 __all__ = [
+    "OBSTACLE",
     "SINGULAR_HESSIAN_FLOOR",
     "CoMPositionResidual",
     "ControlResidual",

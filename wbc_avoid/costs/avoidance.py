@@ -2,7 +2,7 @@
 
 Four terms, each a :class:`~wbc_avoid.costs.symbolic.SymbolicResidual` over
 :mod:`skin features <wbc_avoid.costs.skin_features>` (the obstacle position
-predicted at the knot is a parameter, set with :func:`set_obstacle`):
+predicted at the knot is the knot parameter :data:`~wbc_avoid.costs.residuals.OBSTACLE`):
 
 ``cps_proximity`` (63 entries, quadratic norm)
     With d_i the site-to-obstacle-surface distance and r = r_max:
@@ -91,6 +91,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import casadi as ca
 import numpy as np
@@ -103,7 +104,7 @@ from . import CostConfigError
 from .cost_sum import CostTerm
 from .features import CenterOfMass, Feature, FeatureGroup
 from .norms import Norm, NormKind
-from .safety import ClearanceResidual
+from .residuals import OBSTACLE
 from .skin_features import (
     FAR_AWAY,
     CPSDistances,
@@ -122,7 +123,6 @@ __all__ = [
     "AvoidanceConfig",
     "ObstacleResidual",
     "avoidance_terms",
-    "set_obstacle",
     "fault_model_range",
     "set_skin_faults",
 ]
@@ -276,8 +276,12 @@ class ObstacleResidual(SymbolicResidual):
             raise CostConfigError(f"{name}: ObstacleResidual features must not depend on the velocity")
         self._nv = self.features[0].nv
 
-    def set_obstacle(self, p_obs: np.ndarray) -> None:
-        """Set the obstacle centre [m] predicted at this knot on every obstacle feature (and ``p_obs``)."""
+    knot_parameters = MappingProxyType({OBSTACLE: 3})
+
+    def set_knot_parameter(self, name: str, value) -> None:
+        """The :data:`~wbc_avoid.costs.residuals.OBSTACLE` centre [m] predicted at this knot, set
+        on every obstacle feature (and the expression's ``p_obs``)."""
+        p_obs = self._knot_parameter(name, value)
         set_features_obstacle(self.features, p_obs)
         if "p_obs" in self._param_slices:
             self.set_param("p_obs", p_obs)  # invalidates the group
@@ -310,9 +314,6 @@ class ObstacleResidual(SymbolicResidual):
         np.matmul(rdata._Jt[idx].T, rdata._Phi[idx, :nv], out=rdata.Rx[:, :nv])
 
 
-_OBSTACLE_RESIDUALS = (ObstacleResidual, ClearanceResidual)
-
-
 _FAULT_PARAMS = {"cps": ("cps_offset", "cps_alive"), "tof": ("tof_error", "tof_alive")}
 
 
@@ -332,15 +333,6 @@ def set_skin_faults(terms: Iterable[CostTerm], faults: SkinFaults) -> None:
                     if value.size != res._param_slices[name].stop - res._param_slices[name].start:
                         raise CostConfigError(f"set_skin_faults: {name} has {value.size} sites, {res.name} has another count")
                     res.set_param(name, value)
-
-
-def set_obstacle(terms: Iterable[CostTerm], p_obs: np.ndarray) -> None:
-    """Set the predicted obstacle centre [m] on every term of a knot that reads it (the avoidance
-    terms and the clearance oracle, :class:`~wbc_avoid.costs.safety.ClearanceResidual`); others are skipped."""
-    for term in terms:
-        res = term.residual
-        if isinstance(res, _OBSTACLE_RESIDUALS):
-            res.set_obstacle(p_obs)
 
 
 # ---------------------------------------------------------------- expressions
@@ -452,7 +444,8 @@ def avoidance_terms(
 
     Returns:
         The terms named in ``config.term_names`` with the weights of
-        ``config.term_weights()``; set the obstacle with :func:`set_obstacle`.
+        ``config.term_weights()``. Each reads the knot parameter
+        :data:`~wbc_avoid.costs.residuals.OBSTACLE` (``set_knot_parameter``).
     """
     cfg = config or AvoidanceConfig()
     if not isinstance(cfg, AvoidanceConfig):

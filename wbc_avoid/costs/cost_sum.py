@@ -40,6 +40,7 @@ from .residuals import (
     ResidualData,
     StateResidual,
     kinematic_needs,
+    knot_parameter_value,
     link_revisions,
     unlink_revisions,
 )
@@ -489,6 +490,39 @@ class CostSum:
         """The level of :meth:`kinematic_needs`."""
         return self.kinematic_needs()[0]
 
+    @property
+    def knot_parameters(self) -> Mapping[str, int]:
+        """The knot parameters the terms' residuals read (every term, active or not), name -> size
+        (see :mod:`~wbc_avoid.costs.residuals`)."""
+        return MappingProxyType({name: size for name, (size, _) in self._parameter_readers().items()})
+
+    def set_knot_parameter(self, name: str, value) -> None:
+        """Set the knot parameter ``name`` on every term whose residual reads it (active or not);
+        InvalidInputError where no term reads it or the value does not fit."""
+        readers = self._parameter_readers().get(name)
+        if readers is None:
+            raise InvalidInputError(f"no cost term reads the knot parameter {name!r}; the terms read {sorted(self._parameter_readers())}")
+        value = knot_parameter_value(f"CostSum knot parameter {name!r}", name, value, readers[0])
+        for res in readers[1]:
+            res.set_knot_parameter(name, value)
+
+    def _parameter_readers(self) -> dict[str, tuple[int, tuple[Residual, ...]]]:
+        """name -> (size, the residuals that read it), cached until a term is edited."""
+        cached = self.__dict__.get("_readers_cache")
+        if cached is not None and cached[0] == self._revision.structure:
+            return cached[1]
+        readers: dict[str, tuple[int, tuple[Residual, ...]]] = {}
+        for t in self._terms.values():
+            for name, size in t._residual.knot_parameters.items():
+                known = readers.get(name, (size, ()))
+                if known[0] != size:
+                    raise CostConfigError(
+                        f"cost term {t.name!r} reads the knot parameter {name!r} with size {size}, another term with size {known[0]}"
+                    )
+                readers[name] = (size, (*known[1], t._residual))
+        self._readers_cache = (self._revision.structure, readers)
+        return readers
+
     def _get(self, name: str) -> CostTerm:
         try:
             return self._terms[name]
@@ -509,6 +543,12 @@ class CostSum:
             )
         if self.terminal and res.uses_u:
             raise CostConfigError(f"cost term {term.name!r}: its residual uses u, which a terminal cost does not have")
+        known = self.knot_parameters
+        for name, size in res.knot_parameters.items():
+            if known.get(name, size) != size:
+                raise CostConfigError(
+                    f"cost term {term.name!r} reads the knot parameter {name!r} with size {size}; the sum's other terms read {known[name]}"
+                )
         self._terms[term.name] = term
         rev = self._revision
         term._sums = (*term._sums, rev)

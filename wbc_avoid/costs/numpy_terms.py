@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Callable, Mapping, Sequence
+from types import MappingProxyType
 
 import numpy as np
 import pinocchio as pin
@@ -27,8 +28,8 @@ from . import CostConfigError
 from .contact_costs import wrench_cone_matrix
 from .cost_sum import CostTerm
 from .features import Feature, FeatureGroup
-from .residuals import Residual, ResidualData
-from .skin_features import set_features_obstacle
+from .residuals import OBSTACLE, Residual, ResidualData
+from .skin_features import ObstacleFeature, set_features_obstacle
 from .standing import (
     CAPTURE_TIME,
     FOOT_DISTANCE_EPS,
@@ -364,6 +365,9 @@ class _NumpyGroupData:
 _GROUPS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
+_READS_OBSTACLE = MappingProxyType({OBSTACLE: 3})
+
+
 class NumpyResidual(Residual):
     """``r = g(phi, p, u)`` with a hand-written numpy g (module docstring); same features and chain rule as SymbolicResidual.
 
@@ -407,6 +411,7 @@ class NumpyResidual(Residual):
         self._Phi_u = np.zeros((off, nu))
         r, _, _ = g(self._blocks_of(np.ones(off)), self.p, np.zeros(nu) if self._expr_u else None)
         super().__init__(np.asarray(r).size, ndx, nu)
+        self._reads_obstacle = "p_obs" in self.p or any(isinstance(f, ObstacleFeature) for f in self.features)
         self._group = None
         if group is not None and not self.uses_u and self.features:
             ng = _GROUPS.get(group)
@@ -426,8 +431,15 @@ class NumpyResidual(Residual):
         if self._group is not None:
             self._group.group.invalidate()
 
-    def set_obstacle(self, p_obs: np.ndarray) -> None:
-        """Set the obstacle centre [m] on every obstacle feature (and ``p_obs``)."""
+    @property
+    def knot_parameters(self) -> Mapping[str, int]:
+        """The obstacle centre where a feature or the expression reads it, else none."""
+        return _READS_OBSTACLE if self._reads_obstacle else MappingProxyType({})
+
+    def set_knot_parameter(self, name: str, value) -> None:
+        """The :data:`~wbc_avoid.costs.residuals.OBSTACLE` centre [m] predicted at this knot
+        (where the residual reads it), set on every obstacle feature (and ``p_obs``)."""
+        p_obs = self._knot_parameter(name, value)
         set_features_obstacle(self.features, p_obs)
         if "p_obs" in self.p:
             self.set_param("p_obs", p_obs)  # invalidates the group

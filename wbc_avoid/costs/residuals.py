@@ -23,11 +23,24 @@ only the declared frames' ``oMf`` are then updated.
 
 Entries of ``Rx``/``Ru`` a residual does not depend on stay zero: they are zero
 when the data is created and no residual writes them.
+
+Knot parameters. What a knot's residual reads besides (x, u) and the kinematics and that changes
+from one knot and one replan to the next (the obstacle centre predicted at the knot, the
+:data:`OBSTACLE` parameter) is a *knot parameter*: a residual declares the ones it reads in
+``knot_parameters`` (name -> size) and takes their values through
+:meth:`Residual.set_knot_parameter`, the one way in. A
+:class:`~wbc_avoid.costs.cost_sum.CostSum` forwards a parameter to every term that reads it, a
+knot to its costs, and :meth:`ShootingProblem.set_knot_parameter
+<wbc_avoid.solvers.problem.ShootingProblem.set_knot_parameter>` sets a value per knot (and voids
+the problem's evaluations). Like Crocoddyl's references, the value is held by the knot's residual
+object, which each knot owns.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from types import MappingProxyType
 
 import numpy as np
 import pinocchio as pin
@@ -38,6 +51,7 @@ from ..state import StateMultibody
 from . import CostConfigError
 
 __all__ = [
+    "OBSTACLE",
     "CoMPositionResidual",
     "ControlResidual",
     "FramePlacementData",
@@ -51,7 +65,23 @@ __all__ = [
     "kinematic_frames",
     "kinematic_level",
     "kinematic_needs",
+    "knot_parameter_value",
 ]
+
+OBSTACLE = "obstacle"
+"""Name of the knot parameter that is the obstacle centre [m] (world frame, 3) predicted at the knot."""
+
+
+def knot_parameter_value(owner: str, name: str, value, size: int) -> np.ndarray:
+    """``value`` as a float vector of ``size`` finite numbers (a knot parameter's value), or
+    InvalidInputError naming the parameter, its owner and the value."""
+    try:
+        v = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{owner}: knot parameter {name!r} must be {size} finite numbers, got {value!r}") from None
+    if v.shape != (size,) or not np.isfinite(v).all():
+        raise InvalidInputError(f"{owner}: knot parameter {name!r} must be {size} finite numbers, got {value!r}")
+    return v
 
 
 class ResidualData:
@@ -84,8 +114,11 @@ class Residual(ABC):
             ``"none"``, ``"position"`` or ``"velocity"`` (default); see :func:`kinematic_level`.
         frames: ids of the frames whose ``oMf`` it reads, or None (default: any frame); see
             :func:`kinematic_frames`.
+        knot_parameters: the knot parameters it reads, name -> size (module docstring; default
+            none), set with :meth:`set_knot_parameter`.
     """
 
+    knot_parameters: Mapping[str, int] = MappingProxyType({})
     uses_x: bool = True
     uses_u: bool = False
     uses_v: bool | None = None
@@ -109,6 +142,18 @@ class Residual(ABC):
     @abstractmethod
     def calc_diff(self, rdata: ResidualData, x: np.ndarray, u: np.ndarray | None, pin_data: pin.Data | None) -> None:
         """Fill ``rdata.Rx`` (tangent of x) and ``rdata.Ru``; ``calc`` ran at the same point."""
+
+    def set_knot_parameter(self, name: str, value) -> None:
+        """Set the value of the knot parameter ``name`` (one of ``knot_parameters``) this residual
+        reads; InvalidInputError for a name it does not read or a value of the wrong size or not finite."""
+        raise InvalidInputError(f"{type(self).__name__} reads no knot parameter {name!r} (it reads {sorted(self.knot_parameters)})")
+
+    def _knot_parameter(self, name: str, value) -> np.ndarray:
+        """The checked value of the declared knot parameter ``name`` (for :meth:`set_knot_parameter`)."""
+        size = self.knot_parameters.get(name)
+        if size is None:
+            Residual.set_knot_parameter(self, name, value)  # raises
+        return knot_parameter_value(type(self).__name__, name, value, size)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(nr={self.nr}, ndx={self.ndx}, nu={self.nu})"

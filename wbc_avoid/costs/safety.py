@@ -7,20 +7,20 @@
   collision shape (coal signed distance to the obstacle sphere, fixed pair
   order), also for the rectify norm: zero cost while every shape keeps
   ``d_safe`` away, a penalty growing with the penetration of that margin.
-  The obstacle position is a parameter, set per knot with
-  :meth:`ClearanceResidual.set_obstacle`.
+  The obstacle position is the knot parameter :data:`~wbc_avoid.costs.residuals.OBSTACLE`.
 """
 
 from __future__ import annotations
 
+from types import MappingProxyType
+
 import numpy as np
 import pinocchio as pin
 
-from ..errors import InvalidInputError
 from ..robot import Robot
 from ..sensors.clearance import ClearanceData, ClearanceModel
 from . import CostConfigError
-from .residuals import Residual, ResidualData
+from .residuals import OBSTACLE, Residual, ResidualData
 
 __all__ = ["ClearanceResidual", "ClearanceResidualData", "JointLimitResidual"]
 
@@ -79,12 +79,11 @@ class ClearanceResidual(Residual):
         self.d_safe = float(d_safe)
         self.obstacle = np.array([0.0, 0.0, 1e6])  # far away until set
 
-    def set_obstacle(self, p_obs: np.ndarray) -> None:
-        """Obstacle centre [m] predicted at this knot."""
-        p = np.asarray(p_obs, dtype=float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise InvalidInputError(f"obstacle position must be 3 finite numbers, got {p_obs!r}")
-        self.obstacle[:] = p
+    knot_parameters = MappingProxyType({OBSTACLE: 3})
+
+    def set_knot_parameter(self, name: str, value) -> None:
+        """The :data:`~wbc_avoid.costs.residuals.OBSTACLE` centre [m] predicted at this knot."""
+        self.obstacle[:] = self._knot_parameter(name, value)
 
     def create_data(self) -> ClearanceResidualData:
         return ClearanceResidualData(self)

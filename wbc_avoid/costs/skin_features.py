@@ -2,10 +2,11 @@
 
 These are :class:`~wbc_avoid.costs.features.Feature` s whose value depends on
 the obstacle sphere (centre ``p_obs`` [m], radius R [m]). The obstacle centre is
-a *model parameter* of the feature, not part of the state: the MPC sets the
-position predicted at each knot with :meth:`ObstacleFeature.set_obstacle`
-(every knot owns its own feature objects). Until it is set the obstacle sits at
-:data:`FAR_AWAY`, out of range of every sensor.
+a *model parameter* of the feature, not part of the state: a residual over these features
+takes the position predicted at its knot as the knot parameter
+:data:`~wbc_avoid.costs.residuals.OBSTACLE` and hands it to them with
+:meth:`ObstacleFeature.set_obstacle` (every knot owns its own feature objects). Until it is set
+the obstacle sits at :data:`FAR_AWAY`, out of range of every sensor.
 
 Sparsity ("gating"). Only sensors near the obstacle can be active in the
 avoidance costs. A feature built with ``active_range=r`` writes the Jacobian
@@ -204,7 +205,7 @@ class ObstacleFeature(Feature):
     def set_obstacle(self, p_obs: np.ndarray) -> None:
         """Set the obstacle centre [m] (world frame) this feature measures against."""
         p = np.asarray(p_obs, dtype=float).reshape(-1)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
+        if p.shape != (3,) or not np.isfinite(p).all():
             raise CostConfigError(f"{self.name}: obstacle position must be 3 finite numbers, got {p_obs!r}")
         self.p_obs[:] = p
         self._seen = (-1, -1)

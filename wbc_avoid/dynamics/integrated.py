@@ -76,7 +76,8 @@ See :class:`wbc_avoid.costs.features.ContactForces`.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from types import MappingProxyType
 
 import numpy as np
 import pinocchio as pin
@@ -335,6 +336,19 @@ class IntegratedActionModel(ActionModel):
 
     def create_data(self) -> IntegratedActionData:
         return IntegratedActionData(self)
+
+    @property
+    def knot_parameters(self) -> Mapping[str, int]:
+        """The knot parameters its costs read (:attr:`CostSum.knot_parameters
+        <wbc_avoid.costs.cost_sum.CostSum.knot_parameters>`; none without costs)."""
+        return getattr(self.costs, "knot_parameters", MappingProxyType({}))
+
+    def set_knot_parameter(self, name: str, value) -> None:
+        """Hand the knot parameter ``name`` to the costs (:meth:`CostSum.set_knot_parameter
+        <wbc_avoid.costs.cost_sum.CostSum.set_knot_parameter>`)."""
+        if self.costs is None or name not in self.knot_parameters:
+            super().set_knot_parameter(name, value)  # raises
+        self.costs.set_knot_parameter(name, value)
 
     @classmethod
     def create_batch(cls, models, datas, F, L) -> _KnotBatch | None:  # noqa: N803

@@ -11,14 +11,24 @@ same point) fills the derivatives, all with respect to the tangent space:
 
 A terminal knot is called with ``u=None``: it fills ``cost``, ``Lx``, ``Lxx``
 only (``xnext`` is x).
+
+A knot may read *knot parameters* besides (x, u): values that change from knot to knot and from
+one solve to the next (the obstacle centre predicted at the knot). It declares them in
+``knot_parameters`` (name -> size) and takes their values through :meth:`ActionModel.set_knot_parameter`;
+:meth:`ShootingProblem.set_knot_parameter <wbc_avoid.solvers.problem.ShootingProblem.set_knot_parameter>`
+sets one value per knot.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Protocol
 
 import numpy as np
+
+from ..errors import InvalidInputError
 
 
 class KnotBatch(Protocol):
@@ -78,6 +88,16 @@ class ActionModel(ABC):
         """A :class:`KnotBatch` of these running knots (all of this class) writing into the
         problem's stacked derivatives ``F`` and ``L``, or None (the default: knot by knot)."""
         return None
+
+    @property
+    def knot_parameters(self) -> Mapping[str, int]:
+        """The knot parameters this knot reads, name -> size (module docstring; default: none)."""
+        return MappingProxyType({})
+
+    def set_knot_parameter(self, name: str, value) -> None:
+        """Set the knot parameter ``name`` (one of :attr:`knot_parameters`); InvalidInputError for a
+        name it does not read or a value that does not fit."""
+        raise InvalidInputError(f"{type(self).__name__} reads no knot parameter {name!r}")
 
     @abstractmethod
     def calc(self, data: ActionData, x: np.ndarray, u: np.ndarray | None = None) -> None:

@@ -160,6 +160,45 @@ class ShootingProblem:
         self._copy_x0(x0)
         self._first_gap()
 
+    # ------------------------------------------------------------------ knot parameters
+    @property
+    def knot_parameters(self) -> dict[str, int]:
+        """The knot parameters some knot reads, name -> size (see :mod:`~wbc_avoid.solvers.action`)."""
+        out: dict[str, int] = {}
+        for m in (*self.running_models, self.terminal_model):
+            out.update(m.knot_parameters)
+        return out
+
+    def set_knot_parameter(self, name: str, values) -> None:
+        """Set the knot parameter ``name``: ``values`` (T+1, size), row k for knot k (row T the
+        terminal knot), given to every knot that reads it; the others skip their row. The
+        evaluations and derivatives at (xs, us) are void after it (a prepared solve then refuses
+        to go on). InvalidInputError, before any knot is touched, for a name no knot reads or
+        values of another shape or not finite."""
+        models = (*self.running_models, self.terminal_model)
+        sizes = [m.knot_parameters.get(name) for m in models]
+        readers = [k for k, n in enumerate(sizes) if n is not None]
+        if not readers:
+            raise InvalidInputError(f"no knot reads the knot parameter {name!r}; the knots read {sorted(self.knot_parameters)}")
+        size = sizes[readers[0]]
+        try:
+            v = np.asarray(values, dtype=float)
+        except (TypeError, ValueError):
+            raise InvalidInputError(
+                f"knot parameter {name!r}: values must be a ({self.T + 1}, {size}) array of numbers, got {values!r}"
+            ) from None
+        if v.shape != (self.T + 1, size):
+            raise InvalidInputError(f"knot parameter {name!r}: values must have shape ({self.T + 1}, {size}), got {v.shape}")
+        bad = np.flatnonzero(~np.isfinite(v).all(axis=1))
+        if bad.size:
+            raise InvalidInputError(f"knot parameter {name!r}: values at knots {bad[:5].tolist()} are not finite ({v[bad[0]]!r})")
+        for k in readers:
+            if sizes[k] != size:
+                raise InvalidInputError(f"knot parameter {name!r} has size {sizes[k]} at knot {k}, {size} at knot {readers[0]}")
+        self._calc_valid = self._diff_valid = False
+        for k in readers:
+            models[k].set_knot_parameter(name, v[k])
+
     @property
     def differentiated(self) -> bool:
         """The stacked derivatives are those at the current (xs, us)."""

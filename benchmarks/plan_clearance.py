@@ -17,25 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-import pinocchio as pin
-
 HERE = Path(__file__).resolve().parent
-
-
-def predicted_clearance(clearance, cdata, pdata, xs: np.ndarray, obstacle: np.ndarray) -> tuple[float, int, str]:
-    """(smallest clearance [m], knot, shape name) between the states ``xs`` (K, nx) and the obstacle
-    centres ``obstacle`` (K, 3), knot by knot (``clearance``: a ClearanceModel, ``cdata`` its data,
-    ``pdata`` a Pinocchio data of its model)."""
-    model = clearance.model
-    best = (np.inf, -1, "")
-    for k, (x, p) in enumerate(zip(xs, obstacle, strict=True)):
-        pin.forwardKinematics(model, pdata, x[: model.nq])  # the joint placements ClearanceModel.calc reads
-        clearance.calc(cdata, pdata, p)
-        i = int(np.argmin(cdata.clearance))
-        if cdata.clearance[i] < best[0]:
-            best = (float(cdata.clearance[i]), k, clearance.names[i])
-    return best
 
 
 def run(robot, mpc, trajectory, duration: float) -> tuple[object, list[tuple[float, float, int, str]]]:
@@ -51,7 +33,7 @@ def run(robot, mpc, trajectory, duration: float) -> tuple[object, list[tuple[flo
     def logged_plan(observation):
         out = plan(observation)
         obstacle = mpc.obstacle_model.predict(observation, mpc.knot_times)
-        log.append((observation.time, *predicted_clearance(clearance, cdata, pdata, mpc.problem.xs, obstacle)))
+        log.append((observation.time, *clearance.along(cdata, pdata, mpc.problem.xs, obstacle)))
         return out  # the episode applies it
 
     mpc.plan = logged_plan

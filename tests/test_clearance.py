@@ -116,3 +116,50 @@ def test_clearance_jacobians_when_overlapping(h12):
             assert err < 1e-5, (kind, err)
             fd_obs = np.array([(clearance(q, p_obs + eps * e) - clearance(q, p_obs - eps * e))[0] / (2 * eps) for e in np.eye(3)])
             np.testing.assert_allclose(data.d_obs[k], fd_obs, atol=1e-6, err_msg=kind)
+
+
+def test_clearance_along_a_trajectory_is_the_smallest_over_knots_and_shapes(h12):
+    """``along`` gives the smallest clearance over every knot and shape, with its knot and shape,
+    each knot against its own obstacle centre (checked against MuJoCo's distances), and refuses
+    mismatched arrays."""
+    import pytest
+
+    from wbc_avoid import InvalidInputError
+
+    model = ClearanceModel(h12)
+    data, pin_data = model.create_data(), h12.model.createData()
+    rng = np.random.default_rng(7)
+    xs, centres = [], []
+    for _ in range(4):
+        q, v = random_state(h12, rng)
+        xs.append(np.r_[q, v])
+        centres.append(kinematics_at(h12, q).oMf[h12.frame_id("torso_link")].translation + rng.uniform(-0.5, 0.5, size=3))
+    xs, centres = np.array(xs), np.array(centres)
+    best, knot, shape = model.along(data, pin_data, xs, centres)
+    mj = h12.mj_model
+    truth = np.zeros((len(xs), len(model.names)))
+    for k, (x, p) in enumerate(zip(xs, centres, strict=True)):
+        d = mujoco_at(h12, x[: h12.nq], p)
+        truth[k] = [mujoco.mj_geomDistance(mj, d, mj.geom(n).id, mj.geom("obstacle").id, 10.0, None) for n in model.names]
+    k, i = np.unravel_index(np.argmin(truth), truth.shape)
+    assert (knot, shape) == (k, model.names[i])
+    assert best == pytest.approx(truth[k, i], abs=1e-6)
+    with pytest.raises(InvalidInputError, match="obstacle centres"):
+        model.along(data, pin_data, xs, centres[:3])
+
+
+def test_predicted_clearance_finds_the_colliding_knot_and_shape(h12):
+    model = ClearanceModel(h12)
+    cdata, pdata = model.create_data(), h12.model.createData()
+    x = np.r_[h12.q_home, np.zeros(h12.nv)]
+    xs = np.tile(x, (3, 1))
+    far = np.array([10.0, 0.0, 1.0])
+    pelvis = h12.q_home[:3].copy()  # the obstacle centre at the pelvis origin: a deep collision
+    c, k, shape = model.along(cdata, pdata, xs, np.array([far, pelvis, far]))
+    assert k == 1 and shape == "pelvis_box" and c < -0.1
+    c_far, _, _ = model.along(cdata, pdata, xs, np.array([far, far, far]))
+    assert c_far > 9.0
+    # 0.5 m straight ahead of the pelvis at its height, the obstacle (radius 0.15 m) misses by more than 0.1 m
+    ahead = pelvis + np.array([0.5, 0.0, 0.0])
+    c_ahead, _, _ = model.along(cdata, pdata, xs[:1], ahead[None])
+    assert 0.1 < c_ahead < 0.35

@@ -21,6 +21,7 @@ GROUPS = {"transcription": Transcription, "solver": SolverSettings, "replan": Re
 DEFAULTS = {
     "horizon": 1.0, "dt": 0.015, "n_knots": None, "pd_theta": 1.0,
     "max_iter": 2, "warmup_iter": 10, "standing_iter": None, "standing_tol": None, "dodge_iter": 30, "dodge_seeds": [],
+    "dodge_score": "cost",
     "time_budget": None, "reg_init": 0.0, "reg_vxx": False, "adaptive_line_search": False, "bounded": True,
     "effort_bounds": "none",
     "replan_rate": 50.0, "feedback_gain": 0.0, "warm_start": None, "targets": "hold", "lookahead": None, "standing_after": "pass",
@@ -70,6 +71,8 @@ def test_max_iter_must_be_an_integer_of_at_least_one(bad):
         ({"adaptive_line_search": "yes"}, "solver.adaptive_line_search"),
         ({"reg_vxx": 1}, "solver.reg_vxx"),
         ({"effort_bounds": "widen"}, "solver.effort_bounds"),
+        ({"dodge_score": "head"}, "solver.dodge_score"),
+        ({"dodge_score": 1}, "solver.dodge_score"),
         ({"dodge_seeds": "crouch"}, "solver.dodge_seeds"),
         ({"dodge_seeds": [5]}, "solver.dodge_seeds[0]"),
         ({"dodge_seeds": [{"left_knee_joint": float("nan")}]}, "solver.dodge_seeds[0]['left_knee_joint']"),

@@ -354,7 +354,7 @@ def test_dodge_seeds_keep_the_lowest_cost_start(h12):
     start and each seed (the docstring's example: seed-0 trajectory 13, where the start from home keeps
     a torso collision and the crouch seed dodges); later replans with the obstacle in reach do not
     restart, and a new obstacle after replans without one does."""
-    from conftest import BENCHMARKS, load_benchmark
+    from conftest import BENCHMARKS
 
     from wbc_avoid.launcher import load_trajectories
     from wbc_avoid.sensors.clearance import ClearanceModel
@@ -364,14 +364,13 @@ def test_dodge_seeds_keep_the_lowest_cost_start(h12):
     obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), p_obs, v_obs)
     seeded = AvoidMPC(h12, sensors="cps", sensing_range=0.15, dodge_seeds=["crouch"], dodge_iter=30)
     plain = AvoidMPC(h12, sensors="cps", sensing_range=0.15, warmup_iter=30)  # the warm start alone, as many iterations
-    clearance = load_benchmark("plan_clearance").predicted_clearance
     model = ClearanceModel(h12, obstacle_radius=0.15)
     cleared = []
     for mpc in (seeded, plain):
         mpc.reset(obs)
         mpc.act(obs)
         predicted = mpc.obstacle_model.predict(obs, mpc.knot_times)
-        cleared.append(clearance(model, model.create_data(), h12.model.createData(), mpc.problem.xs, predicted)[0])
+        cleared.append(model.along(model.create_data(), h12.model.createData(), mpc.problem.xs, predicted)[0])
     assert seeded.stats()["dodge_starts"] == {"crouch": 1}
     assert seeded.stats_.costs[0] < 0.6 * plain.stats_.costs[0]  # 1095 against 2649 (docstring)
     # the crouch plan dodges by more than the warm start's (which collided when the first plan started
@@ -387,6 +386,64 @@ def test_dodge_seeds_keep_the_lowest_cost_start(h12):
     near = Observation(3 * seeded.replan_period, later.q, later.v, p_obs, v_obs)
     seeded.act(near)  # a new obstacle: the starts again
     assert sum(seeded.stats()["dodge_starts"].values()) == 2
+
+
+def test_dodge_score_clearance_keeps_the_cheapest_plan_that_clears_the_whole_body(h12, monkeypatch):
+    """With ``dodge_score="clearance"`` every start's plan is checked with coal against the predicted
+    obstacle (its clearance recorded, in start order); the kept plan is the cheapest that predicts no
+    collision, else the one with the largest clearance, whatever the costs say."""
+    from wbc_avoid.sensors.clearance import ClearanceModel
+
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([0.9, 0.05, 1.1]), np.array([-5.0, 0.0, 0.0]))
+    seeds = ["crouch", "twist_left", "twist_right"]
+    options = dict(sensors="cps", sensing_range=0.25, horizon=0.3, dodge_seeds=seeds, dodge_iter=2)
+    seen = []
+    along = ClearanceModel.along
+
+    def spy(self, data, pin_data, xs, obstacle):
+        out = along(self, data, pin_data, xs, obstacle)
+        seen.append((out[0], xs.copy(), obstacle.copy()))
+        return out
+
+    monkeypatch.setattr(ClearanceModel, "along", spy)
+    mpc = AvoidMPC(h12, **options, dodge_score="clearance")
+    mpc.reset(obs)
+    costs = []
+    solve = mpc.solver.solve
+    mpc.solver.solve = lambda *a, **k: costs.append((s := solve(*a, **k)).cost) or s
+    mpc.act(obs)
+    assert len(seen) == len(costs) == 4 and mpc.stats()["dodge_clearances_m"] == [round(c, 5) for c, _, _ in seen]
+    predicted = mpc.obstacle_model.predict(obs, mpc.knot_times)
+    fresh = ClearanceModel(h12, obstacle_radius=mpc.config_radius)
+    for c, xs, centres in seen:  # each on its own plan's states, against the obstacle predicted at the knots
+        np.testing.assert_array_equal(centres, predicted)
+        assert along(fresh, fresh.create_data(), h12.model.createData(), xs, centres)[0] == c
+    names = ["warm start", *seeds]
+    clear = [i for i, (c, _, _) in enumerate(seen) if c >= 0.0]
+    best = min(clear, key=lambda i: costs[i]) if clear else max(range(4), key=lambda i: seen[i][0])
+    assert mpc.stats()["dodge_starts"] == {names[best]: 1}
+    np.testing.assert_array_equal(mpc.problem.xs, seen[best][1])
+
+    # the rule itself, on made-up clearances: the cheapest start collides, a dearer one clears
+    for fake, expect in (([-0.05, 0.02, 0.03, -0.01], "clears"), ([-0.05, -0.2, -0.01, -0.3], "largest")):
+        mpc = AvoidMPC(h12, **options, dodge_score="clearance")
+        mpc.reset(obs)
+        costs.clear()
+        solve = mpc.solver.solve
+        mpc.solver.solve = lambda *a, solve=solve, **k: costs.append((s := solve(*a, **k)).cost) or s
+        values = iter(fake)
+        monkeypatch.setattr(ClearanceModel, "along", lambda self, *a, values=values: (next(values), 0, "torso_box"))
+        mpc.act(obs)
+        clear = [i for i, c in enumerate(fake) if c >= 0.0]
+        best = min(clear, key=lambda i: costs[i]) if expect == "clears" else int(np.argmax(fake))
+        assert mpc.stats()["dodge_starts"] == {names[best]: 1}, (fake, costs)
+    by_cost = AvoidMPC(h12, **options)
+    by_cost.reset(obs)
+    costs.clear()
+    solve = by_cost.solver.solve
+    by_cost.solver.solve = lambda *a, **k: costs.append((s := solve(*a, **k)).cost) or s
+    by_cost.act(obs)
+    assert by_cost.stats()["dodge_starts"] == {names[int(np.argmin(costs))]: 1} and by_cost.stats()["dodge_clearances_m"] == []
 
 
 def test_failed_dodge_replan_is_retried(h12):

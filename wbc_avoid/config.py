@@ -393,6 +393,13 @@ class SolverSettings(_Group):
             and 5 losses on the first 31 of seed 1, where crouches that take the torso sites out
             of the path bring the head sphere (no skin) into it (``benchmarks/RESULTS.md``). Not
             in the paper; () leaves the first plan as it was.
+        dodge_score: how that replan picks among its starts' plans. "cost": the lowest cost, which
+            reads only the modelled skin. "clearance": a score that sees the whole body. Each plan's
+            states are checked against the obstacle predicted at its knots with coal, every
+            collision shape included (head, shoulders, legs;
+            :meth:`~wbc_avoid.sensors.ClearanceModel.along`). The lowest-cost plan among those that
+            predict no collision (clearance >= 0 m) is kept; where every plan predicts one, the
+            plan whose clearance is largest. The cost inside each solve still reads only the skin.
         time_budget: wall-clock time per replan [s] (None: no budget); with
             :attr:`ReplanSettings.prepare`, of its feedback phase (the preparation has none).
         reg_init: initial Levenberg–Marquardt regularisation of the solver at each replan.
@@ -443,6 +450,7 @@ class SolverSettings(_Group):
     standing_tol: float | None = None
     dodge_iter: int = 30
     dodge_seeds: tuple[str | Mapping[str, float], ...] = ()
+    dodge_score: Literal["cost", "clearance"] = "cost"
     time_budget: float | None = None
     reg_init: float = 0.0
     reg_vxx: bool = False

@@ -37,6 +37,7 @@ from .errors import InvalidInputError, SolverError, finite_number
 from .observation import BallisticObstacle, Observation, ObstacleModel
 from .perturbation import SkinFaults
 from .robot import Robot
+from .sensors.clearance import ClearanceModel
 from .solvers import ShootingProblem, Solution, SolverBoxFDDP, SolverFDDP
 from .task import knot_model, running_weight_scale
 
@@ -70,7 +71,9 @@ class MPCStats:
     ``MPCConfig.replan.prepare`` in a real-time loop, the feedback phase only). ``prepare_time``:
     the standing plan :meth:`AvoidMPC.reset` solves; ``preparation_times``: the wall time [s] of
     every :meth:`AvoidMPC.prepare`, and ``lags`` how much later [s] than the time it prepared for
-    each prepared replan's observation came."""
+    each prepared replan's observation came. ``dodge_starts``: how often each start of the replan
+    with dodge seeds was kept; ``dodge_clearances``: with ``dodge_score="clearance"``, every start's
+    predicted clearance [m], in start order."""
 
     replans: int = 0
     iterations: int = 0
@@ -81,6 +84,7 @@ class MPCStats:
     last_error: str = ""
     costs: list[float] = field(default_factory=list)
     dodge_starts: dict[str, int] = field(default_factory=dict)
+    dodge_clearances: list[float] = field(default_factory=list)
     plan_times: list[float] = field(default_factory=list)
     prepare_time: float = 0.0
     preparation_times: list[float] = field(default_factory=list)
@@ -97,6 +101,7 @@ class MPCStats:
             "mean_iterations": round(self.iterations / self.replans, 3) if self.replans else 0.0,
             "last_error": self.last_error,
             "dodge_starts": dict(self.dodge_starts),
+            "dodge_clearances_m": [round(c, 5) for c in self.dodge_clearances],
             "prepare_time": round(self.prepare_time, 6),
             "replan_ms": [round(1e3 * t, 2) for t in self.plan_times],
             "preparation_ms": [round(1e3 * t, 2) for t in self.preparation_times],
@@ -124,6 +129,9 @@ DODGE_SEEDS: dict[str, dict[str, float]] = {
         "left_knee_joint": 0.8, "right_knee_joint": 0.8,
         "left_ankle_pitch_joint": -0.4, "right_ankle_pitch_joint": -0.4,
     },
+    # the torso turned 0.6 rad about the vertical (left: counter-clockwise seen from above)
+    "twist_left": {"torso_joint": 0.6},
+    "twist_right": {"torso_joint": -0.6},
 }  # fmt: skip
 """Named dodge seeds for ``AvoidMPC(dodge_seeds=...)``: offsets [rad] of joint position targets
 from ``home``, by joint name (joints not named keep their home target)."""
@@ -265,6 +273,7 @@ class AvoidMPC:
         self._joint_lb = np.array(self.problem.u_lb[0])
         self._joint_ub = np.array(self.problem.u_ub[0])
         self.dodge_seeds = self._dodge_offsets(solver.dodge_seeds)
+        self._clearance: ClearanceModel | None = None  # dodge_score="clearance", built at first use
         self._avoid_was_on = False
         self._ready = False  # reset() starts an episode
         self.stats_ = MPCStats()
@@ -686,7 +695,9 @@ class AvoidMPC:
         p = self.problem
         warm_xs, warm_us = p.xs.copy(), p.us.copy()
         budget = None if self.time_budget is None else self.time_budget / (1 + len(self.dodge_seeds))
+        by_clearance = self.config.solver.dodge_score == "clearance"
         kept: tuple[Solution, str, np.ndarray, np.ndarray] | None = None
+        kept_score: tuple[float, float] | None = None
         spent, errors = 0, []
         for name, offset in (("warm start", None), *self.dodge_seeds.items()):
             if offset is None:
@@ -705,8 +716,10 @@ class AvoidMPC:
             spent += solution.iterations
             if not (np.isfinite(solution.cost) and np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))):
                 errors.append(f"{name}: non-finite plan")
-            elif kept is None or solution.cost < kept[0].cost:
-                kept = (solution, name, p.u_lb.copy(), p.u_ub.copy())
+                continue
+            score = self._dodge_score(solution, obstacle) if by_clearance else (0.0, solution.cost)
+            if kept_score is None or score < kept_score:
+                kept, kept_score = (solution, name, p.u_lb.copy(), p.u_ub.copy()), score
         if kept is None:
             raise SolverError("every start of the dodge replan failed: " + "; ".join(errors)[:180])
         solution, name, lb, ub = kept
@@ -715,6 +728,18 @@ class AvoidMPC:
         self.stats_.iterations += spent - solution.iterations
         self.stats_.dodge_starts[name] = self.stats_.dodge_starts.get(name, 0) + 1
         return solution
+
+    def _dodge_score(self, solution: Solution, obstacle: np.ndarray) -> tuple[float, float]:
+        """The ``dodge_score="clearance"`` rank of a start's plan (lower is better): (0, cost)
+        where the plan predicts no collision with the obstacle centres ``obstacle`` (T+1, 3) [m]
+        on any collision shape, else (1, -clearance [m]). The clearance goes to
+        ``stats()["dodge_clearances"]``."""
+        if self._clearance is None:
+            self._clearance = ClearanceModel(self.robot, obstacle_radius=self.config_radius)
+            self._clearance_data = (self._clearance.create_data(), self.robot.model.createData())
+        clearance, _, _ = self._clearance.along(*self._clearance_data, solution.xs, obstacle)
+        self.stats_.dodge_clearances.append(clearance)
+        return (0.0, solution.cost) if clearance >= 0.0 else (1.0, -clearance)
 
     def _effort_bounds(self) -> None:
         """Targets whose PD torque stays within the effort limits along the warm start.

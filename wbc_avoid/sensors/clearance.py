@@ -18,6 +18,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
+from ..errors import InvalidInputError
 from ..robot import Robot
 
 __all__ = ["ClearanceData", "ClearanceModel"]
@@ -79,6 +80,24 @@ class ClearanceModel:
             point_jac = jac[:3] - np.cross(lever, jac[3:].T).T  # v_p = v_o + w x r = v_o - r x w
             data.d_q[k] = -data.normal[k] @ point_jac
         data.d_obs[:] = data.normal
+
+    def along(self, data: ClearanceData, pin_data: pin.Data, xs: np.ndarray, obstacle: np.ndarray) -> tuple[float, int, str]:
+        """The smallest clearance [m] between a trajectory and the obstacle predicted along it:
+        ``(clearance, knot, shape name)`` over the states ``xs`` (K, nx) against the centres
+        ``obstacle`` (K, 3), knot by knot, every collision shape. ``pin_data`` (a data of this
+        model) is overwritten with each knot's joint placements."""
+        xs, obstacle = np.asarray(xs, dtype=float), np.asarray(obstacle, dtype=float)
+        if xs.ndim != 2 or obstacle.shape != (xs.shape[0], 3):
+            raise InvalidInputError(f"ClearanceModel.along: states (K, nx) and obstacle centres (K, 3); got {xs.shape}, {obstacle.shape}")
+        best = (np.inf, -1, "")
+        nq = self.model.nq
+        for k in range(xs.shape[0]):
+            pin.forwardKinematics(self.model, pin_data, xs[k, :nq])  # the joint placements calc reads
+            self.calc(data, pin_data, obstacle[k])
+            i = int(np.argmin(data.clearance))
+            if data.clearance[i] < best[0]:
+                best = (float(data.clearance[i]), k, self.names[i])
+        return best
 
     def link_min(self, data: ClearanceData) -> dict[str, float]:
         """Smallest clearance [m] per link."""

@@ -400,6 +400,7 @@ class SolverSettings(_Group):
             :meth:`~wbc_avoid.sensors.ClearanceModel.along`). The lowest-cost plan among those that
             predict no collision (clearance >= 0 m) is kept; where every plan predicts one, the
             plan whose clearance is largest. The cost inside each solve still reads only the skin.
+            Figures: ``benchmarks/RESULTS.md``, "Dodge modes ranked by a whole-body score".
         time_budget: wall-clock time per replan [s] (None: no budget); with
             :attr:`ReplanSettings.prepare`, of its feedback phase (the preparation has none).
         reg_init: initial Levenberg–Marquardt regularisation of the solver at each replan.

@@ -447,21 +447,23 @@ def test_dodge_score_clearance_keeps_the_cheapest_plan_that_clears_the_whole_bod
 
 
 def test_dodge_candidate_selection_is_deterministic(h12):
-    """Two controllers built alike, on the same observation, keep the same start with the same
+    """Three controllers built alike, on the same observation, keep the same start with the same
     clearances and return the same plan, bit for bit (issue 23: the selection is deterministic)."""
     obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([0.9, -0.05, 1.3]), np.array([-5.0, 0.1, 0.0]))
     runs = []
-    for _ in range(2):
+    for _ in range(3):
         seeds = dict(dodge_seeds=["crouch", "twist_left"], dodge_iter=2, dodge_score="clearance")
         mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, **seeds)
         mpc.reset(obs)
         targets = mpc.act(obs)
         stats = mpc.stats()
         runs.append((targets, mpc.problem.xs.copy(), stats["dodge_starts"], stats["dodge_clearances_m"]))
-    (t0, xs0, kept0, c0), (t1, xs1, kept1, c1) = runs
-    assert kept0 == kept1 and sum(kept0.values()) == 1 and c0 == c1 and len(c0) == 3
-    np.testing.assert_array_equal(t0, t1)
-    np.testing.assert_array_equal(xs0, xs1)
+    t0, xs0, kept0, c0 = runs[0]
+    assert sum(kept0.values()) == 1 and len(c0) == 3
+    for t1, xs1, kept1, c1 in runs[1:]:
+        assert kept1 == kept0 and c1 == c0
+        np.testing.assert_array_equal(t1, t0)
+        np.testing.assert_array_equal(xs1, xs0)
 
 
 def test_failed_dodge_replan_is_retried(h12):

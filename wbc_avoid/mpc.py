@@ -685,7 +685,8 @@ class AvoidMPC:
         self._plan = Plan(float(t), solution.xs.copy(), solution.us.copy(), solution.K.copy(), p.u_lb.copy(), p.u_ub.copy())
 
     def _solve_from_starts(self, obstacle: np.ndarray) -> Solution:
-        """The lowest-cost plan from the warm start and from each dodge seed (see ``dodge_seeds``).
+        """The plan kept from the warm start and from each dodge seed (see ``dodge_seeds``): the
+        lowest-cost one, or with ``dodge_score="clearance"`` the rank of :meth:`_dodge_score`.
 
         Each start gets its own effort box and avoidance gating (both read the start's states),
         ``dodge_iter`` iterations and an equal share of ``time_budget``; a start whose solve fails

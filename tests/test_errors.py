@@ -10,7 +10,7 @@ import pytest
 
 from wbc_avoid import AvoidMPC, InvalidInputError
 from wbc_avoid.config import MPCConfig
-from wbc_avoid.errors import finite_number
+from wbc_avoid.errors import finite_number, finite_vector
 from wbc_avoid.observation import Observation
 from wbc_avoid.perturbation import Perturbation
 from wbc_avoid.sim import EpisodeConfig
@@ -74,3 +74,11 @@ def test_numbers_are_stored_as_floats(h12):
     config = EpisodeConfig(duration=np.float32(0.5), realtime=True, latency=Fraction(1, 50))
     assert all(type(getattr(config, n)) is float for n in ("duration", "fall_height", "clearance_range", "latency"))
     assert type(Perturbation("push", np.int64(50)).amount) is float
+
+
+def test_finite_vector_checks_size_and_values_and_names_the_field():
+    np.testing.assert_array_equal(finite_vector([1, 2.5, -3], 3, "p"), [1.0, 2.5, -3.0])
+    np.testing.assert_array_equal(finite_vector(np.array([[1.0], [2.0]]), 2, "p"), [1.0, 2.0])
+    for bad in ([1.0, 2.0], [1.0, np.nan, 3.0], [1.0, np.inf, 3.0], "abc", None, [[1.0, 2.0], [3.0, 4.0]]):
+        with pytest.raises(InvalidInputError, match=r"^obstacle centre must be 3 finite numbers, got"):
+            finite_vector(bad, 3, "obstacle centre")

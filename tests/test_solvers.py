@@ -757,9 +757,7 @@ class _TargetLQ(ActionModelLQ):
     def knot_parameters(self):
         return {"target": self.state.nx}
 
-    def set_knot_parameter(self, name, value):
-        if name != "target":
-            super().set_knot_parameter(name, value)
+    def _set_knot_parameter(self, name, value):
         self.target = np.array(value, dtype=float)
         self.q[:] = -self.Q @ self.target
 

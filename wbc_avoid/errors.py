@@ -35,6 +35,18 @@ class SolverError(WbcAvoidError, RuntimeError):
     """A solver hit a numerical failure (non-finite values, no positive-definite Quu)."""
 
 
+def finite_vector(value, size: int, what: str) -> np.ndarray:
+    """``value`` as a float vector of ``size`` finite numbers, or InvalidInputError naming ``what``
+    and the value."""
+    try:
+        v = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        v = None
+    if v is None or v.shape != (size,) or not np.isfinite(v).all():
+        raise InvalidInputError(f"{what} must be {size} finite numbers, got {value!r}")
+    return v
+
+
 def finite_number(value) -> bool:
     """Whether ``value`` is a finite real number: a Python or numpy int or float, not a bool (nor
     numpy's), a string or NaN/Inf. The one rule every input check of the package applies to a

@@ -273,7 +273,11 @@ class AvoidMPC:
         self._joint_lb = np.array(self.problem.u_lb[0])
         self._joint_ub = np.array(self.problem.u_ub[0])
         self.dodge_seeds = self._dodge_offsets(solver.dodge_seeds)
-        self._clearance: ClearanceModel | None = None  # dodge_score="clearance", built at first use
+        # dodge_score="clearance": the coal model of every collision shape, its data and a Pinocchio data
+        self._clearance = None
+        if solver.dodge_score == "clearance":
+            model = ClearanceModel(robot, obstacle_radius=self.config_radius)
+            self._clearance = (model, model.create_data(), robot.model.createData())
         self._avoid_was_on = False
         self._ready = False  # reset() starts an episode
         self.stats_ = MPCStats()
@@ -696,7 +700,7 @@ class AvoidMPC:
         p = self.problem
         warm_xs, warm_us = p.xs.copy(), p.us.copy()
         budget = None if self.time_budget is None else self.time_budget / (1 + len(self.dodge_seeds))
-        by_clearance = self.config.solver.dodge_score == "clearance"
+        by_clearance = self._clearance is not None
         kept: tuple[Solution, str, np.ndarray, np.ndarray] | None = None
         kept_score: tuple[float, float] | None = None
         spent, errors = 0, []
@@ -735,10 +739,8 @@ class AvoidMPC:
         where the plan predicts no collision with the obstacle centres ``obstacle`` (T+1, 3) [m]
         on any collision shape, else (1, -clearance [m]). The clearance goes to
         ``stats()["dodge_clearances"]``."""
-        if self._clearance is None:
-            self._clearance = ClearanceModel(self.robot, obstacle_radius=self.config_radius)
-            self._clearance_data = (self._clearance.create_data(), self.robot.model.createData())
-        clearance, _, _ = self._clearance.along(*self._clearance_data, solution.xs, obstacle)
+        model, data, pin_data = self._clearance
+        clearance, _, _ = model.along(data, pin_data, solution.xs, obstacle)
         self.stats_.dodge_clearances.append(clearance)
         return (0.0, solution.cost) if clearance >= 0.0 else (1.0, -clearance)
 

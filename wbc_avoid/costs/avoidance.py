@@ -278,10 +278,9 @@ class ObstacleResidual(SymbolicResidual):
 
     knot_parameters = MappingProxyType({OBSTACLE: 3})
 
-    def set_knot_parameter(self, name: str, value) -> None:
+    def _set_knot_parameter(self, name: str, p_obs: np.ndarray) -> None:
         """The :data:`~wbc_avoid.costs.residuals.OBSTACLE` centre [m] predicted at this knot, set
         on every obstacle feature (and the expression's ``p_obs``)."""
-        p_obs = self._knot_parameter(name, value)
         set_features_obstacle(self.features, p_obs)
         if "p_obs" in self._param_slices:
             self.set_param("p_obs", p_obs)  # invalidates the group

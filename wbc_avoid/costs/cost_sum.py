@@ -27,7 +27,7 @@ import numpy as np
 import pinocchio as pin
 
 from .._lazy import LazyAttribute
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, finite_vector
 from . import CostConfigError
 from .norms import _DERIVS, _VALUE, Norm, NormKind
 from .residuals import (
@@ -40,7 +40,6 @@ from .residuals import (
     ResidualData,
     StateResidual,
     kinematic_needs,
-    knot_parameter_value,
     link_revisions,
     unlink_revisions,
 )
@@ -502,9 +501,12 @@ class CostSum:
         readers = self._parameter_readers().get(name)
         if readers is None:
             raise InvalidInputError(f"no cost term reads the knot parameter {name!r}; the terms read {sorted(self._parameter_readers())}")
-        value = knot_parameter_value(f"CostSum knot parameter {name!r}", name, value, readers[0])
-        for res in readers[1]:
-            res.set_knot_parameter(name, value)
+        self._set_knot_parameter(name, finite_vector(value, readers[0], f"CostSum: knot parameter {name!r}"))
+
+    def _set_knot_parameter(self, name: str, value: np.ndarray) -> None:
+        """Hand the checked value of a knot parameter the terms read to each term that reads it."""
+        for res in self._parameter_readers()[name][1]:
+            res._set_knot_parameter(name, value)
 
     def _parameter_readers(self) -> dict[str, tuple[int, tuple[Residual, ...]]]:
         """name -> (size, the residuals that read it), cached until a term is edited."""

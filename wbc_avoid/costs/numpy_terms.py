@@ -436,10 +436,9 @@ class NumpyResidual(Residual):
         """The obstacle centre where a feature or the expression reads it, else none."""
         return _READS_OBSTACLE if self._reads_obstacle else MappingProxyType({})
 
-    def set_knot_parameter(self, name: str, value) -> None:
+    def _set_knot_parameter(self, name: str, p_obs: np.ndarray) -> None:
         """The :data:`~wbc_avoid.costs.residuals.OBSTACLE` centre [m] predicted at this knot
         (where the residual reads it), set on every obstacle feature (and ``p_obs``)."""
-        p_obs = self._knot_parameter(name, value)
         set_features_obstacle(self.features, p_obs)
         if "p_obs" in self.p:
             self.set_param("p_obs", p_obs)  # invalidates the group

@@ -45,7 +45,7 @@ from types import MappingProxyType
 import numpy as np
 import pinocchio as pin
 
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, finite_vector
 from ..kinematics import NONE, POSITION, VELOCITY, free_flyer_model, has_free_flyer_prefix, highest_level
 from ..state import StateMultibody
 from . import CostConfigError
@@ -65,23 +65,10 @@ __all__ = [
     "kinematic_frames",
     "kinematic_level",
     "kinematic_needs",
-    "knot_parameter_value",
 ]
 
 OBSTACLE = "obstacle"
 """Name of the knot parameter that is the obstacle centre [m] (world frame, 3) predicted at the knot."""
-
-
-def knot_parameter_value(owner: str, name: str, value, size: int) -> np.ndarray:
-    """``value`` as a float vector of ``size`` finite numbers (a knot parameter's value), or
-    InvalidInputError naming the parameter, its owner and the value."""
-    try:
-        v = np.asarray(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        raise InvalidInputError(f"{owner}: knot parameter {name!r} must be {size} finite numbers, got {value!r}") from None
-    if v.shape != (size,) or not np.isfinite(v).all():
-        raise InvalidInputError(f"{owner}: knot parameter {name!r} must be {size} finite numbers, got {value!r}")
-    return v
 
 
 class ResidualData:
@@ -146,14 +133,17 @@ class Residual(ABC):
     def set_knot_parameter(self, name: str, value) -> None:
         """Set the value of the knot parameter ``name`` (one of ``knot_parameters``) this residual
         reads; InvalidInputError for a name it does not read or a value of the wrong size or not finite."""
-        raise InvalidInputError(f"{type(self).__name__} reads no knot parameter {name!r} (it reads {sorted(self.knot_parameters)})")
-
-    def _knot_parameter(self, name: str, value) -> np.ndarray:
-        """The checked value of the declared knot parameter ``name`` (for :meth:`set_knot_parameter`)."""
         size = self.knot_parameters.get(name)
         if size is None:
-            Residual.set_knot_parameter(self, name, value)  # raises
-        return knot_parameter_value(type(self).__name__, name, value, size)
+            raise InvalidInputError(f"{type(self).__name__} reads no knot parameter {name!r} (it reads {sorted(self.knot_parameters)})")
+        self._set_knot_parameter(name, finite_vector(value, size, f"{type(self).__name__}: knot parameter {name!r}"))
+
+    def _set_knot_parameter(self, name: str, value: np.ndarray) -> None:
+        """Take the checked value (a float vector of the declared size) of a declared knot
+        parameter: the hook of :meth:`set_knot_parameter`, which a residual with
+        ``knot_parameters`` implements (a :class:`~wbc_avoid.costs.cost_sum.CostSum` calls it
+        after checking the value once for all its terms)."""
+        raise NotImplementedError(f"{type(self).__name__} declares knot parameters but does not take them")
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(nr={self.nr}, ndx={self.ndx}, nu={self.nu})"

@@ -81,9 +81,9 @@ class ClearanceResidual(Residual):
 
     knot_parameters = MappingProxyType({OBSTACLE: 3})
 
-    def set_knot_parameter(self, name: str, value) -> None:
+    def _set_knot_parameter(self, name: str, value: np.ndarray) -> None:
         """The :data:`~wbc_avoid.costs.residuals.OBSTACLE` centre [m] predicted at this knot."""
-        self.obstacle[:] = self._knot_parameter(name, value)
+        self.obstacle[:] = value
 
     def create_data(self) -> ClearanceResidualData:
         return ClearanceResidualData(self)

@@ -343,12 +343,9 @@ class IntegratedActionModel(ActionModel):
         <wbc_avoid.costs.cost_sum.CostSum.knot_parameters>`; none without costs)."""
         return getattr(self.costs, "knot_parameters", MappingProxyType({}))
 
-    def set_knot_parameter(self, name: str, value) -> None:
-        """Hand the knot parameter ``name`` to the costs (:meth:`CostSum.set_knot_parameter
-        <wbc_avoid.costs.cost_sum.CostSum.set_knot_parameter>`)."""
-        if self.costs is None or name not in self.knot_parameters:
-            super().set_knot_parameter(name, value)  # raises
-        self.costs.set_knot_parameter(name, value)
+    def _set_knot_parameter(self, name: str, value: np.ndarray) -> None:
+        """Hand the checked value of a knot parameter to the costs, which read it."""
+        self.costs._set_knot_parameter(name, value)
 
     @classmethod
     def create_batch(cls, models, datas, F, L) -> _KnotBatch | None:  # noqa: N803

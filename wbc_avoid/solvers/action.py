@@ -28,7 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, finite_vector
 
 
 class KnotBatch(Protocol):
@@ -97,7 +97,18 @@ class ActionModel(ABC):
     def set_knot_parameter(self, name: str, value) -> None:
         """Set the knot parameter ``name`` (one of :attr:`knot_parameters`); InvalidInputError for a
         name it does not read or a value that does not fit."""
-        raise InvalidInputError(f"{type(self).__name__} reads no knot parameter {name!r}")
+        size = self.knot_parameters.get(name)
+        if size is None:
+            raise InvalidInputError(f"{type(self).__name__} reads no knot parameter {name!r}")
+        self._set_knot_parameter(name, finite_vector(value, size, f"{type(self).__name__}: knot parameter {name!r}"))
+
+    def _set_knot_parameter(self, name: str, value: np.ndarray) -> None:
+        """Take the checked value (a float vector of the declared size) of a declared knot
+        parameter: the hook of :meth:`set_knot_parameter`, which a knot with ``knot_parameters``
+        implements (:meth:`ShootingProblem.set_knot_parameter
+        <wbc_avoid.solvers.problem.ShootingProblem.set_knot_parameter>` calls it after checking
+        every knot's row at once)."""
+        raise NotImplementedError(f"{type(self).__name__} declares knot parameters but does not take them")
 
     @abstractmethod
     def calc(self, data: ActionData, x: np.ndarray, u: np.ndarray | None = None) -> None:

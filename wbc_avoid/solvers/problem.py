@@ -197,7 +197,7 @@ class ShootingProblem:
                 raise InvalidInputError(f"knot parameter {name!r} has size {sizes[k]} at knot {k}, {size} at knot {readers[0]}")
         self._calc_valid = self._diff_valid = False
         for k in readers:
-            models[k].set_knot_parameter(name, v[k])
+            models[k]._set_knot_parameter(name, v[k])  # checked above, every row at once
 
     @property
     def differentiated(self) -> bool:

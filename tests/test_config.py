@@ -21,7 +21,7 @@ GROUPS = {"transcription": Transcription, "solver": SolverSettings, "replan": Re
 DEFAULTS = {
     "horizon": 1.0, "dt": 0.015, "n_knots": None, "pd_theta": 1.0,
     "max_iter": 2, "warmup_iter": 10, "standing_iter": None, "standing_tol": None, "dodge_iter": 30, "dodge_seeds": [],
-    "dodge_score": "cost",
+    "dodge_steps": [], "dodge_score": "cost",
     "time_budget": None, "reg_init": 0.0, "reg_vxx": False, "adaptive_line_search": False, "bounded": True,
     "effort_bounds": "none",
     "replan_rate": 50.0, "feedback_gain": 0.0, "warm_start": None, "targets": "hold", "lookahead": None, "standing_after": "pass",
@@ -30,7 +30,7 @@ DEFAULTS = {
     "avoidance_margin": 0.3, "effort_weight": 10.0, "effort_limit_weight": 100.0, "effort_limit_margin": 0.1,
     "contact_weight": 1000.0, "contact_smoothing": 0.05, "capture_weight": 0.0, "capture_margin": 0.03, "capture_after": 0.0,
     "clearance_weight": 0.0, "clearance_margin": 0.05, "tail_value": 0.0, "weight_overrides": {}, "standing_weights": {},
-    "compiled_costs": None,
+    "swing_weight": 1000.0, "swing_velocity_scale": 0.1, "compiled_costs": None,
 }  # fmt: skip
 
 

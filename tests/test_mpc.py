@@ -910,3 +910,88 @@ def test_prepared_iterations_start_from_the_state_predicted_at_the_observation(h
     for name in ("xs", "us", "K"):
         np.testing.assert_array_equal(getattr(prepared, name), getattr(whole, name), err_msg=name)
     assert mpc.stats()["iterations"] == plain.stats()["iterations"] == 2
+
+
+# ------------------------------------------------------------------ stepping
+def _sole(robot, q, name):
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, q)
+    return data.oMf[robot.frame_id(name)].translation.copy()
+
+
+def test_contact_schedule_gives_each_knot_its_phase(h12):
+    """Knots in the swing stand on the other sole with the swing term at the reference of their
+    time, the first knot after touchdown is on both soles with the term at the target at rest, the
+    others are the knots as built; the schedule outlives reset, and None brings the built knots back."""
+    from wbc_avoid.costs.swing import SWING_TARGET  # noqa: F401  (the term's knot parameter)
+    from wbc_avoid.gait import ContactSchedule, Step, swing_reference
+
+    mpc = AvoidMPC(h12, "cps", 0.15, horizon=0.3, dt=0.02, warmup_iter=1, max_iter=1)
+    built = list(mpc.problem.running_models) + [mpc.problem.terminal_model]
+    start = _sole(h12, h12.q_home, "left_foot")
+    step = Step("left_foot", (start[0], start[1] + 0.1), liftoff=0.1, duration=0.12, height=0.04)
+    mpc.set_steps(ContactSchedule((step,)))
+    home = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3))
+    mpc.reset(home)
+    assert mpc.schedule.steps == (step,)
+    mpc.plan(home)
+    p = mpc.problem
+    models = [*p.running_models, p.terminal_model]
+    for k, model in enumerate(models):
+        t = mpc.knot_times[k]
+        swinging, landing = 0.1 - 1e-9 <= t < 0.22 - 1e-9, abs(t - 0.22) < 1e-9
+        assert model.nc == (6 if swinging else 12), k
+        assert ("swing_foot" in model.costs) == (swinging or landing), k
+        if swinging or landing:
+            residual = model.costs["swing_foot"].residual
+            assert residual.foot == "left_foot"
+            np.testing.assert_allclose(residual.get_param("ref"), swing_reference(step, start, t), atol=1e-12)
+            assert model.dynamics.frame_names == (("right_foot",) if swinging else h12.foot_frames)
+        else:
+            assert model is built[k], k
+    np.testing.assert_allclose(models[11].costs["swing_foot"].residual.get_param("ref"), [*step.target, start[2], 0, 0, 0], atol=1e-12)
+    assert "contact_wrench_cone" in models[6].costs  # the stance sole's cone
+    mpc.set_steps(None)
+    mpc.plan(Observation(0.02, np.array(h12.q_home), np.zeros(h12.nv), np.array([5.0, 0.0, 1.0]), np.zeros(3)))
+    assert [*p.running_models, p.terminal_model] == built
+    with pytest.raises(InvalidInputError, match=r"steps\[0\].foot = 'pelvis'"):
+        mpc.set_steps(ContactSchedule((Step("pelvis", (0.0, 0.0), liftoff=0.1),)))
+    with pytest.raises(InvalidInputError, match="ContactSchedule or None"):
+        mpc.set_steps([step])
+
+
+def test_steps_to_the_side_on_request_and_stands_after(h12):
+    """Issue 23's stepping episode without an obstacle: the left sole steps 12 cm out on request,
+    lands where asked, flat, and the robot stands on the wider stance for 3 s after touchdown."""
+    from wbc_avoid.gait import ContactSchedule, Step
+
+    mpc = AvoidMPC(h12, "cps", 0.15, horizon=0.7, dt=0.02, tail_value=2.0, reg_vxx=True, reg_init=30.0, warmup_iter=2)
+    left, right = _sole(h12, h12.q_home, "left_foot"), _sole(h12, h12.q_home, "right_foot")
+    step = Step("left_foot", (left[0], left[1] + 0.12), liftoff=0.3, duration=0.4, height=0.05)
+    mpc.set_steps(ContactSchedule((step,)))
+    record = run_episode(h12, mpc, None, EpisodeConfig(duration=step.touchdown + 3.0))
+    assert record.success and not record.fell, record
+    stats = record.controller_stats
+    assert stats["failures"] == 0 and stats["replans"] >= 180
+    q = record.final_q
+    new_left, new_right = _sole(h12, q, "left_foot"), _sole(h12, q, "right_foot")
+    assert np.linalg.norm(new_left[:2] - step.target) < 0.015, new_left
+    assert abs(new_left[2]) < 0.005 and abs(new_right[2]) < 0.005  # both soles on the floor
+    assert np.linalg.norm(new_right[:2] - right[:2]) < 0.01, new_right
+    data = h12.model.createData()
+    com = pin.centerOfMass(h12.model, data, q)
+    assert new_right[1] + 0.05 < com[1] < new_left[1] - 0.05 and abs(com[0] - new_left[0]) < 0.06  # over the new stance
+
+
+def test_dodge_steps_are_checked_and_their_seeds_are_named_seeds(h12):
+    from wbc_avoid.gait import STEP_MODES
+    from wbc_avoid.mpc import DODGE_SEEDS
+
+    for mode in STEP_MODES.values():
+        assert mode.seed is None or mode.seed in DODGE_SEEDS
+    mpc = AvoidMPC(h12, "cps", 0.15, horizon=0.3, dt=0.02, dodge_steps=["step_left", "step_right_back"])
+    assert list(mpc.dodge_steps) == ["step_left", "step_right_back"] and "sway_left" in mpc._step_seeds
+    with pytest.raises(InvalidInputError, match="unknown step mode 'hop'"):
+        AvoidMPC(h12, "cps", 0.15, horizon=0.3, dt=0.02, dodge_steps=["hop"])
+    with pytest.raises(InvalidInputError, match=r"dodge_steps lists \['step_left'\] twice"):
+        AvoidMPC(h12, "cps", 0.15, horizon=0.3, dt=0.02, dodge_steps=["step_left", "step_left"])

@@ -825,3 +825,45 @@ def test_bad_knot_parameters_are_refused_before_any_knot_is_touched(name, values
             np.testing.assert_array_equal(m.target, np.ones(NX))
     with pytest.raises(InvalidInputError, match="reads no knot parameter 'target'"):
         p.running_models[2].set_knot_parameter("target", np.ones(NX))
+
+
+# ---------------------------------------------------------------------- swapping a knot's model
+def test_set_model_swaps_a_knot_and_takes_its_data_up_again():
+    """A knot's model replaced (running and terminal) gives the problem built with that model list:
+    the same cost, bounds and solution; the evaluations and a preparation are void after it; a
+    model that comes back takes up its own data; wrong knots and sizes are refused, nothing changed."""
+    p = lq_problem(seed=3, u_bound=0.5)
+    rng = np.random.default_rng(4)
+    other = ActionModelLQ.random(NX, NU, rng, u_bound=0.2)
+    end = ActionModelLQ.terminal(2.0 * np.eye(NX), rng.standard_normal(NX))
+    first, first_data, first_end = p.running_models[7], p.running_datas[7], p.terminal_model
+    solver = SolverBoxFDDP(p)
+    solver.prepare(iterations=1)
+    p.set_model(7, other)
+    p.set_model(T, end)
+    assert not p.evaluated and not p.differentiated
+    with pytest.raises(InvalidInputError, match="needs prepare"):
+        solver.solve(max_iter=1, prepared=True)
+    models = list(p.running_models)
+    assert models[7] is other and p.terminal_model is end and p.running_datas[7] is not first_data
+    np.testing.assert_array_equal(p.u_lb[7], -0.2)
+    fresh = ShootingProblem(p.x0, models, end)
+    assert p.calc() == pytest.approx(fresh.calc(), rel=1e-12)
+    a = SolverBoxFDDP(p).solve(max_iter=20)
+    b = SolverBoxFDDP(fresh).solve(max_iter=20)
+    np.testing.assert_allclose(a.xs, b.xs, atol=1e-10)
+    np.testing.assert_allclose(a.us, b.us, atol=1e-10)
+    p.set_model(7, first)
+    p.set_model(T, first_end)
+    assert p.running_datas[7] is first_data  # taken up again
+    np.testing.assert_array_equal(p.u_lb[7], first.u_lb)
+    p.calc()
+    for k, bad, match in (
+        (T + 1, other, r"knot must be an int in \[0, 20\]"),
+        (True, other, "knot must be an int"),
+        (3, "model", "must be an ActionModel"),
+        (3, ActionModelLQ.random(NX + 1, NU, rng), r"\(nx, ndx, nu\) = \(7, 7, 3\)"),
+    ):
+        with pytest.raises(InvalidInputError, match=match):
+            p.set_model(k, bad)
+    assert p.evaluated  # nothing changed

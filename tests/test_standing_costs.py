@@ -470,3 +470,69 @@ def test_capture_point_jacobian_matches_manifold_finite_differences(h12, capture
         assert np.linalg.norm(Rx - fd) / max(np.linalg.norm(fd), 1.0) < 1e-6
         assert np.linalg.norm(Rx[:, h12.nv :]) > 1e-3  # the velocity enters through the CoM velocity
         assert not np.any(Ru)
+
+
+# ------------------------------------------------------------ single support
+def mujoco_single_support(robot, q, v, u, h_goal, stance, margin):
+    """The single-support residuals on the sole ``stance`` from MuJoCo quantities only."""
+    m, d = mujoco_moving(robot, q, v)
+    root = robot.mj_root_body
+    com, vcom = d.subtree_com[root].copy(), d.subtree_linvel[root].copy()
+    site = robot.mj_site_id(stance)
+    p_sole, rot = d.site_xpos[site].copy(), d.site_xmat[site].reshape(3, 3)
+    vel = np.zeros(6)
+    mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, site, vel, 0)
+    h = d.xpos[m.body("torso_link").id][2] - p_sole[2]
+    s = h / np.sqrt(h * h + 0.45**2) - 0.4
+    xi = com[:2] + vcom[:2] * np.sqrt(max(com[2] - p_sole[2], 0.1) / 9.81)
+    ex = rot[:2, 0] / np.linalg.norm(rot[:2, 0])
+    ey = np.array([-ex[1], ex[0]])
+    a, b = (xi - p_sole[:2]) @ ex, (xi - p_sole[:2]) @ ey
+    ax, by = 0.115 - margin, 0.04 - margin
+    torso_b, pelvis_b = m.body("torso_link").id, m.body("pelvis").id
+    z_torso, z_pelvis = d.xmat[torso_b].reshape(3, 3)[:, 2], d.xmat[pelvis_b].reshape(3, 3)[:, 2]
+    z_feet = [d.site_xmat[robot.mj_site_id(n)].reshape(3, 3)[:, 2] for n in robot.foot_frames]  # both soles' own
+    ez = np.array([0.0, 0.0, 1.0])
+    return {
+        "upright": np.r_[z_torso[2] - 1.0, 0.3 * (z_pelvis[2] - 1.0), 0.1 * s * (z_feet[0] - ez), 0.1 * s * (z_feet[1] - ez)],
+        "height": np.array([h - h_goal]),
+        "balance": s * (com[:2] + 0.3 * vcom[:2] - p_sole[:2]),
+        "foot_velocity": s * (vcom[:2] - vel[3:5]),
+        "capture_point": np.array([a - ax, -ax - a, b - by, -by - b]),
+    }
+
+
+@pytest.mark.parametrize("stance", ["left_foot", "right_foot"])
+def test_single_support_terms_match_mujoco_and_finite_differences(h12, stance):
+    """On one sole: height above it, capture point over its origin, its velocity alone, its
+    rectangle (inside at rest, outside under a push), and exact Jacobians at random states."""
+    ndx, nu = 2 * h12.nv, h12.nu
+    single = {t.name: t for t in standing_terms(h12, ndx, nu, capture_weight=1.0, support=stance)}
+    double = {t.name: t for t in standing_terms(h12, ndx, nu, capture_weight=1.0)}
+    assert tuple(single) == (*NAMES, "capture_point")
+    h_goal = home_torso_height(h12)
+    rng = np.random.default_rng(31)
+    states = [near_home(h12, rng, scale=0.01)] + [random_state(h12, rng) for _ in range(2)]
+    states.append(near_home(h12, rng, push=1.5))
+    outside = 0
+    for q, v in states:
+        x, u = np.r_[q, v], h12.q_home[7:] + rng.normal(scale=0.2, size=nu)
+        got = residuals(h12, single, x, u)
+        want = mujoco_single_support(h12, q, v, u, h_goal, stance, 0.03)
+        for name, value in want.items():
+            np.testing.assert_allclose(got[name], value, atol=1e-9, err_msg=name)
+        outside += bool(np.any(got["capture_point"] > 0.0))
+        # the terms that do not read the support are the double-support ones
+        two = residuals(h12, double, x, u)
+        for name in ("com_velocity", "joint_velocity", "posture", "control"):
+            np.testing.assert_array_equal(got[name], two[name])
+        analytic = derivatives(h12, single, x, u)
+        for name, term in single.items():
+            _, Rx, _ = analytic[name]
+            fd = residual_fd(h12, term.residual, x, u)
+            assert np.linalg.norm(Rx - fd) / max(np.linalg.norm(fd), 1.0) < 1e-6, name
+    assert outside >= 1  # the pushed and the random states leave the one sole's rectangle
+    rest = residuals(h12, single, np.r_[h12.q_home, np.zeros(h12.nv)], h12.q_home[7:])
+    assert np.all(rest["capture_point"][:2] < 0.0)  # along the sole, the CoM at home is inside it
+    with pytest.raises(CostConfigError, match="support"):
+        standing_terms(h12, ndx, nu, support="pelvis")

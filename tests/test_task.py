@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from wbc_avoid import AvoidMPC
+from wbc_avoid import AvoidMPC, InvalidInputError, MPCConfig
+from wbc_avoid.task import knot_model
 
 
 def test_effort_term(h12):
@@ -123,3 +124,34 @@ def test_tail_value_term_refuses_a_tail_without_knots(h12):
     mpc = AvoidMPC(h12, horizon=0.045)
     with pytest.raises(InvalidInputError, match="MPCConfig.costs.tail_value = 0.0"):
         tail_value_term(h12, mpc.config, mpc.avoidance_config, mpc.config_radius)
+
+
+def test_knot_model_in_single_support_and_at_landing(h12):
+    """A knot on one sole: that sole's contact and wrench cone, the single-support standing terms,
+    the swing term of the other sole; a landing knot: both soles and the swing term; refusals."""
+    from wbc_avoid.costs.avoidance import AvoidanceConfig
+    from wbc_avoid.costs.swing import SWING_TARGET
+
+    config = MPCConfig().with_options(swing_weight=250.0)
+    avoidance = AvoidanceConfig(sensors="cps", sensing_range=0.15)
+    kw = {"terminal": False, "dt": 0.02, "start": 0.1, "obstacle_radius": 0.15}
+    one, _ = knot_model(h12, config, avoidance, stance="right_foot", swing="left_foot", **kw)
+    assert one.dynamics.frame_names == ("right_foot",) and one.nc == 6
+    assert one.costs["contact_wrench_cone"].residual.frame_ids == (h12.frame_id("right_foot"),)
+    assert one.costs["swing_foot"].weight == pytest.approx(250.0 * 0.02 / config.transcription.dt)  # a Riemann sum, as every running weight
+    assert one.costs["swing_foot"].residual.foot == "left_foot"
+    assert one.costs["balance"].residual.name == "standing_balance_single"
+    assert one.knot_parameters[SWING_TARGET] == 6
+    landing, _ = knot_model(h12, config, avoidance, swing="left_foot", **kw)
+    assert landing.nc == 12 and "swing_foot" in landing.costs and landing.costs["balance"].residual.name == "standing_balance"
+    both, _ = knot_model(h12, config, avoidance, **kw)
+    assert "swing_foot" not in both.costs and SWING_TARGET not in both.knot_parameters
+    end, _ = knot_model(h12, config, avoidance, stance="left_foot", swing="right_foot", **{**kw, "terminal": True})
+    assert end.costs["swing_foot"].weight == 250.0 and "contact_wrench_cone" not in end.costs
+    for stance, swing, match in (
+        ("pelvis", "left_foot", "stance must be None or one of"),
+        ("left_foot", "left_foot", "swing must be None or a sole"),
+        ("left_foot", None, "needs its swinging sole"),
+    ):
+        with pytest.raises(InvalidInputError, match=match):
+            knot_model(h12, config, avoidance, stance=stance, swing=swing, **kw)

@@ -393,6 +393,13 @@ class SolverSettings(_Group):
             and 5 losses on the first 31 of seed 1, where crouches that take the torso sites out
             of the path bring the head sphere (no skin) into it (``benchmarks/RESULTS.md``). Not
             in the paper; () leaves the first plan as it was.
+        dodge_steps: step modes (names of :data:`wbc_avoid.gait.STEP_MODES`) tried at that replan
+            besides ``dodge_seeds``: each is a start from the warm start with a one-step contact
+            schedule (:class:`~wbc_avoid.gait.StepMode`: a sole lifts at once and lands at an
+            offset from where it stands) and ``dodge_iter`` iterations, ranked with the other
+            starts by ``dodge_score``. A kept step stays in the schedule until it lands (the
+            choice is made at that replan only, so it does not flip between replans). Skipped while
+            the schedule (``AvoidMPC.set_steps``) has a step to come. () leaves them out.
         dodge_score: how that replan picks among its starts' plans. "cost": the lowest cost, which
             reads only the modelled skin. "clearance": a score that sees the whole body. Each plan's
             states are checked against the obstacle predicted at its knots with coal, every
@@ -451,6 +458,7 @@ class SolverSettings(_Group):
     standing_tol: float | None = None
     dodge_iter: int = 30
     dodge_seeds: tuple[str | Mapping[str, float], ...] = ()
+    dodge_steps: tuple[str, ...] = ()
     dodge_score: Literal["cost", "clearance"] = "cost"
     time_budget: float | None = None
     reg_init: float = 0.0
@@ -464,6 +472,9 @@ class SolverSettings(_Group):
         twice = sorted({name for name in names if names.count(name) > 1})
         if twice:
             raise InvalidInputError(f"{self.PATH}.dodge_seeds lists {twice} twice")
+        twice = sorted({name for name in self.dodge_steps if self.dodge_steps.count(name) > 1})
+        if twice:
+            raise InvalidInputError(f"{self.PATH}.dodge_steps lists {twice} twice")
 
 
 @_refuse_unknown_keywords
@@ -621,6 +632,10 @@ class CostSettings(_Group):
             presets: ``{"capture_point": 1e4}`` for ``cps_unnormalized`` (its bowing dodges fall
             less: 35 % / 23 % on the two 100-trajectory sets against 26 % / 19 %,
             ``benchmarks/RESULTS.md``, session 12), {} for the others.
+        swing_weight: weight of the ``swing_foot`` term (quadratic;
+            :class:`~wbc_avoid.costs.swing.SwingFootResidual`) of the knots where a sole of the
+            contact schedule swings and of the first knot after it lands (``AvoidMPC.set_steps``).
+        swing_velocity_scale: c_v [s] of that term's velocity rows (> 0).
         compiled_costs: evaluate the running knots' costs as one CasADi function of the state per
             knot, mapped over the horizon (:mod:`wbc_avoid.costs.compiled_knot`; the features from
             symbolic kinematics instead of Pinocchio, the contact-force terms numerically): "vm" in
@@ -644,6 +659,8 @@ class CostSettings(_Group):
         "tail_value": Range(0.0, 10.0, unit="s"),
         "weight_overrides": Range(0.0),
         "standing_weights": Range(0.0),
+        "swing_weight": Range(0.0),
+        "swing_velocity_scale": Range(0.0, lo_open=True, unit="s"),
     }
 
     weights: Literal["paper", "code"] = "paper"
@@ -665,6 +682,8 @@ class CostSettings(_Group):
     tail_value: float = 0.0
     weight_overrides: Mapping[str, float] = field(default_factory=FrozenMap)
     standing_weights: Mapping[str, float] = field(default_factory=FrozenMap)
+    swing_weight: float = 1000.0
+    swing_velocity_scale: float = 0.1
     compiled_costs: Literal["vm", "c"] | None = None
 
 

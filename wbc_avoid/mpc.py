@@ -6,6 +6,13 @@ implicitly, semi-implicit Euler over ``dt``) with the standing terms of Table V
 and the avoidance terms of the configured sensor set. The controls are the 21
 joint position targets of the PD actuators.
 
+A contact schedule (:meth:`AvoidMPC.set_steps`, :mod:`wbc_avoid.gait`) puts the knots whose time
+falls in a step's swing on the other sole (6D contact, single-support standing terms, the swing
+term of the lifted sole) and the first knot after its touchdown on both soles with the swing term
+at the target; each replan gives every knot the phase of its time
+(:meth:`~wbc_avoid.solvers.ShootingProblem.set_model`). ``dodge_steps`` adds one-step schedules
+to the starts of the replan at which an obstacle first comes within reach.
+
 Between replans (``replan_rate``, default 50 Hz) the controller applies the
 last plan's feed-forward plus (optionally, ``feedback_gain``) feedback,
 ``u = u_ff[k] + g K[k] (x ⊖ x_plan[k])`` with k the knot at the elapsed time. Replans warm-start from the previous
@@ -32,8 +39,10 @@ import pinocchio as pin
 from .config import MPCConfig, preset
 from .costs import OBSTACLE
 from .costs.avoidance import SENSOR_SETS, AvoidanceConfig, set_skin_faults
+from .costs.swing import SWING_TARGET
 from .dynamics import IntegratedActionModel
 from .errors import InvalidInputError, SolverError, finite_number
+from .gait import STEP_MODES, ContactSchedule, StepMode, swing_reference
 from .observation import BallisticObstacle, Observation, ObstacleModel
 from .perturbation import SkinFaults
 from .robot import Robot
@@ -132,6 +141,14 @@ DODGE_SEEDS: dict[str, dict[str, float]] = {
     # the torso turned 0.6 rad about the vertical (left: counter-clockwise seen from above)
     "twist_left": {"torso_joint": 0.6},
     "twist_right": {"torso_joint": -0.6},
+    # ankle rolls and opposite hip rolls of 0.2 rad: with the soles flat the pelvis moves about 16 cm
+    # sideways (left: +y) and 1.5 cm down, the torso upright (a parallelogram of the legs)
+    "sway_left": {
+        "left_ankle_roll_joint": 0.2, "right_ankle_roll_joint": 0.2, "left_hip_roll_joint": -0.2, "right_hip_roll_joint": -0.2,
+    },
+    "sway_right": {
+        "left_ankle_roll_joint": -0.2, "right_ankle_roll_joint": -0.2, "left_hip_roll_joint": 0.2, "right_hip_roll_joint": 0.2,
+    },
 }  # fmt: skip
 """Named dodge seeds for ``AvoidMPC(dodge_seeds=...)``: offsets [rad] of joint position targets
 from ``home``, by joint name (joints not named keep their home target)."""
@@ -254,17 +271,17 @@ class AvoidMPC:
         unknown = sorted(set(self.standing_weights) - (known - avoid_names))
         if unknown:
             raise InvalidInputError(f"standing_weights: {unknown} are not standing-time cost terms; terms: {sorted(known - avoid_names)}")
+        # the knots in use, per knot: the cost sum, its avoidance term names and weight modes
         self._costs = [m.costs for m in self.running] + [self.terminal.costs]
-        # per knot, (weight, active) of each term standing_weights names: at the other replans, and at the standing ones
-        scales = [running_weight_scale(self.config, h) for h in self.knot_dts] + [1.0]
-        self._weight_modes = [
-            {
-                name: ((c[name].weight, c[name].active), (value * scale, value > 0.0))
-                for name, value in self.standing_weights.items()
-                if name in c
-            }
-            for c, scale in zip(self._costs, scales, strict=True)
+        self._weight_modes = [self._modes(k, c) for k, c in enumerate(self._costs)]
+        # per knot, every contact phase built for it: (stance, swing) -> (model, avoidance terms, weight modes)
+        self._phases: list[dict[tuple, tuple]] = [
+            {(None, None): (m, terms, modes)}
+            for m, terms, modes in zip([*self.running, self.terminal], self.avoidance, self._weight_modes, strict=True)
         ]
+        self.schedule = ContactSchedule()
+        self._liftoff_at: dict[int, np.ndarray] = {}  # step index -> its sole's position [m] at liftoff
+        self._faults: SkinFaults | None = None
         self._standing_mode = False
         self._reach = skin_reach(robot) + self.sensing_range + self.config_radius
         self.u_home = np.array(robot.u_home)
@@ -273,11 +290,17 @@ class AvoidMPC:
         self._joint_lb = np.array(self.problem.u_lb[0])
         self._joint_ub = np.array(self.problem.u_ub[0])
         self.dodge_seeds = self._dodge_offsets(solver.dodge_seeds)
+        self.dodge_steps = self._step_modes(solver.dodge_steps)
+        seeds = [m.seed for m in self.dodge_steps.values() if m.seed is not None and m.seed not in self.dodge_seeds]
+        self._step_seeds = self._dodge_offsets(tuple(dict.fromkeys(seeds)))
+        self._step_seeds.update(self.dodge_seeds)
         # dodge_score="clearance": the coal model of every collision shape, its data and a Pinocchio data
         self._clearance = None
         if solver.dodge_score == "clearance":
             model = ClearanceModel(robot, obstacle_radius=self.config_radius)
             self._clearance = (model, model.create_data(), robot.model.createData())
+        self._sole_data = robot.model.createData()
+        self._standing_knots = True  # every knot in the phase it was built in (both soles)
         self._avoid_was_on = False
         self._ready = False  # reset() starts an episode
         self.stats_ = MPCStats()
@@ -293,8 +316,8 @@ class AvoidMPC:
         self._first_lead = 0.0  # [s] the first preparation's estimate of its time (reset)
         self._predictor = None
         if self.lookahead is not None or replan.prepare == "iterations":  # the step model of the state prediction: no costs
-            self._predictor = IntegratedActionModel.from_robot(self.robot, dt=self.PREDICT_DT, actuation="pd", pd_theta=self.pd_theta)
-            self._predictor_data = self._predictor.create_data()
+            self._predictor = {}  # stance sole (None: both) -> (step model, data), built when first needed
+            self._predictor_at(None)
 
     # ------------------------------------------------------------------ building
     config_radius = 0.15
@@ -326,10 +349,128 @@ class AvoidMPC:
             out[name] = offset
         return out
 
-    def _knot(self, terminal: bool, dt: float, start: float) -> tuple[IntegratedActionModel, list]:
-        """Knot ``dt`` [s] long starting ``start`` [s] into the horizon, and its avoidance terms (:func:`~wbc_avoid.task.knot_model`)."""
-        radius = self.config_radius
-        return knot_model(self.robot, self.config, self.avoidance_config, terminal=terminal, dt=dt, start=start, obstacle_radius=radius)
+    def _step_modes(self, names: tuple[str, ...]) -> dict[str, StepMode]:
+        """Step mode name -> :class:`~wbc_avoid.gait.StepMode` (``MPCConfig.solver.dodge_steps``),
+        checked against the robot's soles."""
+        out = {}
+        for name in names:
+            mode = STEP_MODES.get(name)
+            if mode is None:
+                raise InvalidInputError(f"MPCConfig.solver.dodge_steps: unknown step mode {name!r}; named modes: {sorted(STEP_MODES)}")
+            if not 0 <= mode.sole < len(self.robot.foot_frames):
+                n = len(self.robot.foot_frames)
+                raise InvalidInputError(f"dodge step {name!r}: sole {mode.sole} is not one of the robot's {n} soles")
+            out[name] = mode
+        return out
+
+    def _knot(
+        self, terminal: bool, dt: float, start: float, stance: str | None = None, swing: str | None = None
+    ) -> tuple[IntegratedActionModel, list]:
+        """Knot ``dt`` [s] long starting ``start`` [s] into the horizon in a contact phase
+        (``stance``, ``swing``), and its avoidance terms (:func:`~wbc_avoid.task.knot_model`)."""
+        phase = {"terminal": terminal, "dt": dt, "start": start, "stance": stance, "swing": swing}
+        return knot_model(self.robot, self.config, self.avoidance_config, obstacle_radius=self.config_radius, **phase)
+
+    def _modes(self, k: int, costs) -> dict:
+        """(weight, active) of each term ``standing_weights`` names in knot ``k``'s ``costs``: at the
+        other replans, and at the standing ones."""
+        scale = running_weight_scale(self.config, self.knot_dts[k]) if k < self.T else 1.0
+        return {
+            name: ((costs[name].weight, costs[name].active), (value * scale, value > 0.0))
+            for name, value in self.standing_weights.items()
+            if name in costs
+        }
+
+    # ------------------------------------------------------------------ stepping
+    @property
+    def _dodge_starts(self) -> bool:
+        """Whether the replan at which an obstacle first comes within reach tries more starts."""
+        return bool(self.dodge_seeds or self.dodge_steps)
+
+    def set_steps(self, schedule: ContactSchedule | None) -> None:
+        """The contact schedule (:class:`~wbc_avoid.gait.ContactSchedule`, episode time) the plans
+        follow from the next replan on, kept across :meth:`reset`; None: both soles on the floor.
+
+        At each replan, the knot starting at time t [s] stands on the soles the schedule has on
+        the floor at t: a knot in a swing is in single support with the ``swing_foot`` term of the
+        swinging sole (its reference :func:`~wbc_avoid.gait.swing_reference` at t, from the sole's
+        position observed at the last replan before liftoff), and the first knot after a touchdown
+        is on both soles with the term at the target, at rest. InvalidInputError for a step of a
+        sole that is not one of the robot's ``foot_frames``.
+        """
+        schedule = ContactSchedule() if schedule is None else schedule
+        if not isinstance(schedule, ContactSchedule):
+            raise InvalidInputError(f"set_steps takes a ContactSchedule or None, got {type(schedule).__name__}")
+        for k, step in enumerate(schedule.steps):
+            if step.foot not in self.robot.foot_frames:
+                raise InvalidInputError(
+                    f"ContactSchedule.steps[{k}].foot = {step.foot!r} is not a sole of the robot ({list(self.robot.foot_frames)})"
+                )
+        self._use_schedule(schedule)
+
+    def _use_schedule(self, schedule: ContactSchedule) -> None:
+        """Make ``schedule`` the one the next plans follow (the soles' liftoff positions forgotten)."""
+        self.schedule = schedule
+        self._liftoff_at = {}
+
+    def _phase_model(self, k: int, stance: str | None, swing: str | None) -> IntegratedActionModel:
+        """Knot ``k``'s model in the contact phase (``stance``, ``swing``), built the first time it is
+        asked for (with the episode's skin faults and the current weight mode)."""
+        key = (stance, swing)
+        entry = self._phases[k].get(key)
+        if entry is None:
+            terminal = k == self.T
+            dt = self.knot_dts[-1] if terminal else self.knot_dts[k]
+            model, terms = self._knot(terminal=terminal, dt=dt, start=self.knot_times[k], stance=stance, swing=swing)
+            if self._faults is not None:
+                set_skin_faults(terms, self._faults)
+            entry = self._phases[k][key] = (model, terms, self._modes(k, model.costs))
+        model, terms, modes = entry
+        current = self.problem.running_models[k] if k < self.T else self.problem.terminal_model
+        if current is not model:
+            self.problem.set_model(k, model)
+            self._costs[k], self.avoidance[k], self._weight_modes[k] = model.costs, terms, modes
+            self._avoid_names[k] = [t.name for t in terms]
+            for name, pair in modes.items():
+                weight, active = pair[1] if self._standing_mode else pair[0]
+                model.costs.set_weight(name, weight)
+                model.costs.set_active(name, active)
+        return model
+
+    def _sole_position(self, foot: str, x: np.ndarray) -> np.ndarray:
+        """World position [m] of the sole frame ``foot`` at the state ``x``."""
+        model, data = self.robot.model, self._sole_data
+        pin.framesForwardKinematics(model, data, x[: self.robot.nq])
+        return data.oMf[self.robot.frame_id(foot)].translation.copy()
+
+    def _set_phases(self, t_plan: float, x: np.ndarray, t_observed: float) -> None:
+        """Give every knot of the plan starting at ``t_plan`` [s] its contact phase of the schedule,
+        and the swinging soles their references (``x`` observed at ``t_observed`` [s])."""
+        steps = self.schedule.steps
+        if not steps and self._standing_knots:
+            return  # every knot on both soles, as built
+        for i, step in enumerate(steps):
+            if t_observed < step.liftoff or i not in self._liftoff_at:
+                self._liftoff_at[i] = self._sole_position(step.foot, x)
+        times = t_plan + self.knot_times
+        refs = np.zeros((self.T + 1, 6))
+        swinging = False
+        for k, t in enumerate(times):
+            step = self.schedule.swing_at(float(t))
+            if step is not None:
+                stance = next(f for f in self.robot.foot_frames if f != step.foot)
+                self._phase_model(k, stance, step.foot)
+            else:
+                before = t - (self.knot_dts[k - 1] if k > 0 else self.knot_dts[0])
+                step = self.schedule.landed_between(float(before), float(t))
+                self._phase_model(k, None, None if step is None else step.foot)
+            if step is not None:
+                i = steps.index(step)
+                refs[k] = swing_reference(step, self._liftoff_at[i], float(t))
+                swinging = True
+        if swinging:
+            self.problem.set_knot_parameter(SWING_TARGET, refs)
+        self._standing_knots = not swinging
 
     # ------------------------------------------------------------------ control
     def set_skin_faults(self, faults: SkinFaults | None) -> None:
@@ -348,9 +489,10 @@ class AvoidMPC:
             if faults is not None and not faults.is_identity():
                 raise InvalidInputError("AvoidMPC: skin faults need AvoidMPC(skin_faults=True)")
             return
-        faults = faults or SkinFaults.identity(n_cps, n_tof)
-        for terms in self.avoidance:
-            set_skin_faults(terms, faults)
+        faults = self._faults = faults or SkinFaults.identity(n_cps, n_tof)
+        for phases in self._phases:
+            for _, terms, _ in phases.values():
+                set_skin_faults(terms, faults)
 
     def reset(self, observation: Observation) -> None:
         """Start an episode at the observed state, with a standing plan already applied.
@@ -370,6 +512,8 @@ class AvoidMPC:
         self._ready = False
         x = self._checked_state(observation)
         self._ready = True
+        self._liftoff_at = {}
+        self._set_phases(observation.time, x, observation.time)
         self.problem.set_x0(x)
         self.problem.xs[:] = x
         self.problem.us[:] = self.u_home
@@ -496,7 +640,7 @@ class AvoidMPC:
         self.problem.set_x0(x)  # "derivatives": a stand-in, the feedback phase sets the observed state
         fresh, iterations, _ = self._setup(observation, x, observe_at + ahead, lead + ahead)
         self._prepared = None
-        if not (fresh and self.dodge_seeds):
+        if not (fresh and self._dodge_starts):
             error, prepared, feedback = None, 1, iterations
             if mode == "iterations":
                 prepared, feedback = iterations, 1
@@ -579,13 +723,24 @@ class AvoidMPC:
         """The state ``duration`` [s] after ``x`` observed at ``t`` [s], under the targets
         :meth:`control` will give (:meth:`_targets`: home before any plan), in :attr:`PREDICT_DT`
         steps of the knot model; ``x`` itself where the prediction is not finite."""
-        model, data = self._predictor, self._predictor_data
         first_tick = t if self._applied_at is None else self._applied_at  # an applied plan acts from t at the latest
         xk = x
         for i in range(int(round(duration / self.PREDICT_DT))):
-            model.calc_dynamics(data, xk, self._targets(t + i * self.PREDICT_DT, xk, first_tick, count=False))
+            ti = t + i * self.PREDICT_DT
+            step = self.schedule.swing_at(ti)
+            model, data = self._predictor_at(None if step is None else next(f for f in self.robot.foot_frames if f != step.foot))
+            model.calc_dynamics(data, xk, self._targets(ti, xk, first_tick, count=False))
             xk = data.xnext.copy()
         return xk if np.all(np.isfinite(xk)) else x
+
+    def _predictor_at(self, stance: str | None) -> tuple[IntegratedActionModel, object]:
+        """The step model (no costs) and data of the state prediction on ``stance`` (None: both soles)."""
+        entry = self._predictor.get(stance)
+        if entry is None:
+            contacts = None if stance is None else (stance,)
+            model = IntegratedActionModel.from_robot(self.robot, contacts, dt=self.PREDICT_DT, actuation="pd", pd_theta=self.pd_theta)
+            entry = self._predictor[stance] = (model, model.create_data())
+        return entry
 
     def _replan(self, observation: Observation, x: np.ndarray) -> bool:
         """Solve from the observation (warm start, bounds, obstacle, gating); True when a plan was stored."""
@@ -616,6 +771,8 @@ class AvoidMPC:
         from ``observation``, gating, the weights, the line-search schedule); whether the
         obstacle first comes within reach at it, the iterations to run, and the predicted obstacle
         centres (T+1, 3) [m]."""
+        self._clock = (t_plan, x, observation.time)  # what the starts of a dodge replan set phases from
+        self._set_phases(t_plan, x, observation.time)
         if self._plan is not None:
             elapsed = t_plan - self._plan.time
             if self.warm_start == "shift":
@@ -650,7 +807,7 @@ class AvoidMPC:
         ``prepared``; True when a plan starting at ``t_plan`` [s] was stored."""
         start = time.perf_counter()
         try:
-            if fresh and self.dodge_seeds:
+            if fresh and self._dodge_starts:
                 solution = self._solve_from_starts(obstacle)
             else:
                 solution = self.solver.solve(max_iter=iterations, time_budget=self.time_budget, prepared=prepared)
@@ -689,25 +846,38 @@ class AvoidMPC:
         self._plan = Plan(float(t), solution.xs.copy(), solution.us.copy(), solution.K.copy(), p.u_lb.copy(), p.u_ub.copy())
 
     def _solve_from_starts(self, obstacle: np.ndarray) -> Solution:
-        """The plan kept from the warm start and from each dodge seed (see ``dodge_seeds``): the
-        lowest-cost one, or with ``dodge_score="clearance"`` the rank of :meth:`_dodge_score`.
+        """The plan kept from the warm start, from each dodge seed (see ``dodge_seeds``) and from
+        the warm start with each step mode's schedule (``dodge_steps``): the lowest-cost one, or
+        with ``dodge_score="clearance"`` the rank of :meth:`_dodge_score`.
 
-        Each start gets its own effort box and avoidance gating (both read the start's states),
-        ``dodge_iter`` iterations and an equal share of ``time_budget``; a start whose solve fails
-        is skipped. The iterations of the starts not kept are counted here (the caller counts the
-        kept one's). Leaves the kept plan and its box in the problem (the plan stores the box; the
-        next replan gates the avoidance terms again)."""
+        Each start gets its own contact phases, effort box and avoidance gating (they read the
+        start's schedule and states), ``dodge_iter`` iterations and an equal share of
+        ``time_budget``; a start whose solve fails is skipped. The iterations of the starts not
+        kept are counted here (the caller counts the kept one's). Leaves the kept plan, its
+        schedule and its box in the problem (the plan stores the box; the next replan gates the
+        avoidance terms again)."""
         p = self.problem
+        t_plan, x, t_observed = self._clock
         warm_xs, warm_us = p.xs.copy(), p.us.copy()
-        budget = None if self.time_budget is None else self.time_budget / (1 + len(self.dodge_seeds))
+        base = self.schedule
+        starts: list[tuple[str, np.ndarray | None, ContactSchedule]] = [("warm start", None, base)]
+        starts += [(name, offset, base) for name, offset in self.dodge_seeds.items()]
+        if self.dodge_steps and not any(step.touchdown > t_observed for step in base.steps):
+            yaw = float(pin.rpy.matrixToRpy(pin.Quaternion(x[3:7]).toRotationMatrix())[2])
+            feet = tuple(self.robot.foot_frames)
+            for name, mode in self.dodge_steps.items():
+                step = mode.step(feet, self._sole_position(feet[mode.sole], x), yaw, t_plan)
+                offset = None if mode.seed is None else self._step_seeds[mode.seed]
+                starts.append((name, offset, ContactSchedule((*base.steps, step))))
+        budget = None if self.time_budget is None else self.time_budget / len(starts)
         by_clearance = self._clearance is not None
-        kept: tuple[Solution, str, np.ndarray, np.ndarray] | None = None
+        kept: tuple[Solution, str, np.ndarray, np.ndarray, ContactSchedule] | None = None
         kept_score: tuple[float, float] | None = None
         spent, errors = 0, []
-        for name, offset in (("warm start", None), *self.dodge_seeds.items()):
-            if offset is None:
-                p.xs[:], p.us[:] = warm_xs, warm_us
-            else:
+        for name, offset, schedule in starts:
+            self._phases_of(schedule, obstacle)
+            p.xs[:], p.us[:] = warm_xs, warm_us
+            if offset is not None:
                 p.us[:] = self.u_home + offset
                 p.rollout(p.us, out=p.xs)
             if self.bounded:
@@ -724,15 +894,26 @@ class AvoidMPC:
                 continue
             score = self._dodge_score(solution, obstacle) if by_clearance else (0.0, solution.cost)
             if kept_score is None or score < kept_score:
-                kept, kept_score = (solution, name, p.u_lb.copy(), p.u_ub.copy()), score
+                kept, kept_score = (solution, name, p.u_lb.copy(), p.u_ub.copy(), schedule), score
         if kept is None:
+            self._phases_of(base, obstacle)
             raise SolverError("every start of the dodge replan failed: " + "; ".join(errors)[:180])
-        solution, name, lb, ub = kept
+        solution, name, lb, ub, schedule = kept
+        self._phases_of(schedule, obstacle)
         p.xs[:], p.us[:] = solution.xs, solution.us
         p.u_lb[:], p.u_ub[:] = lb, ub
         self.stats_.iterations += spent - solution.iterations
         self.stats_.dodge_starts[name] = self.stats_.dodge_starts.get(name, 0) + 1
         return solution
+
+    def _phases_of(self, schedule: ContactSchedule, obstacle: np.ndarray) -> None:
+        """Follow ``schedule`` from the plan :meth:`_setup` made (its knots' phases, the swing
+        references and the obstacle centres ``obstacle`` (T+1, 3) [m] on the knots set)."""
+        if schedule is not self.schedule:
+            self._use_schedule(schedule)
+            t_plan, x, t_observed = self._clock
+            self._set_phases(t_plan, x, t_observed)
+            self.problem.set_knot_parameter(OBSTACLE, obstacle)
 
     def _dodge_score(self, solution: Solution, obstacle: np.ndarray) -> tuple[float, float]:
         """The ``dodge_score="clearance"`` rank of a start's plan (lower is better): (0, cost)

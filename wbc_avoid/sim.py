@@ -165,6 +165,8 @@ class EpisodeRecord:
     plan_delays: list[int] = field(default_factory=list)
     """Real time only: simulator steps from each plan's observation to the step it took effect
     (plans superseded or failed included as their charge)."""
+    final_q: np.ndarray | None = field(default=None, repr=False)
+    """The robot's configuration (Pinocchio order) at the episode's end."""
 
     @property
     def real_time_factor(self) -> float:
@@ -351,6 +353,7 @@ def run_episode(
         controller_stats=stats,
         targets=None if targets is None else targets[:steps],
         plan_delays=delays,
+        final_q=robot.q_from_mujoco(d.qpos),
     )
 
 

@@ -16,6 +16,7 @@ from .costs.contact_costs import contact_terms
 from .costs.features import JointPositions, JointVelocities
 from .costs.safety import ClearanceResidual
 from .costs.standing import standing_terms
+from .costs.swing import swing_term
 from .costs.symbolic import SymbolicResidual
 from .dynamics import IntegratedActionModel
 from .errors import InvalidInputError
@@ -63,13 +64,36 @@ def running_weight_scale(config: MPCConfig, dt: float) -> float:
 
 
 def knot_model(
-    robot: Robot, config: MPCConfig, avoidance: AvoidanceConfig, *, terminal: bool, dt: float, start: float, obstacle_radius: float
+    robot: Robot,
+    config: MPCConfig,
+    avoidance: AvoidanceConfig,
+    *,
+    terminal: bool,
+    dt: float,
+    start: float,
+    obstacle_radius: float,
+    stance: str | None = None,
+    swing: str | None = None,
 ) -> tuple[IntegratedActionModel, list[CostTerm]]:
     """A knot of ``dt`` [s] starting ``start`` [s] into the horizon (the terminal knot with
     ``terminal``) with its costs, and the knot's avoidance terms (the ones that read the
     obstacle, whose centre is predicted per knot; ``obstacle_radius`` [m] the sphere they assume).
-    Running weights count ``dt / config.transcription.dt`` times (a Riemann sum over the horizon)."""
-    model = IntegratedActionModel.from_robot(robot, dt=dt, actuation="pd", pd_theta=config.transcription.pd_theta)
+    Running weights count ``dt / config.transcription.dt`` times (a Riemann sum over the horizon).
+
+    Contacts: both soles, or with ``stance`` (a sole of ``robot.foot_frames``) that sole alone,
+    whose standing terms are those of single support (:func:`~wbc_avoid.costs.standing.standing_terms`
+    ``support``) and whose wrench cone is the stance sole's. ``swing`` adds the ``swing_foot``
+    term of that sole (:func:`~wbc_avoid.costs.swing.swing_term`, weight ``swing_weight``): the
+    swinging sole of single support, or the sole landing at a knot on both soles."""
+    feet = tuple(robot.foot_frames)
+    if stance is not None and stance not in feet:
+        raise InvalidInputError(f"knot_model: stance must be None or one of {list(feet)}, got {stance!r}")
+    if swing is not None and (swing not in feet or swing == stance):
+        raise InvalidInputError(f"knot_model: swing must be None or a sole of {list(feet)} other than the stance, got {swing!r}")
+    if stance is not None and swing is None:
+        raise InvalidInputError("knot_model: a knot in single support needs its swinging sole (swing)")
+    contacts = feet if stance is None else (stance,)
+    model = IntegratedActionModel.from_robot(robot, contacts, dt=dt, actuation="pd", pd_theta=config.transcription.pd_theta)
     ndx, nu = model.state.ndx, model.nu
     c = config.costs
     costs = CostSum(model.state, nu, terminal=terminal, compiled=None if terminal else c.compiled_costs)
@@ -78,7 +102,7 @@ def knot_model(
     capture = c.capture_weight if terminal or start >= c.capture_after - 1e-9 else 0.0
     # a capture term only the standing replans weigh is built with a placeholder weight, then off
     standing_capture = capture == 0.0 and "capture_point" in c.standing_weights and (terminal or start >= c.capture_after - 1e-9)
-    extra = {"capture_weight": 1.0 if standing_capture else capture, "capture_margin": c.capture_margin}
+    extra = {"capture_weight": 1.0 if standing_capture else capture, "capture_margin": c.capture_margin, "support": stance}
     for term in standing_terms(robot, ndx, nu, weights=c.weights, **extra):
         if terminal and term.residual.uses_u:
             continue
@@ -89,8 +113,10 @@ def knot_model(
         residual = effort_limit_residual(robot, model, ndx, nu, c.effort_limit_margin)
         costs.add(CostTerm("effort_limit", residual, Norm(NormKind.RECTIFY, p=0.01), c.effort_limit_weight))
     if c.contact_weight > 0 and not terminal:
-        for term in contact_terms(robot, ndx, nu, weight=c.contact_weight, p=c.contact_smoothing):
+        for term in contact_terms(robot, ndx, nu, weight=c.contact_weight, p=c.contact_smoothing, frames=contacts):
             costs.add(term)
+    if swing is not None:
+        costs.add(swing_term(robot, swing, ndx, nu, weight=c.swing_weight, velocity_scale=c.swing_velocity_scale))
     avoid = avoidance_terms(robot, avoidance, ndx, nu, obstacle_radius=obstacle_radius)
     if c.clearance_weight > 0:
         residual = ClearanceResidual(robot, nu, d_safe=c.clearance_margin, obstacle_radius=obstacle_radius)

@@ -47,6 +47,12 @@ MuJoCo counterparts used by the tests are in brackets):
 * control: u are the 21 joint position targets of the PD actuators; the
   reference is the home joint configuration ``q_home[7:]``.
 
+Single support (``standing_terms(..., support=sole)``, the knots of a step's swing): the "feet"
+positions and velocities are the stance sole's, so h is the torso above it, ``balance`` is
+s(h) (cp − p_stance,xy), ``foot_velocity`` s(h) (vcom_xy − v_stance,xy), and ``capture_point`` the
+stance sole's own rectangle about its origin (x along its horizontal x-axis); ``upright`` keeps
+both soles' z-axes, so the lifted sole stays flat.
+
 Balance details: the segment runs between the feet's xy positions, shortened by
 5 cm at each end; the capture point (xy) is projected onto it with a clamp
 (CasADi ``fmin``/``fmax``), whose derivative is exact except at the segment's
@@ -175,26 +181,36 @@ def standing_factor(h):
 
 
 # ------------------------------------------------------------------ features
-def _features(robot) -> dict[str, Feature]:
-    """The features the standing terms use (stateless, shared between residuals)."""
+def _features(robot, support: str | None = None) -> dict[str, Feature]:
+    """The features the standing terms use (stateless, shared between residuals).
+
+    ``support`` (a sole frame of ``robot.foot_frames``) is single support on that sole: the
+    positions and velocities of both "feet" (``p_left``, ``p_right``, ``v_left``, ``v_right``) are
+    then the stance sole's, and ``x_support`` is its x-axis; the sole axes ``z_left`` and
+    ``z_right`` stay the two soles' own.
+    """
     m = robot.model
     torso, pelvis = robot.frame_id(TORSO_FRAME), robot.frame_id(PELVIS_FRAME)
     left, right = (robot.frame_id(name) for name in robot.foot_frames)
-    return {
+    at_left, at_right = (left, right) if support is None else (robot.frame_id(support),) * 2
+    features = {
         "p_torso": FramePosition("p_torso", m, torso),
-        "p_left": FramePosition("p_left", m, left),
-        "p_right": FramePosition("p_right", m, right),
+        "p_left": FramePosition("p_left", m, at_left),
+        "p_right": FramePosition("p_right", m, at_right),
         "z_torso": FrameAxis("z_torso", m, torso, 2),
         "z_pelvis": FrameAxis("z_pelvis", m, pelvis, 2),
         "z_left": FrameAxis("z_left", m, left, 2),
         "z_right": FrameAxis("z_right", m, right, 2),
         "com": CenterOfMass("com", m),
         "vcom": CenterOfMassVelocity("vcom", m),
-        "v_left": FrameLinearVelocity("v_left", m, left),
-        "v_right": FrameLinearVelocity("v_right", m, right),
+        "v_left": FrameLinearVelocity("v_left", m, at_left),
+        "v_right": FrameLinearVelocity("v_right", m, at_right),
         "q_joints": JointPositions("q_joints", m),
         "v_joints": JointVelocities("v_joints", m),
     }
+    if support is not None:
+        features["x_support"] = FrameAxis("x_support", m, at_left, 0)
+    return features
 
 
 _KEY = "wbc_avoid.standing"
@@ -275,11 +291,24 @@ def _balance(phi):
     return standing_factor(_torso_height(phi)) * (cp - (centre + t * axis))
 
 
-def balance_residual(robot, ndx, nu, *, compile=False, features=None, group=None) -> SymbolicResidual:
-    """r = s(h) (cp − P(cp)) [m] (2): capture point minus its projection P on the shortened foot segment (xy)."""
+def _balance_single(phi):
+    cp = phi["com"][:2] + CAPTURE_TIME * phi["vcom"][:2]
+    return standing_factor(_torso_height(phi)) * (cp - phi["p_left"][:2])
+
+
+def balance_residual(robot, ndx, nu, *, single: bool = False, compile=False, features=None, group=None) -> SymbolicResidual:
+    """r = s(h) (cp − P(cp)) [m] (2): capture point minus its projection P on the shortened foot segment (xy).
+
+    ``single`` (features of single support, :func:`standing_terms` ``support``): the segment is the
+    stance sole's origin, r = s(h) (cp − p_stance,xy).
+    """
     _check_sizes(robot, ndx, nu)
     names = ("com", "vcom", *_HEIGHT_FEATURES)
-    return _standing_residual(robot, "standing_balance", names, lambda phi, p, u: _balance(phi), None, ndx, nu, compile, features, group)
+    if single:
+        name, expression = "standing_balance_single", lambda phi, p, u: _balance_single(phi)
+    else:
+        name, expression = "standing_balance", lambda phi, p, u: _balance(phi)
+    return _standing_residual(robot, name, names, expression, None, ndx, nu, compile, features, group)
 
 
 def _capture_point(phi, p, u=None):
@@ -298,7 +327,22 @@ def _capture_point(phi, p, u=None):
     return ca.vertcat(a - ax, -ax - a, b - by, -by - b)
 
 
-def capture_point_residual(robot, ndx, nu, *, margin: float = SUPPORT_MARGIN, compile=False, features=None, group=None) -> SymbolicResidual:
+def _capture_point_single(phi, p, u=None):
+    sole, com, vcom = phi["p_left"], phi["com"], phi["vcom"]
+    hc = ca.fmax(com[2] - sole[2], 0.1)  # CoM height above the stance sole, floored at 10 cm
+    xi = com[:2] + vcom[:2] * ca.sqrt(hc / GRAVITY)
+    axis = phi["x_support"][:2]
+    ex = axis / ca.sqrt(ca.sumsqr(axis) + FOOT_DISTANCE_EPS**2)  # the sole's forward direction, horizontal
+    ey = ca.vertcat(-ex[1], ex[0])
+    rel = xi - sole[:2]
+    a, b = ca.dot(rel, ex), ca.dot(rel, ey)
+    ax, by = SOLE_HALF_LENGTH - p["margin"], SOLE_HALF_WIDTH - p["margin"]
+    return ca.vertcat(a - ax, -ax - a, b - by, -by - b)
+
+
+def capture_point_residual(
+    robot, ndx, nu, *, margin: float = SUPPORT_MARGIN, single: bool = False, compile=False, features=None, group=None
+) -> SymbolicResidual:
     """Capture point beyond the support rectangle of both soles [m] (4; negative inside). Not in the paper.
 
     ξ = c_xy + v_c,xy sqrt(h_c / g) (linear inverted pendulum, h_c the CoM height above the mean
@@ -308,12 +352,18 @@ def capture_point_residual(robot, ndx, nu, *, margin: float = SUPPORT_MARGIN, co
     A state whose ξ leaves the feet's support cannot be stopped without a step; with the rectify norm
     the term is ~0 inside and grows linearly outside. The rectangle is the support polygon of two
     parallel soles side by side (the stance of this task); for staggered feet it approximates it.
+
+    ``single`` (features of single support, :func:`standing_terms` ``support``): the rectangle is
+    the stance sole's, X' by Y − margin about its origin, x along its horizontal x-axis.
     """
     _check_sizes(robot, ndx, nu)
     if not (np.isfinite(margin) and 0.0 <= margin < SOLE_HALF_WIDTH):
         raise CostConfigError(f"capture-point margin must be in [0, {SOLE_HALF_WIDTH}) m, got {margin}")
-    names = ("com", "vcom", "p_left", "p_right")
-    return _standing_residual(robot, "standing_capture_point", names, _capture_point, {"margin": margin}, ndx, nu, compile, features, group)
+    if single:
+        names, name, expression = ("com", "vcom", "p_left", "x_support"), "standing_capture_point_single", _capture_point_single
+    else:
+        names, name, expression = ("com", "vcom", "p_left", "p_right"), "standing_capture_point", _capture_point
+    return _standing_residual(robot, name, names, expression, {"margin": margin}, ndx, nu, compile, features, group)
 
 
 def _upright(phi):
@@ -408,6 +458,7 @@ def standing_terms(
     u_ref: np.ndarray | None = None,
     capture_weight: float = 0.0,
     capture_margin: float = SUPPORT_MARGIN,
+    support: str | None = None,
 ) -> list[CostTerm]:
     """The standing cost terms of Table V (and, with ``capture_weight`` > 0, the extra ``capture_point`` term).
 
@@ -428,6 +479,11 @@ def standing_terms(
             rectify norm :data:`CAPTURE_POINT_NORM`), appended after the paper's terms and sharing
             their features; 0 (default) leaves it out, as in the paper.
         capture_margin: inset [m] of that term's support rectangle.
+        support: None (default) stands on both soles; a sole frame of ``robot.foot_frames`` is
+            single support on it (the other sole swings): ``height`` is the torso above that
+            sole, ``balance`` pulls the capture point over its origin, ``foot_velocity`` reads
+            its velocity alone, ``capture_point`` keeps the capture point in its rectangle, and
+            ``upright`` still keeps both soles flat.
 
     Returns:
         CostTerms named as in :data:`STANDING_TERM_NAMES` (plus ``capture_point``), all active.
@@ -440,14 +496,17 @@ def standing_terms(
     unknown = [n for n in names if n not in STANDING_TERM_NAMES]
     if unknown:
         raise CostConfigError(f"unknown standing terms {unknown}; terms: {list(STANDING_TERM_NAMES)}")
-    feats = _features(robot)
+    if support is not None and support not in robot.foot_frames:
+        raise CostConfigError(f"standing_terms: support must be None or one of {list(robot.foot_frames)}, got {support!r}")
+    single = support is not None
+    feats = _features(robot, support)
     # one evaluation of every feature per knot and point, shared by the terms
     kw = {"compile": compile, "group": FeatureGroup(feats.values())}
     builders = {
         "height": lambda: height_residual(robot, ndx, nu, h_goal=h_goal, features=feats, **kw),
         "com_velocity": lambda: com_velocity_residual(robot, ndx, nu, features=feats, **kw),
         "joint_velocity": lambda: joint_velocity_residual(robot, ndx, nu, features=feats, **kw),
-        "balance": lambda: balance_residual(robot, ndx, nu, features=feats, **kw),
+        "balance": lambda: balance_residual(robot, ndx, nu, single=single, features=feats, **kw),
         "upright": lambda: upright_residual(robot, ndx, nu, features=feats, **kw),
         "posture": lambda: posture_residual(robot, ndx, nu, q_ref=q_ref, features=feats, **kw),
         "foot_velocity": lambda: foot_velocity_residual(robot, ndx, nu, features=feats, **kw),
@@ -458,7 +517,7 @@ def standing_terms(
         norm_id, params = NORMS[name]
         terms.append(CostTerm(name, builders[name](), Norm.from_mjpc(norm_id, params), table[name]))
     if capture_weight > 0.0:
-        residual = capture_point_residual(robot, ndx, nu, margin=capture_margin, features=feats, **kw)
+        residual = capture_point_residual(robot, ndx, nu, margin=capture_margin, single=single, features=feats, **kw)
         terms.append(CostTerm("capture_point", residual, Norm.from_mjpc(*CAPTURE_POINT_NORM), capture_weight))
     return terms
 

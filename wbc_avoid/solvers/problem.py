@@ -107,23 +107,90 @@ class ShootingProblem:
         self._diff_valid = False  # stacked derivatives are those at (xs, us)
         # Datas that can write their derivatives straight into the stacked buffers (views of
         # F, L, VT) skip the copy after calc_diff; the others are copied field by field.
+        # Per knot, every model set there (id -> (model, data, fields copied)): set_model reuses them.
+        self._slots: list[dict[int, tuple]] = [{} for _ in range(T + 1)]
         self._copy_fields: list[tuple[str, ...]] = []
-        for k, d in enumerate(self.running_datas):
-            bind = getattr(d, "_bind_buffers", None)
-            bound = bind(**{name: getattr(self, name)[k] for name in _FIELDS}) if bind is not None else ()
-            self._copy_fields.append(tuple(n for n in _FIELDS if n not in bound))
-        bind = getattr(self.terminal_data, "_bind_buffers", None)
-        bound = bind(Lx=self.LxT, Lxx=self.LxxT) if bind is not None else ()
-        self._copy_terminal = tuple(n for n in ("Lx", "Lxx") if n not in bound)
+        for k, (m, d) in enumerate(zip(running_models, self.running_datas, strict=True)):
+            self._copy_fields.append(self._bound(k, m, d))
+        self._copy_terminal = self._bound(T, terminal_model, self.terminal_data)
         # Problem-level batch of the running knots' calc_diff (chain rules, Fx/Fu assembly and
         # cost products over all knots at once; same numbers as the per-knot loop), when the
         # models offer one and every data writes into the stacked buffers. ``use_batch`` False
         # forces the per-knot path.
         self._batch = None
         self.use_batch = True
-        m0 = running_models[0]
-        if isinstance(m0, ActionModel) and all(type(m) is type(m0) for m in running_models) and not any(self._copy_fields):
-            self._batch = type(m0).create_batch(running_models, self.running_datas, self.F, self.L)
+        self._make_batch()
+
+    def _bound(self, k: int, model: ActionModel, data) -> tuple[str, ...]:
+        """Bind ``data`` (of ``model`` at knot k; k = T the terminal knot) to the stacked buffers of
+        knot k where it can, remember the pair at k, and return the fields to copy after calc_diff."""
+        bind = getattr(data, "_bind_buffers", None)
+        if k < self.T:
+            bound = bind(**{name: getattr(self, name)[k] for name in _FIELDS}) if bind is not None else ()
+            fields = tuple(n for n in _FIELDS if n not in bound)
+        else:
+            bound = bind(Lx=self.LxT, Lxx=self.LxxT) if bind is not None else ()
+            fields = tuple(n for n in ("Lx", "Lxx") if n not in bound)
+        self._slots[k][id(model)] = (model, data, fields)
+        return fields
+
+    def _make_batch(self) -> None:
+        """The batch of the running knots (None where their models offer none)."""
+        models = self.running_models
+        m0 = models[0]
+        self._batch = None
+        self._batch_stale = False
+        if isinstance(m0, ActionModel) and all(type(m) is type(m0) for m in models) and not any(self._copy_fields):
+            self._batch = type(m0).create_batch(models, self.running_datas, self.F, self.L)
+
+    def set_model(self, k: int, model: ActionModel) -> None:
+        """Make ``model`` the model of knot ``k`` (0 <= k < T a running knot, k = T the terminal
+        knot), e.g. another contact phase of the same knot; it must have the state and control
+        sizes of the problem.
+
+        The model's data is created the first time it is set at knot k and kept: a model that
+        comes back to a knot takes up its data again (a data is bound to its knot's stacked
+        buffers). A running knot's control bounds become the model's; the evaluations and
+        derivatives at (xs, us) are void, and the batch of the running knots is made again (once,
+        at the next evaluation) for the new models.
+        """
+        if isinstance(k, bool) or not isinstance(k, int | np.integer) or not 0 <= k <= self.T:
+            raise InvalidInputError(f"set_model: knot must be an int in [0, {self.T}], got {k!r}")
+        k = int(k)
+        if not isinstance(model, ActionModel):
+            raise InvalidInputError(f"set_model: model must be an ActionModel, got {type(model).__name__}")
+        if model.state.nx != self.nx or model.state.ndx != self.ndx or (k < self.T and model.nu != self.nu):
+            raise InvalidInputError(
+                f"set_model: model has (nx, ndx, nu) = ({model.state.nx}, {model.state.ndx}, {model.nu}), "
+                f"expected ({self.nx}, {self.ndx}, {self.nu})"
+            )
+        current = self.running_models[k] if k < self.T else self.terminal_model
+        if model is current:
+            return
+        slot = self._slots[k].get(id(model))
+        if slot is None:
+            data = model.create_data()
+            fields = self._bound(k, model, data)
+        else:
+            _, data, fields = slot
+        if k < self.T:
+            lb, ub = np.broadcast_to(model.u_lb, (self.nu,)), np.broadcast_to(model.u_ub, (self.nu,))
+            if np.any(lb > ub):
+                raise InvalidInputError(f"set_model: the model for knot {k} has u_lb > u_ub")
+            self.running_models[k], self.running_datas[k], self._copy_fields[k] = model, data, fields
+            self.u_lb[k], self.u_ub[k] = lb, ub
+            self._batch_stale = True
+        else:
+            self.terminal_model, self.terminal_data, self._copy_terminal = model, data, fields
+        self._calc_valid = self._diff_valid = False
+
+    def _current_batch(self):
+        """The batch in use (made again after :meth:`set_model`; None while ``use_batch`` is False)."""
+        if not self.use_batch:
+            return None
+        if self._batch_stale:
+            self._make_batch()
+        return self._batch
 
     # ------------------------------------------------------------------ x0 / MPC
     @property
@@ -226,7 +293,7 @@ class ShootingProblem:
     def batch(self):
         """The :class:`~wbc_avoid.solvers.action.KnotBatch` of the running knots in use (None: knot
         by knot, also while ``use_batch`` is False)."""
-        return self._batch if self.use_batch else None
+        return self._current_batch()
 
     @property
     def vector_state(self) -> bool:
@@ -276,7 +343,7 @@ class ShootingProblem:
         """
         self.set_trajectory(xs, us)
         xs, us = self.xs, self.us
-        if self._batch is not None and self.use_batch:
+        if self._current_batch() is not None:
             for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True)):
                 m.calc_dynamics(d, xs[k], us[k])
             self.running_costs(xs, us)
@@ -289,7 +356,7 @@ class ShootingProblem:
     def running_costs(self, xs: np.ndarray, us: np.ndarray) -> float:
         """Costs of the running knots at (xs[k], us[k]) after their ``calc_dynamics`` there (the
         problem has a batch): batched, else knot by knot. Returns their sum, in knot order."""
-        costs = self._batch.calc_costs(xs, us)
+        costs = self._current_batch().calc_costs(xs, us)
         if costs is None:
             costs = [m.calc_costs(d, xs[k], us[k]) for k, (m, d) in enumerate(zip(self.running_models, self.running_datas, strict=True))]
         total = 0.0
@@ -343,10 +410,10 @@ class ShootingProblem:
         if not self._calc_valid:
             self.calc()
         xs, us = self.xs, self.us
-        batch = self._batch if self.use_batch else None
+        batch = self._current_batch()
         batched = batch is not None and batch.calc_diff(xs, us)
         if not batched:
-            if self._batch is not None:
+            if self._batch is not None and not self._batch_stale:  # a batch made again starts from a dirty L
                 self._batch.mark_dirty()  # the knots below write the stacked L the batch also fills
             for k, (m, d, names) in enumerate(zip(self.running_models, self.running_datas, self._copy_fields, strict=True)):
                 m.calc_diff(d, xs[k], us[k])
@@ -385,5 +452,3 @@ class ShootingProblem:
     def gap_norm(self) -> float:
         """max |fs| (infinity norm of all the gaps) at the last ``calc``."""
         return float(np.abs(self.fs).max())
-
-

@@ -447,21 +447,23 @@ def test_dodge_score_clearance_keeps_the_cheapest_plan_that_clears_the_whole_bod
 
 
 def test_dodge_candidate_selection_is_deterministic(h12):
-    """Three controllers built alike, on the same observation, keep the same start with the same
-    clearances and return the same plan, bit for bit (issue 23: the selection is deterministic)."""
+    """Three controllers built alike, on the same observation, keep the same start (seeds and a step
+    mode) with the same clearances and schedule and return the same plan, bit for bit (issue 23: the
+    selection is deterministic)."""
     obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([0.9, -0.05, 1.3]), np.array([-5.0, 0.1, 0.0]))
     runs = []
     for _ in range(3):
-        seeds = dict(dodge_seeds=["crouch", "twist_left"], dodge_iter=2, dodge_score="clearance")
+        seeds = dict(dodge_seeds=["crouch", "twist_left"], dodge_steps=["step_right"], dodge_iter=2, dodge_score="clearance")
         mpc = AvoidMPC(h12, sensors="cps", sensing_range=0.25, horizon=0.3, **seeds)
         mpc.reset(obs)
         targets = mpc.act(obs)
         stats = mpc.stats()
-        runs.append((targets, mpc.problem.xs.copy(), stats["dodge_starts"], stats["dodge_clearances_m"]))
-    t0, xs0, kept0, c0 = runs[0]
-    assert sum(kept0.values()) == 1 and len(c0) == 3
-    for t1, xs1, kept1, c1 in runs[1:]:
-        assert kept1 == kept0 and c1 == c0
+        runs.append((targets, mpc.problem.xs.copy(), stats["dodge_starts"], stats["dodge_clearances_m"], mpc.schedule))
+    t0, xs0, kept0, c0, schedule0 = runs[0]
+    assert sum(kept0.values()) == 1 and len(c0) == 4  # the warm start, two seeds and a step
+    assert len(schedule0.steps) == ("step_right" in kept0)  # a kept step stays in the schedule
+    for t1, xs1, kept1, c1, schedule1 in runs[1:]:
+        assert kept1 == kept0 and c1 == c0 and schedule1 == schedule0
         np.testing.assert_array_equal(t1, t0)
         np.testing.assert_array_equal(xs1, xs0)
 
@@ -995,3 +997,31 @@ def test_dodge_steps_are_checked_and_their_seeds_are_named_seeds(h12):
         AvoidMPC(h12, "cps", 0.15, horizon=0.3, dt=0.02, dodge_steps=["hop"])
     with pytest.raises(InvalidInputError, match=r"dodge_steps lists \['step_left'\] twice"):
         AvoidMPC(h12, "cps", 0.15, horizon=0.3, dt=0.02, dodge_steps=["step_left", "step_left"])
+
+
+def test_a_head_shot_the_fixed_feet_cannot_dodge_is_dodged_by_a_step(h12):
+    """Issue 23's head shot: a 6 m/s launch from 3 m ahead at the head sphere (8 cm left of its
+    centre; the head carries no skin). With the fixed-foot modes (crouch, twists, sways) ranked by
+    the whole-body clearance, every start predicts a collision and the closed loop is hit on the
+    head; with the two side steps added, a step is kept and the launch misses (CPS 0.15 m)."""
+    data = h12.model.createData()
+    pin.framesForwardKinematics(h12.model, data, h12.q_home)
+    head = data.oMf[h12.frame_id("torso_link")].act(np.array([0.02, 0.0, 0.6]))  # the head sphere's centre
+    shot = aimed_trajectory((3.0, 0.0, 1.6), head + np.array([0.0, 0.08, 0.0]), 6.0, target_site="head")
+    design = {"horizon": 0.7, "dt": 0.02, "tail_value": 2.0, "reg_vxx": True, "reg_init": 30.0, "warmup_iter": 2}
+    seeds = ("crouch", "twist_left", "twist_right", "sway_left", "sway_right")
+    fixed = AvoidMPC(h12, "cps", 0.15, dodge_seeds=seeds, dodge_score="clearance", **design)
+    stepping = AvoidMPC(h12, "cps", 0.15, dodge_seeds=seeds, dodge_steps=("step_left", "step_right"), dodge_score="clearance", **design)
+    episode = EpisodeConfig(duration=0.9)  # the launch passes the head about 0.5 s in
+    hit = run_episode(h12, fixed, shot, episode)
+    assert hit.hit and hit.hit_geom == "head_sphere", hit
+    assert max(hit.controller_stats["dodge_clearances_m"]) < -0.1  # no fixed-foot plan clears the head
+    dodged = run_episode(h12, stepping, shot, episode)
+    assert dodged.success and dodged.min_clearance > 0.0, dodged
+    stats = dodged.controller_stats
+    assert set(stats["dodge_starts"]) <= {"step_left", "step_right"}, stats["dodge_starts"]
+    clearances = stats["dodge_clearances_m"]
+    assert max(clearances[len(seeds) + 1 :]) > max(clearances[: len(seeds) + 1]) + 0.05  # the steps' plans clear far more
+    feet = [data.oMf[h12.frame_id(f)].translation.copy() for f in h12.foot_frames]
+    moved = [np.linalg.norm(_sole(h12, dodged.final_q, f)[:2] - p[:2]) for f, p in zip(h12.foot_frames, feet, strict=True)]
+    assert max(moved) > 0.15, moved  # a sole stepped

@@ -21,7 +21,7 @@ GROUPS = {"transcription": Transcription, "solver": SolverSettings, "replan": Re
 DEFAULTS = {
     "horizon": 1.0, "dt": 0.015, "n_knots": None, "pd_theta": 1.0,
     "max_iter": 2, "warmup_iter": 10, "standing_iter": None, "standing_tol": None, "dodge_iter": 30, "dodge_seeds": [],
-    "dodge_steps": [], "dodge_score": "cost",
+    "dodge_steps": [], "recovery_step": False, "recovery_margin": 0.02, "dodge_score": "cost",
     "time_budget": None, "reg_init": 0.0, "reg_vxx": False, "adaptive_line_search": False, "bounded": True,
     "effort_bounds": "none",
     "replan_rate": 50.0, "feedback_gain": 0.0, "warm_start": None, "targets": "hold", "lookahead": None, "standing_after": "pass",

@@ -1025,3 +1025,45 @@ def test_a_head_shot_the_fixed_feet_cannot_dodge_is_dodged_by_a_step(h12):
     feet = [data.oMf[h12.frame_id(f)].translation.copy() for f in h12.foot_frames]
     moved = [np.linalg.norm(_sole(h12, dodged.final_q, f)[:2] - p[:2]) for f, p in zip(h12.foot_frames, feet, strict=True)]
     assert max(moved) > 0.15, moved  # a sole stepped
+
+
+def test_recovery_step_is_tried_where_the_capture_point_leaves_the_soles(h12, monkeypatch):
+    """``recovery_step``: at a standing replan whose capture point lies beyond the heels, staying
+    and a step of each sole back by the excess plus the margin are solved; at rest, or with a step
+    to come, no recovery replan is made; the next one waits RECOVERY_HOLD."""
+    mpc = AvoidMPC(h12, "cps", 0.15, horizon=0.3, dt=0.02, dodge_iter=2, recovery_step=True)
+    far = np.array([5.0, 0.0, 1.0])
+    rest = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), far, np.zeros(3))
+    mpc.reset(rest)
+    seen = []
+    solve = AvoidMPC._solve_from_starts
+
+    def spy(self, obstacle, starts, by_clearance, kept_counts=None):
+        seen.append(starts)
+        return solve(self, obstacle, starts, by_clearance, kept_counts)
+
+    monkeypatch.setattr(AvoidMPC, "_solve_from_starts", spy)
+    mpc.plan(rest)
+    assert seen == [] and mpc.stats()["recovery_starts"] == {}
+    v = np.zeros(h12.nv)
+    v[0] = -0.6  # the whole robot moving backwards at 0.6 m/s (base frame; the base is level at home)
+    q = h12.q_home
+    backwards = Observation(0.02, np.array(q), v, far, np.zeros(3))
+    mpc.plan(backwards)
+    assert len(seen) == 1 and [name for name, _, _ in seen[0]] == ["stay", "step left_foot", "step right_foot"]
+    data = h12.model.createData()
+    com = pin.centerOfMass(h12.model, data, q, v)
+    pin.updateFramePlacements(h12.model, data)
+    soles = [data.oMf[h12.frame_id(f)].translation.copy() for f in h12.foot_frames]
+    xi_x = com[0] + data.vcom[0][0] * np.sqrt((com[2] - soles[0][2]) / 9.81)  # ahead of the sole frames' midpoint
+    excess = xi_x - soles[0][0] + (0.115 - 0.02)  # beyond the heel line, shrunk by the margin (negative: behind)
+    assert excess < -0.02
+    for (_, offset, schedule), sole in zip(seen[0][1:], soles, strict=True):
+        (step,) = schedule.steps
+        assert offset is None and step.liftoff == pytest.approx(0.02) and step.duration == mpc.RECOVERY_SWING
+        np.testing.assert_allclose(step.target, (sole[0] + excess - 0.02, sole[1]), atol=1e-9)
+    assert sum(mpc.stats()["recovery_starts"].values()) == 1
+    mpc.plan(Observation(0.04, np.array(q), v, far, np.zeros(3)))  # within the hold (or a kept step to come)
+    assert len(seen) == 1
+    with pytest.raises(InvalidInputError, match="recovery_margin"):
+        AvoidMPC(h12, "cps", 0.15, horizon=0.3, dt=0.02, recovery_margin=-0.01)

@@ -400,6 +400,14 @@ class SolverSettings(_Group):
             starts by ``dodge_score``. A kept step stays in the schedule until it lands (the
             choice is made at that replan only, so it does not flip between replans). Skipped while
             the schedule (``AvoidMPC.set_steps``) has a step to come. () leaves them out.
+        recovery_step: at a standing replan (``ReplanSettings.standing_after``) with no step to
+            come, where the observed capture point (linear inverted pendulum, as the
+            ``capture_point`` term) lies outside the soles' support rectangle shrunk by
+            ``recovery_margin``, try a step of each sole that moves it by the capture point's
+            excess beyond the rectangle plus ``recovery_margin`` (at most 0.4 m; a 0.3 s swing
+            lifting at once), against staying, ``dodge_iter`` iterations each from the warm
+            start; the cheapest plan is kept (``stats()["recovery_starts"]``). Not with ``prepare``.
+        recovery_margin: inset [m] of that rectangle from the sole edges (>= 0).
         dodge_score: how that replan picks among its starts' plans. "cost": the lowest cost, which
             reads only the modelled skin. "clearance": a score that sees the whole body. Each plan's
             states are checked against the obstacle predicted at its knots with coal, every
@@ -450,6 +458,7 @@ class SolverSettings(_Group):
         "dodge_seeds": Range(unit="rad"),
         "time_budget": Range(0.0, lo_open=True, unit="s"),
         "reg_init": Range(0.0),
+        "recovery_margin": Range(0.0, unit="m"),
     }
 
     max_iter: int = 2
@@ -459,6 +468,8 @@ class SolverSettings(_Group):
     dodge_iter: int = 30
     dodge_seeds: tuple[str | Mapping[str, float], ...] = ()
     dodge_steps: tuple[str, ...] = ()
+    recovery_step: bool = False
+    recovery_margin: float = 0.02
     dodge_score: Literal["cost", "clearance"] = "cost"
     time_budget: float | None = None
     reg_init: float = 0.0

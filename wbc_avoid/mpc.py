@@ -39,10 +39,11 @@ import pinocchio as pin
 from .config import MPCConfig, preset
 from .costs import OBSTACLE
 from .costs.avoidance import SENSOR_SETS, AvoidanceConfig, set_skin_faults
+from .costs.contact_costs import SOLE_HALF_LENGTH, SOLE_HALF_WIDTH
 from .costs.swing import SWING_TARGET
 from .dynamics import IntegratedActionModel
 from .errors import InvalidInputError, SolverError, finite_number
-from .gait import STEP_MODES, ContactSchedule, StepMode, swing_reference
+from .gait import STEP_MODES, TIME_TOLERANCE, ContactSchedule, Step, StepMode, swing_reference
 from .observation import BallisticObstacle, Observation, ObstacleModel
 from .perturbation import SkinFaults
 from .robot import Robot
@@ -82,7 +83,8 @@ class MPCStats:
     every :meth:`AvoidMPC.prepare`, and ``lags`` how much later [s] than the time it prepared for
     each prepared replan's observation came. ``dodge_starts``: how often each start of the replan
     with dodge seeds was kept; ``dodge_clearances``: with ``dodge_score="clearance"``, every start's
-    predicted clearance [m], in start order."""
+    predicted clearance [m], in start order; ``recovery_starts``: how often each start of a
+    recovery replan (``recovery_step``) was kept."""
 
     replans: int = 0
     iterations: int = 0
@@ -94,6 +96,7 @@ class MPCStats:
     costs: list[float] = field(default_factory=list)
     dodge_starts: dict[str, int] = field(default_factory=dict)
     dodge_clearances: list[float] = field(default_factory=list)
+    recovery_starts: dict[str, int] = field(default_factory=dict)
     plan_times: list[float] = field(default_factory=list)
     prepare_time: float = 0.0
     preparation_times: list[float] = field(default_factory=list)
@@ -111,6 +114,7 @@ class MPCStats:
             "last_error": self.last_error,
             "dodge_starts": dict(self.dodge_starts),
             "dodge_clearances_m": [round(c, 5) for c in self.dodge_clearances],
+            "recovery_starts": dict(self.recovery_starts),
             "prepare_time": round(self.prepare_time, 6),
             "replan_ms": [round(1e3 * t, 2) for t in self.plan_times],
             "preparation_ms": [round(1e3 * t, 2) for t in self.preparation_times],
@@ -513,6 +517,7 @@ class AvoidMPC:
         x = self._checked_state(observation)
         self._ready = True
         self._liftoff_at = {}
+        self._recovery_after = -np.inf  # the time [s] from which a recovery replan may be made
         self._set_phases(observation.time, x, observation.time)
         self.problem.set_x0(x)
         self.problem.xs[:] = x
@@ -807,8 +812,11 @@ class AvoidMPC:
         ``prepared``; True when a plan starting at ``t_plan`` [s] was stored."""
         start = time.perf_counter()
         try:
+            recovery = None if fresh or prepared or not self.config.solver.recovery_step else self._recovery_starts(x)
             if fresh and self._dodge_starts:
-                solution = self._solve_from_starts(obstacle)
+                solution = self._solve_from_starts(obstacle, self._dodge_candidates(), self._clearance is not None)
+            elif recovery:
+                solution = self._solve_from_starts(obstacle, recovery, False, self.stats_.recovery_starts)
             else:
                 solution = self.solver.solve(max_iter=iterations, time_budget=self.time_budget, prepared=prepared)
             _finite(solution)
@@ -845,20 +853,11 @@ class AvoidMPC:
         p = self.problem
         self._plan = Plan(float(t), solution.xs.copy(), solution.us.copy(), solution.K.copy(), p.u_lb.copy(), p.u_ub.copy())
 
-    def _solve_from_starts(self, obstacle: np.ndarray) -> Solution:
-        """The plan kept from the warm start, from each dodge seed (see ``dodge_seeds``) and from
-        the warm start with each step mode's schedule (``dodge_steps``): the lowest-cost one, or
-        with ``dodge_score="clearance"`` the rank of :meth:`_dodge_score`.
-
-        Each start gets its own contact phases, effort box and avoidance gating (they read the
-        start's schedule and states), ``dodge_iter`` iterations and an equal share of
-        ``time_budget``; a start whose solve fails is skipped. The iterations of the starts not
-        kept are counted here (the caller counts the kept one's). Leaves the kept plan, its
-        schedule and its box in the problem (the plan stores the box; the next replan gates the
-        avoidance terms again)."""
-        p = self.problem
+    def _dodge_candidates(self) -> list[tuple[str, np.ndarray | None, ContactSchedule]]:
+        """The starts of the replan at which an obstacle first comes within reach: (name, target
+        offset or None, schedule) of the warm start, each dodge seed, and the warm start (or its
+        mode's seed) with each step mode's schedule while no step is to come."""
         t_plan, x, t_observed = self._clock
-        warm_xs, warm_us = p.xs.copy(), p.us.copy()
         base = self.schedule
         starts: list[tuple[str, np.ndarray | None, ContactSchedule]] = [("warm start", None, base)]
         starts += [(name, offset, base) for name, offset in self.dodge_seeds.items()]
@@ -869,8 +868,71 @@ class AvoidMPC:
                 step = mode.step(feet, self._sole_position(feet[mode.sole], x), yaw, t_plan)
                 offset = None if mode.seed is None else self._step_seeds[mode.seed]
                 starts.append((name, offset, ContactSchedule((*base.steps, step))))
+        return starts
+
+    RECOVERY_REACH = 0.4
+    """Longest recovery step [m] (``recovery_step``)."""
+    RECOVERY_SWING = 0.3
+    """Swing time [s] of a recovery step."""
+    RECOVERY_HOLD = 0.1
+    """Time [s] after a recovery replan before the next one may be made (staying was kept, or a
+    step landed and the capture point is still out)."""
+
+    def _recovery_starts(self, x: np.ndarray) -> list[tuple[str, None, ContactSchedule]] | None:
+        """The starts of a recovery replan (``recovery_step``) at the state ``x``: staying, and a
+        step of each sole by the observed capture point's excess beyond the support rectangle
+        (shrunk by ``recovery_margin``) plus that margin; None where none is due (not standing, a
+        step to come, the capture point inside)."""
+        t_plan, _, t_observed = self._clock
+        if not self._standing_mode or any(step.touchdown > t_observed for step in self.schedule.steps):
+            return None
+        if t_observed < self._recovery_after - TIME_TOLERANCE:
+            return None
+        model, data, nq = self.robot.model, self._sole_data, self.robot.nq
+        com = pin.centerOfMass(model, data, x[:nq], x[nq:])
+        vcom = data.vcom[0]
+        pin.updateFramePlacements(model, data)
+        feet = tuple(self.robot.foot_frames)
+        soles = [data.oMf[self.robot.frame_id(f)].translation.copy() for f in feet]
+        mid = 0.5 * (soles[0] + soles[1])
+        xi = com[:2] + vcom[:2] * math.sqrt(max(com[2] - mid[2], 0.1) / 9.81)
+        delta = soles[0][:2] - soles[1][:2]
+        ey = delta / max(float(np.linalg.norm(delta)), 1e-6)
+        ex = np.array([ey[1], -ey[0]])
+        margin = self.config.solver.recovery_margin
+        half = np.array([SOLE_HALF_LENGTH - margin, 0.5 * float(np.linalg.norm(delta)) + SOLE_HALF_WIDTH - margin])
+        local = np.array([(xi - mid[:2]) @ ex, (xi - mid[:2]) @ ey])
+        excess = local - np.clip(local, -half, half)
+        if not np.any(excess):
+            return None
+        self._recovery_after = t_observed + self.RECOVERY_HOLD
+        move = excess + margin * excess / np.linalg.norm(excess)
+        move *= min(1.0, self.RECOVERY_REACH / float(np.linalg.norm(move)))
+        shift = move[0] * ex + move[1] * ey  # world xy
+        starts: list[tuple[str, None, ContactSchedule]] = [("stay", None, self.schedule)]
+        for foot, sole in zip(feet, soles, strict=True):
+            step = Step(foot, (float(sole[0] + shift[0]), float(sole[1] + shift[1])), t_plan, self.RECOVERY_SWING)
+            starts.append((f"step {foot}", None, ContactSchedule((*self.schedule.steps, step))))
+        return starts
+
+    def _solve_from_starts(
+        self, obstacle: np.ndarray, starts: list, by_clearance: bool, kept_counts: dict[str, int] | None = None
+    ) -> Solution:
+        """The plan kept from ``starts`` ((name, target offset or None, schedule); the dodge
+        replan's :meth:`_dodge_candidates`, a recovery's :meth:`_recovery_starts`): the lowest-cost
+        one, or with ``by_clearance`` the rank of :meth:`_dodge_score`.
+
+        Each start gets its own contact phases, effort box and avoidance gating (they read the
+        start's schedule and states), ``dodge_iter`` iterations and an equal share of
+        ``time_budget``; a start whose solve fails is skipped. The iterations of the starts not
+        kept are counted here (the caller counts the kept one's), the kept start's name in
+        ``kept_counts`` (default ``stats()["dodge_starts"]``). Leaves the kept plan, its schedule
+        and its box in the problem (the plan stores the box; the next replan gates the avoidance
+        terms again)."""
+        p = self.problem
+        warm_xs, warm_us = p.xs.copy(), p.us.copy()
+        base = self.schedule
         budget = None if self.time_budget is None else self.time_budget / len(starts)
-        by_clearance = self._clearance is not None
         kept: tuple[Solution, str, np.ndarray, np.ndarray, ContactSchedule] | None = None
         kept_score: tuple[float, float] | None = None
         spent, errors = 0, []
@@ -903,7 +965,8 @@ class AvoidMPC:
         p.xs[:], p.us[:] = solution.xs, solution.us
         p.u_lb[:], p.u_ub[:] = lb, ub
         self.stats_.iterations += spent - solution.iterations
-        self.stats_.dodge_starts[name] = self.stats_.dodge_starts.get(name, 0) + 1
+        counts = self.stats_.dodge_starts if kept_counts is None else kept_counts
+        counts[name] = counts.get(name, 0) + 1
         return solution
 
     def _phases_of(self, schedule: ContactSchedule, obstacle: np.ndarray) -> None:

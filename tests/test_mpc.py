@@ -1067,3 +1067,24 @@ def test_recovery_step_is_tried_where_the_capture_point_leaves_the_soles(h12, mo
     assert len(seen) == 1
     with pytest.raises(InvalidInputError, match="recovery_margin"):
         AvoidMPC(h12, "cps", 0.15, horizon=0.3, dt=0.02, recovery_margin=-0.01)
+
+
+def test_a_kept_dodge_step_lasts_until_reset_and_the_requested_schedule_comes_back(h12, monkeypatch):
+    """A step the dodge replan keeps is followed until the episode ends; reset brings back the
+    schedule set_steps gave (none, or the user's), so one episode's dodge does not step in the next."""
+    from wbc_avoid.gait import ContactSchedule, Step
+    from wbc_avoid.sensors.clearance import ClearanceModel
+
+    obs = Observation(0.0, np.array(h12.q_home), np.zeros(h12.nv), np.array([0.9, -0.05, 1.3]), np.array([-5.0, 0.1, 0.0]))
+    clearances = iter([-0.1, 0.2] * 2)  # the warm start collides, the step clears
+    monkeypatch.setattr(ClearanceModel, "along", lambda self, *a: (next(clearances), 0, "torso_box"))
+    mpc = AvoidMPC(h12, "cps", 0.15, horizon=0.3, dt=0.02, dodge_steps=["step_right"], dodge_iter=1, dodge_score="clearance")
+    for requested in (None, ContactSchedule((Step("left_foot", (0.02, 0.2), liftoff=-1.0),))):  # a step already made
+        mpc.set_steps(requested)
+        mpc.reset(obs)
+        mpc.act(obs)
+        assert mpc.stats()["dodge_starts"] == {"step_right": 1}
+        kept = mpc.schedule.steps[-1]
+        assert kept.foot == "right_foot" and kept.liftoff == pytest.approx(0.0)
+        mpc.reset(obs)
+        assert mpc.schedule == (requested or ContactSchedule())

@@ -283,7 +283,7 @@ class AvoidMPC:
             {(None, None): (m, terms, modes)}
             for m, terms, modes in zip([*self.running, self.terminal], self.avoidance, self._weight_modes, strict=True)
         ]
-        self.schedule = ContactSchedule()
+        self.schedule = self._requested = ContactSchedule()  # the one followed, and the one set_steps gave
         self._liftoff_at: dict[int, np.ndarray] = {}  # step index -> its sole's position [m] at liftoff
         self._faults: SkinFaults | None = None
         self._standing_mode = False
@@ -393,7 +393,8 @@ class AvoidMPC:
 
     def set_steps(self, schedule: ContactSchedule | None) -> None:
         """The contact schedule (:class:`~wbc_avoid.gait.ContactSchedule`, episode time) the plans
-        follow from the next replan on, kept across :meth:`reset`; None: both soles on the floor.
+        follow from the next replan on, and from every :meth:`reset` on (a step that a dodge or a
+        recovery replan added lasts until the next reset); None: both soles on the floor.
 
         At each replan, the knot starting at time t [s] stands on the soles the schedule has on
         the floor at t: a knot in a swing is in single support with the ``swing_foot`` term of the
@@ -410,6 +411,7 @@ class AvoidMPC:
                 raise InvalidInputError(
                     f"ContactSchedule.steps[{k}].foot = {step.foot!r} is not a sole of the robot ({list(self.robot.foot_frames)})"
                 )
+        self._requested = schedule
         self._use_schedule(schedule)
 
     def _use_schedule(self, schedule: ContactSchedule) -> None:
@@ -516,7 +518,7 @@ class AvoidMPC:
         self._ready = False
         x = self._checked_state(observation)
         self._ready = True
-        self._liftoff_at = {}
+        self._use_schedule(self._requested)  # the steps the last episode's dodges added are gone
         self._recovery_after = -np.inf  # the time [s] from which a recovery replan may be made
         self._set_phases(observation.time, x, observation.time)
         self.problem.set_x0(x)

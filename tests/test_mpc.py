@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -1088,3 +1090,11 @@ def test_a_kept_dodge_step_lasts_until_reset_and_the_requested_schedule_comes_ba
         assert kept.foot == "right_foot" and kept.liftoff == pytest.approx(0.0)
         mpc.reset(obs)
         assert mpc.schedule == (requested or ContactSchedule())
+    # where the fixed-foot plan clears too, it is kept however cheap the step's plan (a step only where needed)
+    clearances = iter([0.01, 0.2])
+    mpc.set_steps(None)
+    mpc.reset(obs)
+    solve, costs = mpc.solver.solve, iter([100.0, 1.0])  # the step's plan made far cheaper
+    mpc.solver.solve = lambda *a, **k: dataclasses.replace(solve(*a, **k), cost=next(costs))
+    mpc.act(obs)
+    assert mpc.stats()["dodge_starts"] == {"warm start": 1} and mpc.schedule == ContactSchedule()

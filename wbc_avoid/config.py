@@ -397,7 +397,8 @@ class SolverSettings(_Group):
             besides ``dodge_seeds``: each is a start from the warm start with a one-step contact
             schedule (:class:`~wbc_avoid.gait.StepMode`: a sole lifts at once and lands at an
             offset from where it stands) and ``dodge_iter`` iterations, ranked with the other
-            starts by ``dodge_score``. A kept step stays in the schedule until it lands (the
+            starts by ``dodge_score`` (with "clearance", a step only where no fixed-foot plan
+            predicts a clear path). A kept step stays in the schedule until it lands (the
             choice is made at that replan only, so it does not flip between replans). Skipped while
             the schedule (``AvoidMPC.set_steps``) has a step to come. () leaves them out.
         recovery_step: at a standing replan (``ReplanSettings.standing_after``) with no step to

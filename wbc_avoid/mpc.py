@@ -936,7 +936,7 @@ class AvoidMPC:
         base = self.schedule
         budget = None if self.time_budget is None else self.time_budget / len(starts)
         kept: tuple[Solution, str, np.ndarray, np.ndarray, ContactSchedule] | None = None
-        kept_score: tuple[float, float] | None = None
+        kept_score: tuple[float, float, float] | None = None
         spent, errors = 0, []
         for name, offset, schedule in starts:
             self._phases_of(schedule, obstacle)
@@ -956,7 +956,7 @@ class AvoidMPC:
             if not (np.isfinite(solution.cost) and np.all(np.isfinite(solution.us)) and np.all(np.isfinite(solution.K))):
                 errors.append(f"{name}: non-finite plan")
                 continue
-            score = self._dodge_score(solution, obstacle) if by_clearance else (0.0, solution.cost)
+            score = self._dodge_score(solution, obstacle, schedule is not base) if by_clearance else (0.0, 0.0, solution.cost)
             if kept_score is None or score < kept_score:
                 kept, kept_score = (solution, name, p.u_lb.copy(), p.u_ub.copy(), schedule), score
         if kept is None:
@@ -980,15 +980,17 @@ class AvoidMPC:
             self._set_phases(t_plan, x, t_observed)
             self.problem.set_knot_parameter(OBSTACLE, obstacle)
 
-    def _dodge_score(self, solution: Solution, obstacle: np.ndarray) -> tuple[float, float]:
-        """The ``dodge_score="clearance"`` rank of a start's plan (lower is better): (0, cost)
+    def _dodge_score(self, solution: Solution, obstacle: np.ndarray, steps: bool = False) -> tuple[float, float, float]:
+        """The ``dodge_score="clearance"`` rank of a start's plan (lower is better): (0, 0, cost)
         where the plan predicts no collision with the obstacle centres ``obstacle`` (T+1, 3) [m]
-        on any collision shape, else (1, -clearance [m]). The clearance goes to
+        on any collision shape, (0, 1, cost) for such a plan that adds a step (``steps``: a step
+        is kept only where no fixed-foot plan clears; the costs of different contact schedules
+        sum different terms), else (1, 0, -clearance [m]). The clearance goes to
         ``stats()["dodge_clearances"]``."""
         model, data, pin_data = self._clearance
         clearance, _, _ = model.along(data, pin_data, solution.xs, obstacle)
         self.stats_.dodge_clearances.append(clearance)
-        return (0.0, solution.cost) if clearance >= 0.0 else (1.0, -clearance)
+        return (0.0, float(steps), solution.cost) if clearance >= 0.0 else (1.0, 0.0, -clearance)
 
     def _effort_bounds(self) -> None:
         """Targets whose PD torque stays within the effort limits along the warm start.

@@ -59,8 +59,12 @@ def test_values_and_jacobians(h12, foot, stance):
     names = list(h12.joint_names)
     q = h12.q_home.copy()
     q[7 + names.index(f"{foot.split('_')[0]}_hip_yaw_joint")] += 0.1
-    residual.calc(data, state.integrate(np.r_[q, np.zeros(h12.nv)], np.zeros(state.ndx)), None, kinematics_at(h12, q))
-    assert abs(data.r[6]) == pytest.approx(np.sin(0.1), rel=0.05)
+    d = kinematics_at(h12, q)
+    residual.calc(data, state.integrate(np.r_[q, np.zeros(h12.nv)], np.zeros(state.ndx)), None, d)
+    rf, rs = d.oMf[h12.frame_id(foot)].rotation, d.oMf[h12.frame_id(stance)].rotation
+    yaw = np.arctan2(rf[1, 0], rf[0, 0]) - np.arctan2(rs[1, 0], rs[0, 0])  # the swinging sole turned by about +0.1 rad
+    assert yaw == pytest.approx(0.1, rel=0.05)
+    assert data.r[6] == pytest.approx(-np.sin(yaw), rel=0.02)  # (x_foot x x_stance)_z = -sin(yaw of the foot from the stance)
 
 
 def test_term_in_a_sum_and_refusals(h12):

@@ -24,7 +24,7 @@ import numpy as np
 
 from .errors import InvalidInputError, finite_number
 
-__all__ = ["STEP_MODES", "TIME_TOLERANCE", "ContactSchedule", "Step", "StepMode", "swing_reference"]
+__all__ = ["STEP_MODES", "TIME_TOLERANCE", "ContactSchedule", "Step", "StepMode", "other_sole", "swing_reference"]
 
 TIME_TOLERANCE = 1e-9
 """[s]: times closer than this count as equal (knot times are sums of floats)."""
@@ -147,6 +147,12 @@ STEP_MODES = MappingProxyType(
 """Named step modes of ``MPCConfig.solver.dodge_steps``: a sideways step of 25 cm of either sole
 started from the sway to that side, or a step back and out of 20 cm and 15 cm from the warm start;
 0.3 s swings, 5 cm high, lifting at once."""
+
+
+def other_sole(feet, foot: str) -> str:
+    """The sole of the two ``feet`` that is not ``foot`` (the stance while ``foot`` swings)."""
+    left, right = feet
+    return right if foot == left else left
 
 
 def swing_reference(step: Step, start: np.ndarray, t: float) -> np.ndarray:

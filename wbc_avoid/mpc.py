@@ -37,13 +37,13 @@ import numpy as np
 import pinocchio as pin
 
 from .config import MPCConfig, preset
-from .costs import OBSTACLE
+from .costs import OBSTACLE, CostConfigError
 from .costs.avoidance import SENSOR_SETS, AvoidanceConfig, set_skin_faults
-from .costs.contact_costs import SOLE_HALF_LENGTH, SOLE_HALF_WIDTH
+from .costs.standing import capture_point_residual
 from .costs.swing import SWING_TARGET
 from .dynamics import IntegratedActionModel
 from .errors import InvalidInputError, SolverError, finite_number
-from .gait import STEP_MODES, TIME_TOLERANCE, ContactSchedule, Step, StepMode, swing_reference
+from .gait import STEP_MODES, TIME_TOLERANCE, ContactSchedule, Step, StepMode, other_sole, swing_reference
 from .observation import BallisticObstacle, Observation, ObstacleModel
 from .perturbation import SkinFaults
 from .robot import Robot
@@ -299,6 +299,13 @@ class AvoidMPC:
         self._step_seeds = self._dodge_offsets(tuple(dict.fromkeys(seeds)))
         self._step_seeds.update(self.dodge_seeds)
         # dodge_score="clearance": the coal model of every collision shape, its data and a Pinocchio data
+        self._capture = None  # recovery_step: the capture-point residual at recovery_margin, and its data
+        if solver.recovery_step:
+            try:
+                residual = capture_point_residual(robot, 2 * robot.nv, robot.nu, margin=solver.recovery_margin)
+            except CostConfigError as exc:
+                raise InvalidInputError(f"MPCConfig.solver.recovery_margin = {solver.recovery_margin!r}: {exc}") from None
+            self._capture = (residual, residual.create_data())
         self._clearance = None
         if solver.dodge_score == "clearance":
             model = ClearanceModel(robot, obstacle_radius=self.config_radius)
@@ -464,8 +471,7 @@ class AvoidMPC:
         for k, t in enumerate(times):
             step = self.schedule.swing_at(float(t))
             if step is not None:
-                stance = next(f for f in self.robot.foot_frames if f != step.foot)
-                self._phase_model(k, stance, step.foot)
+                self._phase_model(k, other_sole(self.robot.foot_frames, step.foot), step.foot)
             else:
                 before = t - (self.knot_dts[k - 1] if k > 0 else self.knot_dts[0])
                 step = self.schedule.landed_between(float(before), float(t))
@@ -735,7 +741,7 @@ class AvoidMPC:
         for i in range(int(round(duration / self.PREDICT_DT))):
             ti = t + i * self.PREDICT_DT
             step = self.schedule.swing_at(ti)
-            model, data = self._predictor_at(None if step is None else next(f for f in self.robot.foot_frames if f != step.foot))
+            model, data = self._predictor_at(None if step is None else other_sole(self.robot.foot_frames, step.foot))
             model.calc_dynamics(data, xk, self._targets(ti, xk, first_tick, count=False))
             xk = data.xnext.copy()
         return xk if np.all(np.isfinite(xk)) else x
@@ -891,22 +897,20 @@ class AvoidMPC:
         if t_observed < self._recovery_after - TIME_TOLERANCE:
             return None
         model, data, nq = self.robot.model, self._sole_data, self.robot.nq
-        com = pin.centerOfMass(model, data, x[:nq], x[nq:])
-        vcom = data.vcom[0]
+        pin.centerOfMass(model, data, x[:nq], x[nq:])
         pin.updateFramePlacements(model, data)
-        feet = tuple(self.robot.foot_frames)
-        soles = [data.oMf[self.robot.frame_id(f)].translation.copy() for f in feet]
-        mid = 0.5 * (soles[0] + soles[1])
-        xi = com[:2] + vcom[:2] * math.sqrt(max(com[2] - mid[2], 0.1) / 9.81)
-        delta = soles[0][:2] - soles[1][:2]
-        ey = delta / max(float(np.linalg.norm(delta)), 1e-6)
-        ex = np.array([ey[1], -ey[0]])
-        margin = self.config.solver.recovery_margin
-        half = np.array([SOLE_HALF_LENGTH - margin, 0.5 * float(np.linalg.norm(delta)) + SOLE_HALF_WIDTH - margin])
-        local = np.array([(xi - mid[:2]) @ ex, (xi - mid[:2]) @ ey])
-        excess = local - np.clip(local, -half, half)
+        residual, rdata = self._capture
+        residual.calc(rdata, x, None, data)  # [a - X', -X' - a, b - Y', -Y' - b], (a, b) the capture point in the feet's frame
+        r = np.maximum(rdata.r, 0.0)
+        excess = np.array([r[0] - r[1], r[2] - r[3]])  # beyond the rectangle, along (forward, leftward)
         if not np.any(excess):
             return None
+        feet = tuple(self.robot.foot_frames)
+        soles = [data.oMf[self.robot.frame_id(f)].translation.copy() for f in feet]
+        delta = soles[0][:2] - soles[1][:2]
+        ey = delta / max(float(np.linalg.norm(delta)), 1e-6)  # the residual's axes: right -> left sole, and forward
+        ex = np.array([ey[1], -ey[0]])
+        margin = self.config.solver.recovery_margin
         self._recovery_after = t_observed + self.RECOVERY_HOLD
         move = excess + margin * excess / np.linalg.norm(excess)
         move *= min(1.0, self.RECOVERY_REACH / float(np.linalg.norm(move)))

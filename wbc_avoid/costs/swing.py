@@ -23,6 +23,7 @@ from types import MappingProxyType
 import casadi as ca
 import numpy as np
 
+from ..gait import other_sole
 from . import CostConfigError
 from .cost_sum import CostTerm
 from .features import FrameAxis, FrameLinearVelocity, FramePosition
@@ -80,6 +81,6 @@ class SwingFootResidual(SymbolicResidual):
 
 def swing_term(robot, foot: str, ndx: int, nu: int, *, weight: float, velocity_scale: float = 0.1, compile: bool = False) -> CostTerm:
     """The ``swing_foot`` term of the sole ``foot`` (the other sole the stance): quadratic norm, ``weight``."""
-    stance = next((f for f in robot.foot_frames if f != foot), None)
+    stance = other_sole(robot.foot_frames, foot) if foot in robot.foot_frames else None  # the residual refuses a non-sole
     residual = SwingFootResidual(robot, foot, stance, ndx, nu, velocity_scale=velocity_scale, compile=compile)
     return CostTerm("swing_foot", residual, Norm(NormKind.QUADRATIC), weight)
